@@ -1,20 +1,79 @@
-"""The ``bev2pr`` command."""
+"""The ``bev2pr`` command: ``bev2pr synth …`` (more subcommands arrive with later stages)."""
 from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 
 from bev2pr import __version__
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="bev2pr", description="BEV-enhanced visual place recognition.")
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must be WIDTHxHEIGHT, e.g. 800x450; got {text!r}") from None
+    return w, h
+
+
+def _add_synth(sub) -> None:
+    from bev2pr.synth.generate import WorldConfig
+    from bev2pr.synth.nuscenes_format import LOCATIONS
+
+    d = WorldConfig()
+    p = sub.add_parser(
+        "synth",
+        help="generate the synthetic town as a nuScenes dataroot",
+        description="Generate a procedural town in genuine nuScenes format (tables, map expansion, CAM_FRONT "
+                    "JPEGs) under Day, Night, Day&Rain and Night&Rain. A test and demo world, not real roads.",
+    )
+    p.add_argument("--out", help="dataroot to write (refused if it exists and is not empty, unless --overwrite)")
+    p.add_argument("--scenes", type=int, default=d.scenes, help=f"number of ~20 s scenes (default {d.scenes})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"world seed (default {d.seed})")
+    p.add_argument("--image-size", type=_image_size, default=d.image_size, metavar="WxH",
+                   help="CAM_FRONT image size (default 800x450)")
+    p.add_argument("--location", default=d.location,
+                   help=f"nuScenes map name, one of: {', '.join(LOCATIONS)} (default {d.location})")
+    p.add_argument("--version", default=d.version, help=f"table folder name (default {d.version})")
+    p.add_argument("--frames", type=int, default=d.frames_per_scene, help="keyframes per scene (default 40 = 20 s)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    p.add_argument("--preview", metavar="PNG", help="also write a preview: one place in the four conditions "
+                                                   "beside the top-down map")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_synth)
+
+
+def _run_synth(args: argparse.Namespace) -> int:
+    from bev2pr.synth.generate import WorldConfig, generate_world, render_preview
+
+    if not args.out and not args.preview:
+        raise SystemExit("bev2pr synth: give --out DIR (the dataroot to write), --preview PNG, or both")
+    cfg = WorldConfig(scenes=args.scenes, seed=args.seed, image_size=args.image_size, location=args.location,
+                      version=args.version, frames_per_scene=args.frames)
+    try:
+        cfg.validate()
+        if args.out:
+            root = generate_world(args.out, cfg, overwrite=args.overwrite, workers=args.workers,
+                                  progress=not args.no_progress)
+            print(f"wrote {root} (version {cfg.version}, location {cfg.location}, {cfg.scenes} scenes)")
+        if args.preview:
+            print(f"wrote {render_preview(args.preview, cfg)}")
+    except (ValueError, FileExistsError) as err:
+        raise SystemExit(f"bev2pr synth: {err}") from None
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bev2pr", description="BEV-enhanced visual place recognition (BEV²PR).")
     parser.add_argument("--version", action="version", version=f"bev2pr {__version__}")
-    parser.add_subparsers(dest="command")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_synth(sub)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
-    return 0
+        return 0
+    return args.func(args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,286 @@
+"""``generate_world``: the whole synthetic dataroot, written atomically, and ``render_preview``."""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm.auto import tqdm
+
+from bev2pr.synth.drive import KEYFRAME_DT_US, ScenePlan, plan_scenes
+from bev2pr.synth.nuscenes_format import (
+    CAM_MOUNT,
+    LOCATIONS,
+    TABLES,
+    TokenFactory,
+    camera_mount_rotation,
+    map_expansion,
+    map_png,
+    quat,
+    scaled_intrinsics,
+    write_json,
+    yaw_rotation,
+)
+from bev2pr.synth.render import CONDITIONS, Camera, Renderer
+from bev2pr.synth.world import Town, build_town
+
+SCENES_PER_LOG = 4
+JPEG_QUALITY = 90
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Options of :func:`generate_world` (all have the CLI's defaults)."""
+
+    scenes: int = 24
+    seed: int = 0
+    image_size: tuple[int, int] = (800, 450)  # width, height
+    location: str = "boston-seaport"
+    version: str = "v1.0-trainval"
+    grid: tuple[int, int] = (4, 3)  # column streets, row streets
+    frames_per_scene: int = 40
+
+    def validate(self) -> None:
+        if self.location not in LOCATIONS:
+            raise ValueError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
+        w, h = self.image_size
+        if w < 64 or h < 36:
+            raise ValueError(f"image size {w}x{h} is too small; use at least 64x36 (WIDTHxHEIGHT)")
+        if self.scenes < 1:
+            raise ValueError(f"scenes must be ≥ 1, got {self.scenes}")
+        if self.frames_per_scene < 2:
+            raise ValueError(f"frames_per_scene must be ≥ 2, got {self.frames_per_scene}")
+
+
+def camera_for(ego_xy: np.ndarray, heading: np.ndarray, mount_R: np.ndarray, mount_t: np.ndarray,
+               K: np.ndarray, size: tuple[int, int]) -> Camera:
+    """Global camera of an ego pose (xy, heading) and a mount (ego ← camera rotation, translation)."""
+    R_ego = yaw_rotation(heading)
+    p_ego = np.array([ego_xy[0], ego_xy[1], 0.0])
+    return Camera(K=K, R=R_ego @ mount_R, t=p_ego + R_ego @ mount_t, width=size[0], height=size[1])
+
+
+def _log_mount(tok_rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    t = CAM_MOUNT + tok_rng.normal(0, [0.02, 0.01, 0.015])
+    R = camera_mount_rotation(pitch_down_deg=float(tok_rng.uniform(0.5, 2.0)),
+                              yaw_deg=float(tok_rng.normal(0, 0.3)), roll_deg=float(tok_rng.normal(0, 0.2)))
+    return R, t
+
+
+# Worker state (set before forking so that the town raster is shared copy-on-write).
+_RENDERER: Renderer | None = None
+
+
+def _render_job(job: tuple) -> None:
+    path, cam, condition, seed, heading = job
+    assert _RENDERER is not None
+    rgb = _RENDERER.render(cam, condition, seed=seed, heading=heading)
+    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise RuntimeError(f"JPEG encoding failed for {path}")
+    tmp = path + ".part"
+    with open(tmp, "wb") as f:
+        f.write(buf.tobytes())
+    os.replace(tmp, path)
+
+
+def _prepare_out(out: Path, overwrite: bool) -> None:
+    if out.exists():
+        if not out.is_dir():
+            raise FileExistsError(f"--out {out} exists and is not a directory")
+        if any(out.iterdir()) and not overwrite:
+            raise FileExistsError(f"--out {out} exists and is not empty; pass --overwrite to replace it")
+
+
+def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), overwrite: bool = False,
+                   workers: int | None = None, progress: bool = True) -> Path:
+    """Generate the synthetic town as a nuScenes dataroot at ``out``.
+
+    The dataroot holds ``<version>/*.json`` (all 13 tables), ``maps/<token>.png``,
+    ``maps/expansion/<location>.json`` and ``samples/CAM_FRONT/*.jpg``, and loads unchanged with
+    ``nuscenes.nuscenes.NuScenes(version, dataroot)`` and ``NuScenesMap(dataroot, location)``.
+    It is written into a temporary sibling folder and renamed into place when complete.
+
+    Returns the dataroot path.
+    """
+    config.validate()
+    out = Path(out).absolute()
+    _prepare_out(out, overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        _write(tmp, config, workers, progress)
+        if out.exists():
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, trash / "old")
+            os.replace(tmp, out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) -> None:
+    global _RENDERER
+    drive_left = cfg.location.startswith("singapore")
+    town = build_town(cfg.seed, *cfg.grid)
+    plans = plan_scenes(town, cfg.scenes, cfg.seed, drive_left=drive_left, frames=cfg.frames_per_scene)
+    tok = TokenFactory(cfg.seed)
+    W, H = cfg.image_size
+    K = scaled_intrinsics(W, H)
+    tables: dict[str, list[dict]] = {name: [] for name in TABLES}
+    sensor_token = tok("sensor", "CAM_FRONT")
+    tables["sensor"].append({"token": sensor_token, "channel": "CAM_FRONT", "modality": "camera"})
+    tz = timezone(timedelta(hours=8 if drive_left else -4))
+    rng = np.random.default_rng(cfg.seed + 202)
+    jobs = []
+    (root / "samples" / "CAM_FRONT").mkdir(parents=True)
+    # Logs group consecutive scenes of one condition (one drive, one calibration).
+    by_cond: dict[str, list[ScenePlan]] = {c: [p for p in plans if p.condition == c] for c in CONDITIONS}
+    logs: list[tuple[str, list[ScenePlan]]] = []
+    for c in CONDITIONS:
+        group = by_cond[c]
+        for k in range(0, len(group), SCENES_PER_LOG):
+            logs.append((c, group[k:k + SCENES_PER_LOG]))
+    for log_idx, (cond, group) in enumerate(logs):
+        hour = {"day": 10, "day_rain": 14, "night": 21, "night_rain": 22}[cond]
+        start = datetime(2018, 7, 2 + log_idx, hour, int(rng.integers(0, 50)), int(rng.integers(0, 60)), tzinfo=tz)
+        logfile = f"n{15 if drive_left else 8:03d}-{start.strftime('%Y-%m-%d-%H-%M-%S%z')}"
+        log_token = tok("log", log_idx)
+        tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "n015" if drive_left else "n008",
+                              "date_captured": start.strftime("%Y-%m-%d"), "location": cfg.location})
+        mount_R, mount_t = _log_mount(rng)
+        cs_token = tok("calibrated_sensor", log_idx)
+        tables["calibrated_sensor"].append({
+            "token": cs_token, "sensor_token": sensor_token,
+            "translation": [float(v) for v in mount_t], "rotation": quat(mount_R),
+            "camera_intrinsic": [[float(v) for v in row] for row in K],
+        })
+        t_us = int(start.timestamp() * 1e6)
+        for plan in group:
+            scene_token = tok("scene", plan.index)
+            sample_tokens = [tok("sample", plan.index, f) for f in range(len(plan.positions))]
+            for f, (xy, head) in enumerate(zip(plan.positions, plan.headings)):
+                ts = t_us + f * KEYFRAME_DT_US
+                ego_token = tok("ego_pose", plan.index, f)
+                tables["ego_pose"].append({"token": ego_token, "timestamp": ts,
+                                           "rotation": quat(yaw_rotation(head)),
+                                           "translation": [float(xy[0]), float(xy[1]), 0.0]})
+                tables["sample"].append({
+                    "token": sample_tokens[f], "timestamp": ts, "scene_token": scene_token,
+                    "prev": sample_tokens[f - 1] if f else "",
+                    "next": sample_tokens[f + 1] if f + 1 < len(sample_tokens) else "",
+                })
+                filename = f"samples/CAM_FRONT/{logfile}__CAM_FRONT__{ts}.jpg"
+                sd = lambda ff: tok("sample_data", plan.index, ff)  # noqa: E731
+                tables["sample_data"].append({
+                    "token": sd(f), "sample_token": sample_tokens[f], "ego_pose_token": ego_token,
+                    "calibrated_sensor_token": cs_token, "timestamp": ts, "fileformat": "jpg",
+                    "is_key_frame": True, "height": H, "width": W, "filename": filename,
+                    "prev": sd(f - 1) if f else "", "next": sd(f + 1) if f + 1 < len(sample_tokens) else "",
+                })
+                cam = camera_for(xy, head, mount_R, mount_t, K, (W, H))
+                jobs.append((str(root / filename), cam, cond, cfg.seed * 1_000_003 + plan.index * 1000 + f, head))
+            tables["scene"].append({
+                "token": scene_token, "log_token": log_token, "nbr_samples": len(sample_tokens),
+                "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
+                "name": f"scene-{plan.index + 1:04d}", "description": plan.description,
+            })
+            t_us += (len(plan.positions) + 50) * KEYFRAME_DT_US
+    # Scenes in index order, like nuScenes.
+    tables["scene"].sort(key=lambda r: r["name"])
+    map_token = tok("map", cfg.location)
+    tables["map"].append({"token": map_token, "log_tokens": [r["token"] for r in tables["log"]],
+                          "category": "semantic_prior", "filename": f"maps/{map_token}.png"})
+    (root / "maps" / "expansion").mkdir(parents=True)
+    cv2.imwrite(str(root / "maps" / f"{map_token}.png"), map_png(town))
+    write_json(root / "maps" / "expansion" / f"{cfg.location}.json", map_expansion(town, tok))
+    for name in TABLES:
+        write_json(root / cfg.version / f"{name}.json", tables[name])
+
+    # Render.
+    _RENDERER = Renderer(town)
+    n_workers = workers if workers is not None else min(os.cpu_count() or 1, 8)
+    bar = tqdm(total=len(jobs), desc="bev2pr synth: rendering", unit="img", disable=not progress)
+    try:
+        if n_workers > 1 and "fork" in mp.get_all_start_methods():
+            with mp.get_context("fork").Pool(n_workers) as pool:
+                for _ in pool.imap_unordered(_render_job, jobs, chunksize=4):
+                    bar.update()
+        else:
+            for job in jobs:
+                _render_job(job)
+                bar.update()
+    finally:
+        bar.close()
+        _RENDERER = None
+
+
+def _straightest_frame(plan: ScenePlan) -> int:
+    """The frame whose heading changes least over the next seconds: a view down a street."""
+    ang = np.unwrap(np.arctan2(plan.headings[:, 1], plan.headings[:, 0]))
+    k = min(6, len(ang) - 1)
+    turn = np.abs(ang[k:] - ang[:-k]) if k else np.zeros(1)
+    return int(np.argmin(turn))
+
+
+def render_preview(out_png: str | os.PathLike, config: WorldConfig = WorldConfig(), scene: int = 0,
+                   frame: int | None = None, width: int = 480) -> Path:
+    """A PNG of one place under the four conditions beside the top-down map of the town.
+
+    The place is frame ``frame`` of scene ``scene`` (default: its straightest stretch); the map shows
+    every scene's drive and the camera position (red) with its view direction.
+    """
+    config.validate()
+    drive_left = config.location.startswith("singapore")
+    town = build_town(config.seed, *config.grid)
+    plans = plan_scenes(town, config.scenes, config.seed, drive_left=drive_left, frames=config.frames_per_scene)
+    plan = plans[scene % len(plans)]
+    frame = _straightest_frame(plan) if frame is None else min(frame, len(plan.positions) - 1)
+    renderer = Renderer(town)
+    W, H = width, int(round(width * 9 / 16))
+    K = scaled_intrinsics(W, H)
+    mount_R = camera_mount_rotation(1.2)
+    cam = camera_for(plan.positions[frame], plan.headings[frame], mount_R, CAM_MOUNT, K, (W, H))
+    tiles = []
+    for cond in CONDITIONS:
+        img = renderer.render(cam, cond, seed=config.seed, heading=plan.headings[frame])[..., ::-1].copy()
+        cv2.putText(img, cond.replace("_", " & "), (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2,
+                    cv2.LINE_AA)
+        tiles.append(img)
+    grid = np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])])
+    # Top-down map, same height as the grid.
+    lvl = renderer.ground.levels[3][::-1]  # 0.4 m per pixel, north up
+    res = 0.05 * 2**3
+    top = lvl[..., ::-1].copy()
+    for b in town.boxes:
+        pts = np.round(np.column_stack([b.footprint[:, 0] / res, lvl.shape[0] - b.footprint[:, 1] / res]))
+        cv2.fillPoly(top, [pts.astype(np.int32)], tuple(int(255 * c ** (1 / 2.2)) for c in b.color[::-1]))
+    for p in plans:
+        pts = np.column_stack([p.positions[:, 0] / res, lvl.shape[0] - p.positions[:, 1] / res])
+        cv2.polylines(top, [np.round(pts).astype(np.int32)], False, (255, 200, 0), 1, cv2.LINE_AA)
+    c = cam.t[:2] / res
+    c = (int(c[0]), int(lvl.shape[0] - c[1]))
+    h = plan.headings[frame]
+    tip = (int(c[0] + 25 * h[0]), int(c[1] - 25 * h[1]))
+    cv2.arrowedLine(top, c, tip, (0, 0, 255), 2, cv2.LINE_AA, tipLength=0.35)
+    cv2.circle(top, c, 5, (0, 0, 255), -1)
+    scale = grid.shape[0] / top.shape[0]
+    top = cv2.resize(top, (int(top.shape[1] * scale), grid.shape[0]), interpolation=cv2.INTER_AREA)
+    cv2.putText(top, "town (north up)", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
+    out = np.hstack([grid, top])
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_png.with_name(out_png.name + ".part.png")
+    cv2.imwrite(str(tmp), out)
+    os.replace(tmp, out_png)
+    return out_png
