@@ -40,6 +40,7 @@ def _add_synth(sub) -> None:
     p.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     p.add_argument("--preview", metavar="PNG", help="also write a preview: one place in the four conditions "
                                                    "beside the top-down map")
+    p.add_argument("--preview-width", type=int, default=480, help="width of each preview tile (default 480)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_synth)
 
@@ -58,7 +59,7 @@ def _run_synth(args: argparse.Namespace) -> int:
                                   progress=not args.no_progress)
             print(f"wrote {root} (version {cfg.version}, location {cfg.location}, {cfg.scenes} scenes)")
         if args.preview:
-            print(f"wrote {render_preview(args.preview, cfg)}")
+            print(f"wrote {render_preview(args.preview, cfg, width=args.preview_width)}")
     except (ValueError, FileExistsError) as err:
         raise SystemExit(f"bev2pr synth: {err}") from None
     return 0

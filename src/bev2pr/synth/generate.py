@@ -28,7 +28,7 @@ from bev2pr.synth.nuscenes_format import (
     yaw_rotation,
 )
 from bev2pr.synth.render import CONDITIONS, Camera, Renderer
-from bev2pr.synth.world import Town, build_town
+from bev2pr.synth.world import build_town
 
 SCENES_PER_LOG = 4
 JPEG_QUALITY = 90
@@ -169,6 +169,7 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
         for plan in group:
             scene_token = tok("scene", plan.index)
             sample_tokens = [tok("sample", plan.index, f) for f in range(len(plan.positions))]
+            sd_tokens = [tok("sample_data", plan.index, f) for f in range(len(plan.positions))]
             for f, (xy, head) in enumerate(zip(plan.positions, plan.headings)):
                 ts = t_us + f * KEYFRAME_DT_US
                 ego_token = tok("ego_pose", plan.index, f)
@@ -181,12 +182,12 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
                     "next": sample_tokens[f + 1] if f + 1 < len(sample_tokens) else "",
                 })
                 filename = f"samples/CAM_FRONT/{logfile}__CAM_FRONT__{ts}.jpg"
-                sd = lambda ff: tok("sample_data", plan.index, ff)  # noqa: E731
                 tables["sample_data"].append({
-                    "token": sd(f), "sample_token": sample_tokens[f], "ego_pose_token": ego_token,
+                    "token": sd_tokens[f], "sample_token": sample_tokens[f], "ego_pose_token": ego_token,
                     "calibrated_sensor_token": cs_token, "timestamp": ts, "fileformat": "jpg",
                     "is_key_frame": True, "height": H, "width": W, "filename": filename,
-                    "prev": sd(f - 1) if f else "", "next": sd(f + 1) if f + 1 < len(sample_tokens) else "",
+                    "prev": sd_tokens[f - 1] if f else "",
+                    "next": sd_tokens[f + 1] if f + 1 < len(sd_tokens) else "",
                 })
                 cam = camera_for(xy, head, mount_R, mount_t, K, (W, H))
                 jobs.append((str(root / filename), cam, cond, cfg.seed * 1_000_003 + plan.index * 1000 + f, head))

@@ -9,10 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 from pyquaternion import Quaternion
-from shapely.geometry import Polygon
-from shapely.ops import unary_union
 
-from bev2pr.synth.world import Town
+from bev2pr.synth.world import Town, drivable_union
 
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
@@ -114,7 +112,7 @@ def map_expansion(town: Town, tok: TokenFactory) -> dict:
         "carpark_area", "road_divider", "lane_divider", "traffic_light", "lane_connector")}
     da_token = tok("drivable_area", 0)
     roads = town.layer("road_segment")
-    union = unary_union([Polygon(e.geom).buffer(0) for e in roads])
+    union = drivable_union(town)
     parts = list(union.geoms) if union.geom_type == "MultiPolygon" else [union]
     da_polys = []
     for k, part in enumerate(parts):

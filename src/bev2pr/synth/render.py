@@ -20,6 +20,7 @@ from bev2pr.synth.world import (
     Pole,
     Town,
     densify,
+    drivable_union,
 )
 
 CONDITIONS = ("day", "night", "day_rain", "night_rain")
@@ -100,17 +101,17 @@ class GroundRaster:
         def fill(target, polys, color):
             cv2.fillPoly(target, [poly(p) for p in polys], color, lineType=cv2.LINE_AA, shift=4)
 
-        # Lots inside blocks are the bounding area of the walkways' holes.
-        walks = town.layer("walkway")
-        fill(img, [e.holes[0] for e in walks], LOT)
-        for e in walks:
-            cv2.fillPoly(img, [poly(e.geom), poly(e.holes[0])], SIDEWALK, lineType=cv2.LINE_AA, shift=4)
-        roads = town.layer("road_segment")
-        fill(img, [e.geom for e in roads], ASPHALT)
-        # Curbs: a light band along the road edge (outer boundary of every walkway).
+        fill(img, [e.geom for e in town.layer("lot")], LOT)
+        for e in town.layer("walkway"):
+            cv2.fillPoly(img, [poly(e.geom)] + [poly(h) for h in e.holes], SIDEWALK, lineType=cv2.LINE_AA, shift=4)
+        fill(img, [e.geom for e in town.layer("road_segment")], ASPHALT)
+        # Curbs: a light band along the road edge.
         curb_px = max(1, int(round(0.2 / GROUND_RES)))
-        for e in walks:
-            cv2.polylines(img, [poly(e.geom)], True, CURB, thickness=curb_px, lineType=cv2.LINE_AA, shift=4)
+        union = drivable_union(town)
+        for part in getattr(union, "geoms", [union]):
+            rings = [part.exterior, *part.interiors]
+            cv2.polylines(img, [poly(np.asarray(r.coords)) for r in rings], True, CURB, thickness=curb_px,
+                          lineType=cv2.LINE_AA, shift=4)
         # Texture: coarse and fine noise, multiplicative.
         coarse = cv2.resize(rng.normal(0, 1, (h // 64 + 2, w // 64 + 2)).astype(np.float32), (w, h),
                             interpolation=cv2.INTER_CUBIC)
@@ -355,9 +356,10 @@ def lighting_for(condition: str, sun_dir: np.ndarray) -> Lighting:
         return Lighting(0.55, 0.12, sun_dir, 0.0, 0.0, _srgb_to_linear((0.55, 0.57, 0.60)),
                         _srgb_to_linear((0.70, 0.71, 0.73)), _srgb_to_linear((0.66, 0.67, 0.69)), 160.0, False, True)
     base = (0.015, 0.018, 0.03)
-    return Lighting(0.012, 0.0, sun_dir, 1.0, 1.0 if not rain else 0.8, _srgb_to_linear(base),
-                    _srgb_to_linear((0.10, 0.08, 0.07) if not rain else (0.14, 0.12, 0.11)),
-                    _srgb_to_linear((0.05, 0.045, 0.04)), 260.0 if not rain else 110.0, True, rain)
+    return Lighting(0.006, 0.0, sun_dir, 1.0, 1.0 if not rain else 0.8, _srgb_to_linear(base),
+                    _srgb_to_linear((0.06, 0.05, 0.045) if not rain else (0.09, 0.08, 0.07)),
+                    _srgb_to_linear((0.035, 0.03, 0.028) if not rain else (0.06, 0.055, 0.05)),
+                    260.0 if not rain else 110.0, True, rain)
 
 
 class Renderer:
@@ -427,9 +429,9 @@ class Renderer:
                 f = rel_x * heading[0] + rel_y * heading[1]
                 side = -rel_x * heading[1] + rel_y * heading[0]
                 ang = np.arctan2(np.abs(side), np.maximum(f, 1e-3))
-                head = 2.2 * np.exp(-((ang / 0.42) ** 2)) / (1.0 + (f / 14.0) ** 2) * np.clip((f - 1.0) / 2.0, 0, 1)
+                head = 1.6 * np.exp(-((ang / 0.38) ** 2)) / (1.0 + (f / 14.0) ** 2) * np.clip((f - 1.0) / 2.0, 0, 1)
                 head = head.astype(np.float32) * L.headlights
-                light = light + head + L.lamps * 0.3 * self.ground.lamps_at(gx, gy)
+                light = light + head + L.lamps * 0.12 * self.ground.lamps_at(gx, gy)
                 # Retroreflective paint: markings near the car stay visible at night.
                 albedo = albedo * (1.0 + (2.5 * head * paint)[:, None])
             if L.rain:
@@ -465,16 +467,15 @@ class Renderer:
             if f > 1.0:
                 ang = np.arctan2(abs(side), f)
                 facing = max(0.0, -float(normal @ (rel / (np.linalg.norm(rel) + 1e-9))))
-                light += 2.0 * np.exp(-((ang / 0.42) ** 2)) / (1.0 + (f / 14.0) ** 2) * (0.3 + 0.7 * facing)
+                light += 0.6 * np.exp(-((ang / 0.35) ** 2)) / (1.0 + (f / 10.0) ** 2) * (0.3 + 0.7 * facing)
             lamps = self.geometry.lamps3
             if len(lamps):
                 d2 = np.sum((lamps - centre) ** 2, axis=1)
-                light += L.lamps * 0.25 * float(np.sum(16.0 / (16.0 + d2[d2 < 900.0])))
+                light += L.lamps * 0.08 * float(np.sum(16.0 / (16.0 + d2[d2 < 900.0])))
         return light
 
     def _draw_objects(self, img, zbuf, ground, cam: Camera, L: Lighting, heading, rays_c) -> None:
         geo = self.geometry
-        H, W = cam.height, cam.width
         near = 0.3
         max_dist = 180.0
         items: list[tuple[np.ndarray, np.ndarray, list, np.ndarray | None]] = []
@@ -526,7 +527,9 @@ class Renderer:
                 pts, color, light, details, normal = item
                 self._draw_polygon(img, zbuf, ground, cam, pts, color, light, details, normal, L, rays_c, near)
 
-    def _draw_polygon(self, img, zbuf, ground, cam: Camera, pts, color, light, details, normal, L, rays_c, near) -> None:
+    def _draw_polygon(self, img, zbuf, ground, cam: Camera, pts, color, light, details, normal, L, rays_c,
+                      near) -> None:
+        """Z-buffered fill of one planar polygon (global ``pts`` (N, 3)) with its details (windows, bands)."""
         H, W = cam.height, cam.width
         pc = cam.to_camera(pts)
         if (pc[:, 2] < near).all():

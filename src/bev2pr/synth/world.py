@@ -10,6 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from shapely.geometry import Polygon
+from shapely.geometry.polygon import orient
+from shapely.ops import unary_union
 
 LANE_WIDTH = 3.5  # m
 SIDEWALK_WIDTH = 3.0  # m
@@ -132,7 +135,13 @@ class Town:
     seed: int
 
     def layer(self, name: str) -> list[MapElement]:
+        """Elements of one map layer (nuScenes names; ``lot`` = block interiors, not written to the map)."""
         return [e for e in self.elements if e.layer == name]
+
+
+def drivable_union(town: Town):
+    """Union of all road segments (shapely, global frame): its boundary is the lane-boundary / curb line."""
+    return unary_union([Polygon(e.geom).buffer(0) for e in town.layer("road_segment")])
 
 
 def _block_sizes(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -271,10 +280,15 @@ def _roadside(elements, warp, xs, ys, rows, cols, size, rng):
             ix1 = ex1 - (SIDEWALK_WIDTH if "E" in sides else 0.0)
             iy0 = ey0 + (SIDEWALK_WIDTH if "S" in sides else 0.0)
             iy1 = ey1 - (SIDEWALK_WIDTH if "N" in sides else 0.0)
-            outer = rect(ex0, ey0, ex1, ey1)
             inner = rect(ix0, iy0, ix1, iy1)
-            elements.append(MapElement("walkway", warp(densify(outer, 1.0, True)),
-                                       holes=[warp(densify(inner[::-1], 1.0, True))], key=f"walk:{bi}:{bj}"))
+            walk = Polygon(rect(ex0, ey0, ex1, ey1)).difference(Polygon(inner))
+            for k, part in enumerate(getattr(walk, "geoms", [walk])):
+                part = orient(part)  # exterior CCW, holes CW
+                elements.append(MapElement(
+                    "walkway", warp(densify(np.asarray(part.exterior.coords)[:-1], 1.0, True)),
+                    holes=[warp(densify(np.asarray(h.coords)[:-1], 1.0, True)) for h in part.interiors],
+                    key=f"walk:{bi}:{bj}:{k}"))
+            elements.append(MapElement("lot", warp(densify(inner, 1.0, True)), key=f"lot:{bi}:{bj}"))
             style = rng.integers(0, 3)  # 0 dense downtown, 1 mixed, 2 leafy residential
             for side in sides:
                 ends = {"S": ("W", "E"), "N": ("W", "E"), "W": ("S", "N"), "E": ("S", "N")}[side]
