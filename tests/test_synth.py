@@ -22,19 +22,7 @@ from bev2pr.synth import (
 )
 from bev2pr.synth.nuscenes_format import TokenFactory
 
-TINY = WorldConfig(scenes=8, seed=3, image_size=(480, 270), frames_per_scene=6)
-
-
-@pytest.fixture(scope="session")
-def tiny_root(tmp_path_factory) -> Path:
-    return generate_world(tmp_path_factory.mktemp("tiny") / "root", TINY, progress=False)
-
-
-@pytest.fixture(scope="session")
-def default_poses_root(tmp_path_factory) -> Path:
-    """The default world (scenes, seed, frames) with tiny images: poses do not depend on image size."""
-    cfg = WorldConfig(image_size=(96, 54))
-    return generate_world(tmp_path_factory.mktemp("default") / "root", cfg, progress=False)
+from conftest import TINY
 
 
 def _condition(description: str) -> str:

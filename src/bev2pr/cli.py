@@ -1,4 +1,4 @@
-"""The ``bev2pr`` command: ``bev2pr synth …`` (more subcommands arrive with later stages)."""
+"""The ``bev2pr`` command: ``bev2pr synth …``, ``bev2pr index …``."""
 from __future__ import annotations
 
 import argparse
@@ -65,11 +65,59 @@ def _run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_index(sub) -> None:
+    from bev2pr.data.index import IndexConfig
+
+    d = IndexConfig()
+    p = sub.add_parser(
+        "index",
+        help="build the VPR-NuScenes index of a dataroot",
+        description="Build the VPR-NuScenes index (paper §IV-A): image positions, positives, Table 1 difficulty, "
+                    "scene graph and train/test/bev_only split. Writes samples.csv, positives.csv, meta.json "
+                    "and prints the paper's Table 2.",
+    )
+    p.add_argument("--dataroot", required=True, help="nuScenes dataroot (real or `bev2pr synth` output)")
+    p.add_argument("--version", default="v1.0-trainval", help="table folder (default v1.0-trainval)")
+    p.add_argument("--out", required=True, help="folder for the index files")
+    p.add_argument("--dist", type=float, default=d.dist_m, help=f"positive distance threshold, m (default {d.dist_m})")
+    p.add_argument("--angle", type=float, default=d.angle_deg,
+                   help=f"positive view-angle threshold, degrees (default {d.angle_deg})")
+    p.add_argument("--ahead", type=float, default=d.ahead_m,
+                   help=f"image position ahead of the camera, m (default {d.ahead_m})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"split seed (default {d.seed})")
+    p.add_argument("--test-fraction", type=float, default=d.test_fraction,
+                   help=f"fraction of each condition's scenes in test (default {d.test_fraction})")
+    p.add_argument("--skip-image-check", action="store_true", help="do not check that every image file exists")
+    p.set_defaults(func=_run_index)
+
+
+def _run_index(args: argparse.Namespace) -> int:
+    from bev2pr.data.index import IndexConfig, build_index
+    from bev2pr.data.reading import DatasetError, read_front_camera
+
+    cfg = IndexConfig(dist_m=args.dist, angle_deg=args.angle, ahead_m=args.ahead, seed=args.seed,
+                      test_fraction=args.test_fraction)
+    try:
+        cfg.validate()
+        samples = read_front_camera(args.dataroot, args.version)
+        if not args.skip_image_check:
+            samples.check_images()
+        index = build_index(samples, cfg)
+        out = index.save(args.out)
+    except (DatasetError, ValueError) as err:
+        raise SystemExit(f"bev2pr index: {err}") from None
+    print(index.table2())
+    print(f"wrote {out}/samples.csv, positives.csv, meta.json ({len(index)} samples, "
+          f"{index.meta['positive_pairs']} positive pairs)")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bev2pr", description="BEV-enhanced visual place recognition (BEV²PR).")
     parser.add_argument("--version", action="version", version=f"bev2pr {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     _add_synth(sub)
+    _add_index(sub)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

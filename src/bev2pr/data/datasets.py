@@ -1,0 +1,189 @@
+"""Torch datasets over a VPR index: front-camera images, BEV pre-training samples, VPR tuples."""
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from bev2pr.bev.rasterize import BEVGroundTruth
+from bev2pr.data.geometry import bev_from_camera
+from bev2pr.data.index import VPRIndex
+from bev2pr.data.reading import DatasetError, FrontCameraSamples
+from bev2pr.data.transforms import ResizeCrop, to_tensor
+
+NegativeSampler = Callable[[int, np.ndarray, int, np.random.Generator], np.ndarray]
+
+
+def random_negatives(query: int, candidates: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Default negative sampler: ``count`` distinct candidates uniformly at random (with replacement if few)."""
+    return rng.choice(candidates, size=count, replace=len(candidates) < count)
+
+
+class FrontCameraImages:
+    """Loads, resizes and crops CAM_FRONT images, optionally through an on-disk cache of the result.
+
+    The cache holds the transformed uint8 image as JPEG (quality 95) under
+    ``cache_dir/images_<W>x<H>_<crop>/<token>.jpg``, written atomically; with it an epoch decodes
+    704×256 JPEGs instead of 1600×900 ones.
+    """
+
+    def __init__(self, samples: FrontCameraSamples, transform: ResizeCrop = ResizeCrop(),
+                 cache_dir: str | os.PathLike | None = None) -> None:
+        self.samples = samples
+        self.transform = transform
+        tag = f"images_{transform.size[0]}x{transform.size[1]}_{transform.crop_bottom}"
+        self.cache_dir = Path(cache_dir) / tag if cache_dir is not None else None
+
+    def load(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(H, W, 3)`` uint8 RGB transformed image of sample ``i``, ``post_rot``, ``post_tran``."""
+        s = self.samples
+        post_rot, post_tran = self.transform.matrices(int(s.width[i]), int(s.height[i]))
+        if self.cache_dir is not None:
+            path = self.cache_dir / f"{s.token[i]}.jpg"
+            if path.is_file():
+                img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+                if img is not None:
+                    return img[..., ::-1], post_rot, post_tran
+        src = s.image_path(i)
+        img = cv2.imread(str(src), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DatasetError(f"cannot read image {src} (sample_data {s.token[i]})")
+        if img.shape[1] != s.width[i] or img.shape[0] != s.height[i]:
+            raise DatasetError(f"{src} is {img.shape[1]}x{img.shape[0]} but sample_data says "
+                               f"{s.width[i]}x{s.height[i]}")
+        out, post_rot, post_tran = self.transform(img[..., ::-1])
+        if self.cache_dir is not None:
+            self.cache_dir.mkdir(parents=True, exist_ok=True)
+            tmp = self.cache_dir / f".{s.token[i]}.{os.getpid()}.part.jpg"
+            cv2.imwrite(str(tmp), out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+            os.replace(tmp, self.cache_dir / f"{s.token[i]}.jpg")
+        return out, post_rot, post_tran
+
+    def tensor(self, i: int) -> torch.Tensor:
+        return to_tensor(self.load(i)[0])
+
+
+def align(samples: FrontCameraSamples, index: VPRIndex) -> np.ndarray:
+    """``(N_index,)`` sample row of each index row (by token); raises if the index is of another dataroot."""
+    row = {t: i for i, t in enumerate(samples.token)}
+    missing = [t for t in index.tokens if t not in row]
+    if missing:
+        raise DatasetError(f"{len(missing)} index samples are not in {samples.dataroot / samples.version} "
+                           f"(first: {missing[0]}); the index was built from another dataroot or version")
+    return np.array([row[t] for t in index.tokens], dtype=np.int64)
+
+
+class BEVPretrainDataset(Dataset):
+    """Stage I samples: image, intrinsics, post_rot/post_tran, camera → BEV transform, ground truth.
+
+    Item: ``image`` (3, H, W) float32 normalised; ``intrinsics`` (3, 3); ``post_rot`` (3, 3);
+    ``post_tran`` (3,); ``bev_from_camera`` (4, 4) camera frame → BEV frame; ``gt`` (3, 200, 200)
+    float32 in {0, 1}; ``id`` the index row.
+    """
+
+    def __init__(self, index: VPRIndex, rows: np.ndarray, images: FrontCameraImages, gt: BEVGroundTruth,
+                 sample_of_row: np.ndarray) -> None:
+        self.index, self.rows, self.images, self.gt = index, np.asarray(rows), images, gt
+        self.sample_of_row = sample_of_row
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        row = int(self.rows[k])
+        i = int(self.sample_of_row[row])
+        s = self.images.samples
+        img, post_rot, post_tran = self.images.load(i)
+        gt = self.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i])
+        return {
+            "image": to_tensor(img),
+            "intrinsics": torch.from_numpy(s.intrinsics[i]).float(),
+            "post_rot": torch.from_numpy(post_rot).float(),
+            "post_tran": torch.from_numpy(post_tran).float(),
+            "bev_from_camera": torch.from_numpy(bev_from_camera(s.rotation[i], s.translation[i])).float(),
+            "gt": torch.from_numpy(gt).float(),
+            "id": torch.tensor(row),
+        }
+
+
+class VPRTupleDataset(Dataset):
+    """Training tuples of the paper: a query, ``n_positives`` positives, ``n_negatives`` negatives.
+
+    Negatives are drawn from samples of the query's split that are neither its positives nor frames of
+    its scene. Item: ``images`` (1 + P + N, 3, H, W) in the order query, positives, negatives; ``ids``
+    (1 + P + N,). Draws depend on ``(seed, epoch, item)`` only: call :meth:`set_epoch` each epoch.
+
+    Hard-negative mining: :meth:`set_negative_sampler` installs ``fn(query_row, candidate_rows, count,
+    rng) -> rows``, e.g. one that picks the candidates nearest to the query's current descriptor.
+    """
+
+    def __init__(self, index: VPRIndex, images: FrontCameraImages, sample_of_row: np.ndarray, split: str = "train",
+                 n_positives: int = 1, n_negatives: int = 6, seed: int = 0) -> None:
+        if n_positives < 1 or n_negatives < 1:
+            raise ValueError(f"need n_positives ≥ 1 and n_negatives ≥ 1, got {n_positives}, {n_negatives}")
+        self.index, self.images, self.sample_of_row = index, images, sample_of_row
+        self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
+        self.epoch = 0
+        self.negative_sampler: NegativeSampler = random_negatives
+        split_rows = index.rows(split)
+        self.split_rows = split_rows
+        self.scene_ids = index.scene_ids()
+        pos = index.positives
+        pos = pos[np.isin(pos[:, 0], split_rows)]
+        order = np.argsort(pos[:, 0], kind="stable")
+        pos = pos[order]
+        self.queries, starts = np.unique(pos[:, 0], return_index=True)
+        self._pos = np.split(pos[:, 1], starts[1:]) if len(pos) else []
+        if not len(self.queries):
+            raise DatasetError(f"the {split} split has no queries (no sample with a positive in its split)")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def set_negative_sampler(self, fn: NegativeSampler) -> None:
+        self.negative_sampler = fn
+
+    def __len__(self) -> int:
+        return len(self.queries)
+
+    def candidates(self, k: int) -> np.ndarray:
+        """Negative candidates of query ``k``: same split, not a positive, not its scene."""
+        q = self.queries[k]
+        c = self.split_rows[self.scene_ids[self.split_rows] != self.scene_ids[q]]
+        return c[~np.isin(c, self._pos[k])]
+
+    def draw(self, k: int) -> np.ndarray:
+        """Rows of the tuple of query ``k``: query, positives, negatives."""
+        rng = np.random.default_rng([self.seed, self.epoch, int(k)])
+        pos = self._pos[k]
+        p = rng.choice(pos, size=self.n_positives, replace=len(pos) < self.n_positives)
+        cand = self.candidates(k)
+        if not len(cand):
+            raise DatasetError(f"query {self.index.tokens[self.queries[k]]} has no negative candidate")
+        n = np.asarray(self.negative_sampler(int(self.queries[k]), cand, self.n_negatives, rng))
+        return np.concatenate([[self.queries[k]], p, n]).astype(np.int64)
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        rows = self.draw(k)
+        imgs = torch.stack([self.images.tensor(int(self.sample_of_row[r])) for r in rows])
+        return {"images": imgs, "ids": torch.from_numpy(rows)}
+
+
+class EvalImages(Dataset):
+    """Images of some index rows for retrieval: item ``image`` (3, H, W) and ``id`` (the index row)."""
+
+    def __init__(self, rows: np.ndarray, images: FrontCameraImages, sample_of_row: np.ndarray) -> None:
+        self.rows, self.images, self.sample_of_row = np.asarray(rows), images, sample_of_row
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        row = int(self.rows[k])
+        return {"image": self.images.tensor(int(self.sample_of_row[row])), "id": torch.tensor(row)}
+

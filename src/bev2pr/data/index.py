@@ -1,0 +1,364 @@
+"""The VPR-NuScenes index (paper §IV-A, made exact in DESIGN.md "Dataset rules").
+
+* Positives of a query: samples of *other* scenes of the same location whose image positions are
+  closer than ``dist_m`` (10 m) and whose view directions differ by less than ``angle_deg`` (30°).
+  Both bounds are strict. Frames of the same scene are never positives nor negatives.
+* Pair difficulty from Table 1; a query is Easy if it has an Easy positive, else Semi-Hard if it has a
+  Semi-Hard one, else Hard.
+* Scene graph: ``sim(A→B)`` = fraction of A's samples with a positive in B. Scenes with no edge are
+  isolated: split ``bev_only`` (Stage I only).
+* Train/test split: whole scenes, each condition split in the same proportion, deterministic for a
+  seed; positives that cross the split are dropped and a sample with no positive left in its split is
+  not a query (difficulty ``none``).
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from bev2pr.data.geometry import camera_heading, image_position
+from bev2pr.data.reading import CONDITIONS, DatasetError, FrontCameraSamples
+
+DIFFICULTIES = ("easy", "semi_hard", "hard")
+SPLITS = ("train", "test", "bev_only")
+HASHED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log")
+SAMPLE_COLUMNS = ("sample_data_token", "scene_name", "location", "timestamp", "condition", "split", "difficulty",
+                  "x", "y", "heading_deg", "image", "width", "height", "cam_x", "cam_y")
+
+
+def pair_difficulty(query_condition: str, positive_condition: str) -> str:
+    """Table 1: same light and weather → easy; same light, other weather → semi_hard; other light → hard."""
+    for c in (query_condition, positive_condition):
+        if c not in CONDITIONS:
+            raise ValueError(f"unknown condition {c!r}; valid: {', '.join(CONDITIONS)}")
+    q_night, p_night = query_condition.startswith("night"), positive_condition.startswith("night")
+    if q_night != p_night:
+        return "hard"
+    return "easy" if query_condition.endswith("rain") == positive_condition.endswith("rain") else "semi_hard"
+
+
+def query_difficulty(query_condition: str, positive_conditions: Sequence[str]) -> str:
+    """Easy > Semi-Hard > Hard precedence over a query's positives; ``none`` without positives."""
+    kinds = {pair_difficulty(query_condition, c) for c in positive_conditions}
+    for d in DIFFICULTIES:
+        if d in kinds:
+            return d
+    return "none"
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Absolute angle (radians, in [0, π]) between headings ``a`` and ``b``."""
+    return np.abs((np.asarray(a) - np.asarray(b) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def positive_pairs(xy: np.ndarray, heading: np.ndarray, scene: np.ndarray, location: np.ndarray,
+                   dist_m: float = 10.0, angle_deg: float = 30.0) -> np.ndarray:
+    """All unordered positive pairs ``(P, 2)`` with ``i < j``, found with a k-d tree (not O(n²)).
+
+    Args:
+        xy: ``(N, 2)`` image positions (global). heading: ``(N,)`` view directions ψ (radians).
+        scene, location: ``(N,)`` labels; pairs need different scenes and the same location.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    if len(xy) < 2:
+        return np.zeros((0, 2), np.int64)
+    pairs = cKDTree(xy).query_pairs(r=dist_m, output_type="ndarray").astype(np.int64)
+    if len(pairs) == 0:
+        return np.zeros((0, 2), np.int64)
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = (np.linalg.norm(xy[i] - xy[j], axis=1) < dist_m)
+    keep &= angle_between(heading[i], heading[j]) < np.deg2rad(angle_deg)
+    keep &= (scene[i] != scene[j]) & (location[i] == location[j])
+    pairs = np.sort(pairs[keep], axis=1)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+@dataclass(frozen=True)
+class IndexConfig:
+    """Thresholds and split options of the index; stored in ``meta.json`` and checked on load."""
+
+    dist_m: float = 10.0
+    angle_deg: float = 30.0
+    ahead_m: float = 25.0
+    seed: int = 0
+    test_fraction: float = 0.3
+
+    def validate(self) -> None:
+        if not (self.dist_m > 0 and 0 < self.angle_deg <= 180 and self.ahead_m >= 0):
+            raise ValueError(f"invalid thresholds {self}: need dist_m > 0, 0 < angle_deg ≤ 180, ahead_m ≥ 0")
+        if not 0 < self.test_fraction < 1:
+            raise ValueError(f"test_fraction must lie in (0, 1), got {self.test_fraction}")
+
+
+def scene_graph(pairs: np.ndarray, scene_ids: np.ndarray, n_scenes: int) -> np.ndarray:
+    """``(S, S)`` similarity: ``sim[A, B]`` = fraction of A's samples with a positive in B."""
+    counts = np.bincount(scene_ids, minlength=n_scenes).astype(np.float64)
+    has = np.zeros((n_scenes, n_scenes), np.float64)
+    if len(pairs):
+        # (sample, other scene) incidences, each counted once.
+        inc = np.concatenate([np.stack([pairs[:, 0], scene_ids[pairs[:, 1]]], 1),
+                              np.stack([pairs[:, 1], scene_ids[pairs[:, 0]]], 1)])
+        inc = np.unique(inc, axis=0)
+        np.add.at(has, (scene_ids[inc[:, 0]], inc[:, 1]), 1.0)
+    return has / np.maximum(counts, 1)[:, None]
+
+
+def _split_score(split_of_scene, scene_ids, cond, pairs) -> tuple:
+    split = split_of_scene[scene_ids]
+    keep = split[pairs[:, 0]] == split[pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
+    kept = pairs[keep]
+    diffs = _difficulties(len(scene_ids), cond, kept)
+    score = []
+    for s in ("test", "train"):
+        in_s = (split == s) & (diffs != "none")
+        score.append(len({d for d in diffs[in_s]}))
+        score.append(len(set(cond[in_s])))
+    return (score[0], score[1] + score[3], score[2], int(keep.sum()))
+
+
+def _difficulties(n: int, cond: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """Per-sample query difficulty from unordered positive pairs (vectorised Table 1 + precedence)."""
+    out = np.full(n, "none", dtype="<U9")
+    if len(pairs) == 0:
+        return out
+    night = np.char.startswith(cond.astype(str), "night")
+    rain = np.char.endswith(cond.astype(str), "rain")
+    q = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    p = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    code = np.where(night[q] != night[p], 2, np.where(rain[q] == rain[p], 0, 1))
+    best = np.full(n, 3)
+    np.minimum.at(best, q, code)
+    has = best < 3
+    out[has] = np.array(DIFFICULTIES)[best[has]]
+    return out
+
+
+def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.ndarray, cond: np.ndarray,
+                 pairs: np.ndarray, test_fraction: float, seed: int, candidates: int = 64) -> np.ndarray:
+    """Split of each scene (``train`` / ``test`` / ``bev_only``), deterministic for ``seed``.
+
+    Connected scenes of each condition go to test in the proportion ``test_fraction`` (at least one
+    per condition when it has two or more scenes, never all). Among ``candidates`` random draws the one
+    keeping the most query kinds in test, then the most conditions, then the most positives wins.
+    """
+    rng = np.random.default_rng(seed)
+    n = len(scene_cond)
+    best, best_score = None, None
+    for _ in range(candidates):
+        split = np.where(connected, "train", "bev_only").astype("<U8")
+        for c in CONDITIONS:
+            members = np.nonzero(connected & (scene_cond == c))[0]
+            if len(members) < 2:
+                continue
+            k = int(np.clip(round(test_fraction * len(members)), 1, len(members) - 1))
+            split[rng.permutation(members)[:k]] = "test"
+        score = _split_score(split, scene_ids, cond, pairs)
+        if best_score is None or score > best_score:
+            best, best_score = split, score
+    assert best is not None or n == 0
+    return best if best is not None else np.zeros(0, "<U8")
+
+
+@dataclass
+class VPRIndex:
+    """The index: one row per CAM_FRONT sample, positives within one split, and its configuration."""
+
+    config: IndexConfig
+    columns: dict[str, np.ndarray]  # SAMPLE_COLUMNS → (N,) arrays
+    positives: np.ndarray  # (P, 2) int row indices (query, positive), both directions, same split
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.columns["sample_data_token"])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.columns[name]
+
+    @property
+    def tokens(self) -> np.ndarray:
+        return self.columns["sample_data_token"]
+
+    def rows(self, split: str | Sequence[str]) -> np.ndarray:
+        """Row indices of the samples in a split (or several)."""
+        splits = [split] if isinstance(split, str) else list(split)
+        bad = [s for s in splits if s not in SPLITS]
+        if bad:
+            raise ValueError(f"unknown split(s) {bad}; valid: {', '.join(SPLITS)}")
+        return np.nonzero(np.isin(self.columns["split"], splits))[0]
+
+    def positives_of(self, row: int) -> np.ndarray:
+        p = self.positives
+        return p[p[:, 0] == row, 1]
+
+    def scene_ids(self) -> np.ndarray:
+        """``(N,)`` int id of each row's scene (order of first appearance)."""
+        _, inv = np.unique(self.columns["scene_name"], return_inverse=True)
+        return inv.astype(np.int64)
+
+    # --- persistence -----------------------------------------------------------------------------------
+    def save(self, out: str | os.PathLike) -> Path:
+        """Write ``samples.csv``, ``positives.csv`` and ``meta.json`` atomically (temp file + rename)."""
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(SAMPLE_COLUMNS)
+        cols = [self.columns[c] for c in SAMPLE_COLUMNS]
+        for row in zip(*cols):
+            w.writerow([_fmt(v) for v in row])
+        _atomic_write(out / "samples.csv", buf.getvalue())
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(("query_token", "positive_token"))
+        tok = self.tokens
+        for q, p in self.positives:
+            w.writerow((tok[q], tok[p]))
+        _atomic_write(out / "positives.csv", buf.getvalue())
+        _atomic_write(out / "meta.json", json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
+        return out
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, expect: IndexConfig | None = None) -> VPRIndex:
+        """Load an index folder; with ``expect``, raise if it was built with other thresholds or split options."""
+        path = Path(path)
+        for name in ("samples.csv", "positives.csv", "meta.json"):
+            if not (path / name).is_file():
+                raise DatasetError(f"index folder {path} lacks {name}; build it with `bev2pr index --out {path}`")
+        meta = json.loads((path / "meta.json").read_text())
+        config = IndexConfig(**meta["config"])
+        if expect is not None and expect != config:
+            diff = {k: (v, getattr(expect, k)) for k, v in asdict(config).items() if getattr(expect, k) != v}
+            pretty = ", ".join(f"{k}: index has {a}, asked {b}" for k, (a, b) in diff.items())
+            raise DatasetError(f"index {path} was built with other settings ({pretty}); rebuild it or ask for "
+                               f"the index's settings")
+        with open(path / "samples.csv", newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader)
+            data = list(reader)
+        missing = [c for c in SAMPLE_COLUMNS if c not in header]
+        if missing:
+            raise DatasetError(f"{path / 'samples.csv'} lacks the column(s) {', '.join(missing)}")
+        raw = {h: np.array([r[k] for r in data]) for k, h in enumerate(header)}
+        columns = {c: _parse(c, raw[c]) for c in SAMPLE_COLUMNS}
+        row_of = {t: i for i, t in enumerate(columns["sample_data_token"])}
+        with open(path / "positives.csv", newline="") as f:
+            reader = csv.reader(f)
+            next(reader)
+            pos = np.array([(row_of[q], row_of[p]) for q, p in reader], dtype=np.int64).reshape(-1, 2)
+        return cls(config, columns, pos, meta)
+
+    def table2(self) -> str:
+        """The paper's Table 2 for this index: per split, samples per condition and per difficulty."""
+        head = f"{'split':<9}{'D':>7}{'N':>7}{'D&R':>7}{'N&R':>7} |{'E':>7}{'SH':>7}{'H':>7}{'none':>7} |" \
+               f"{'scenes':>7}{'samples':>8}"
+        lines = [head, "-" * len(head)]
+        for s in SPLITS:
+            rows = self.rows(s)
+            cond = self.columns["condition"][rows]
+            diff = self.columns["difficulty"][rows]
+            c = [int((cond == k).sum()) for k in CONDITIONS]
+            d = [int((diff == k).sum()) for k in (*DIFFICULTIES, "none")]
+            n_sc = len(set(self.columns["scene_name"][rows]))
+            lines.append(f"{s:<9}" + "".join(f"{v:>7}" for v in c) + " |" + "".join(f"{v:>7}" for v in d)
+                         + f" |{n_sc:>7}{len(rows):>8}")
+        return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.4f}"
+    return str(v)
+
+
+def _parse(name: str, values: np.ndarray) -> np.ndarray:
+    if name in ("timestamp", "width", "height"):
+        return values.astype(np.int64)
+    if name in ("x", "y", "heading_deg", "cam_x", "cam_y"):
+        return values.astype(np.float64)
+    return values.astype(str)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def tables_hash(dataroot: Path, version: str) -> str:
+    h = hashlib.sha256()
+    for name in HASHED_TABLES:
+        h.update(name.encode())
+        h.update((dataroot / version / f"{name}.json").read_bytes())
+    return h.hexdigest()
+
+
+def build_index_arrays(scene: np.ndarray, location: np.ndarray, condition: np.ndarray, cam_xy: np.ndarray,
+                       heading: np.ndarray, config: IndexConfig = IndexConfig()) -> dict[str, np.ndarray]:
+    """The rules on plain arrays (one row per sample): image positions, positives, split and difficulty.
+
+    Returns ``x``, ``y`` (image position), ``split``, ``difficulty``, ``positives`` (both directions,
+    within one split) and ``scene_similarity`` (the scene graph, rows/cols in ``np.unique(scene)`` order).
+    """
+    config.validate()
+    scene, location, condition = (np.asarray(a).astype(str) for a in (scene, location, condition))
+    bad = sorted(set(condition) - set(CONDITIONS))
+    if bad:
+        raise ValueError(f"unknown condition(s) {bad}; valid: {', '.join(CONDITIONS)}")
+    xy = image_position(np.asarray(cam_xy, dtype=np.float64), np.asarray(heading, dtype=np.float64), config.ahead_m)
+    names, scene_ids = np.unique(scene, return_inverse=True)
+    pairs = positive_pairs(xy, heading, scene, location, config.dist_m, config.angle_deg)
+    sim = scene_graph(pairs, scene_ids, len(names))
+    connected = (sim.sum(axis=1) > 0) | (sim.sum(axis=0) > 0)
+    # A scene's condition is that of its samples (they share one description).
+    _, first = np.unique(scene_ids, return_index=True)
+    scene_cond = condition[first]
+    split_of_scene = split_scenes(scene_cond, connected, scene_ids, condition, pairs, config.test_fraction,
+                                  config.seed)
+    split = split_of_scene[scene_ids] if len(names) else np.zeros(0, "<U8")
+    if len(pairs):
+        pairs = pairs[split[pairs[:, 0]] == split[pairs[:, 1]]]
+    difficulty = _difficulties(len(scene), condition, pairs)
+    both = np.concatenate([pairs, pairs[:, ::-1]]) if len(pairs) else np.zeros((0, 2), np.int64)
+    both = both[np.lexsort((both[:, 1], both[:, 0]))] if len(both) else both
+    return {"x": xy[:, 0], "y": xy[:, 1], "split": split.astype(str), "difficulty": difficulty,
+            "positives": both, "scene_similarity": sim}
+
+
+def build_index(samples: FrontCameraSamples, config: IndexConfig = IndexConfig()) -> VPRIndex:
+    """Build the index of every CAM_FRONT keyframe read from a dataroot."""
+    from importlib.metadata import version as pkg_version
+
+    from bev2pr import __version__
+
+    heading = camera_heading(samples.rotation)
+    res = build_index_arrays(samples.scene, samples.location, samples.condition, samples.translation[:, :2],
+                             heading, config)
+    if len(res["positives"]) == 0:
+        raise DatasetError(
+            f"no sample of {samples.dataroot / samples.version} has a positive (another scene's sample within "
+            f"{config.dist_m} m and {config.angle_deg}°): place recognition needs revisits of the same places")
+    columns = {
+        "sample_data_token": samples.token, "scene_name": samples.scene, "location": samples.location,
+        "timestamp": samples.timestamp, "condition": samples.condition, "split": res["split"],
+        "difficulty": res["difficulty"], "x": res["x"], "y": res["y"], "heading_deg": np.rad2deg(heading),
+        "image": samples.image, "width": samples.width, "height": samples.height,
+        "cam_x": samples.translation[:, 0], "cam_y": samples.translation[:, 1],
+    }
+    meta = {
+        "config": asdict(config),
+        "dataroot": str(samples.dataroot), "version": samples.version,
+        "tables_sha256": tables_hash(samples.dataroot, samples.version),
+        "nuscenes_devkit": pkg_version("nuscenes-devkit"), "bev2pr": __version__,
+        "samples": int(len(samples)), "positive_pairs": int(len(res["positives"]) // 2),
+        "isolated_scenes": sorted(set(samples.scene[res["split"] == "bev_only"])),
+    }
+    return VPRIndex(config, columns, res["positives"], meta)

@@ -1,0 +1,67 @@
+"""Image transform of DESIGN.md "Images": resize (keep aspect), crop the sky rows, normalise.
+
+The resize + crop is carried as ``post_rot`` (3×3) and ``post_tran`` (3,) acting on pixel coordinates
+with depth, Lift-Splat style: ``(u', v', d) = post_rot · (u, v, d) + post_tran``, where ``(u, v)`` are
+pixel coordinates of the original image (pixel centres at integers) and ``d`` the depth, unchanged.
+Lifting undoes it and then uses the true intrinsics.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class ResizeCrop:
+    """Scale the image so that it covers ``size = (W, H)`` keeping its aspect ratio, then crop.
+
+    With a wide image (nuScenes 1600×900 → 704×396) the crop keeps the bottom ``H`` rows, less
+    ``crop_bottom`` rows above the bottom edge: the dropped rows are sky. A taller-than-wide result
+    is centred horizontally.
+    """
+
+    size: tuple[int, int] = (704, 256)
+    crop_bottom: int = 0
+
+    def params(self, width: int, height: int) -> tuple[float, int, int, tuple[int, int]]:
+        """``(scale, crop_x, crop_y, resized (w, h))`` for an input of ``width × height``."""
+        out_w, out_h = self.size
+        s = max(out_w / width, out_h / height)
+        rw, rh = max(out_w, int(round(width * s))), max(out_h, int(round(height * s)))
+        crop_x = (rw - out_w) // 2
+        crop_y = max(0, rh - out_h - self.crop_bottom)
+        return s, crop_x, crop_y, (rw, rh)
+
+    def matrices(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """``post_rot`` (3, 3) and ``post_tran`` (3,) for an input of ``width × height``."""
+        s, cx, cy, (rw, rh) = self.params(width, height)
+        sx, sy = rw / width, rh / height
+        post_rot = np.diag([sx, sy, 1.0])
+        # cv2.resize maps pixel centres: u' = s·(u + ½) − ½.
+        post_tran = np.array([0.5 * sx - 0.5 - cx, 0.5 * sy - 0.5 - cy, 0.0])
+        return post_rot, post_tran
+
+    def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(H, W, 3)`` uint8 → resized and cropped uint8 image, ``post_rot``, ``post_tran``."""
+        h, w = image.shape[:2]
+        _, cx, cy, (rw, rh) = self.params(w, h)
+        interp = cv2.INTER_AREA if rw < w else cv2.INTER_LINEAR
+        out = cv2.resize(image, (rw, rh), interpolation=interp)[cy:cy + self.size[1], cx:cx + self.size[0]]
+        post_rot, post_tran = self.matrices(w, h)
+        return np.ascontiguousarray(out), post_rot, post_tran
+
+
+def to_tensor(image: np.ndarray, normalize: bool = True) -> torch.Tensor:
+    """``(H, W, 3)`` uint8 RGB → ``(3, H, W)`` float32, ImageNet-normalised when ``normalize``."""
+    t = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+    if normalize:
+        mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+        t = (t - mean) / std
+    return t

@@ -1,0 +1,158 @@
+"""Recall@k for place recognition with the consecutive-frame exclusion of VPR-NuScenes (paper §IV-B)."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+from torchmetrics.utilities import dim_zero_cat
+
+SUBSETS = ("easy", "semi_hard", "hard")
+
+
+@dataclass
+class RetrievalGroundTruth:
+    """What recall needs about every sample, indexed by the integer sample id used in ``update``.
+
+    Attributes:
+        scene: ``(N,)`` int scene id; frames of the query's own scene are never ranked.
+        split: ``(N,)`` int split id; a query ranks only samples of its own split.
+        difficulty: ``(N,)`` str in ``easy``, ``semi_hard``, ``hard``, ``none``.
+        positives: ``(P, 2)`` int (query id, positive id).
+    """
+
+    scene: np.ndarray
+    split: np.ndarray
+    difficulty: np.ndarray
+    positives: np.ndarray
+
+    @classmethod
+    def from_index(cls, index) -> RetrievalGroundTruth:
+        """From a :class:`bev2pr.data.index.VPRIndex` (ids = its row numbers)."""
+        _, split = np.unique(index["split"], return_inverse=True)
+        return cls(index.scene_ids(), split.astype(np.int64), np.asarray(index["difficulty"]).astype(str),
+                   np.asarray(index.positives, dtype=np.int64).reshape(-1, 2))
+
+    def __len__(self) -> int:
+        return len(self.scene)
+
+
+def _search(db: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
+    """Indices ``(Q, k)`` into ``db`` of the nearest neighbours (L2), -1 where ``db`` has fewer."""
+    import faiss
+
+    index = faiss.IndexFlatL2(db.shape[1])
+    index.add(np.ascontiguousarray(db, dtype=np.float32))
+    _, nn = index.search(np.ascontiguousarray(queries, dtype=np.float32), min(k, len(db)))
+    if nn.shape[1] < k:
+        nn = np.pad(nn, ((0, 0), (0, k - nn.shape[1])), constant_values=-1)
+    return nn
+
+
+class RecallAtK(Metric):
+    """Recall@k in percent, for all queries and the Easy / Semi-Hard / Hard subsets.
+
+    ``update(descriptors, ids)`` collects ``(B, D)`` descriptors and ``(B,)`` integer sample ids (rows of
+    the :class:`RetrievalGroundTruth`). ``compute()`` ranks, for every query, all *other* evaluated
+    samples of its split by L2 distance (faiss, exact), removes the query and every frame of its own
+    scene from the ranking (consecutive-frame exclusion), and counts a success at k when any of the
+    first k is a positive.
+
+    A sample is a query only if at least one of its positives was evaluated; samples without a
+    positive are not counted (they still serve as database entries). Under DDP the states are
+    gathered with ``cat``; ids seen twice (sampler padding) count once.
+
+    Returns ``{"recall@k": …, "<subset>/recall@k": …, "queries": …, "<subset>/queries": …}``; a subset
+    without queries gives NaN. Raises ``ValueError`` if no evaluated sample has a positive.
+    """
+
+    full_state_update = False
+    is_differentiable = False
+    higher_is_better = True
+
+    def __init__(self, ground_truth: RetrievalGroundTruth, k: Sequence[int] = (1, 5, 10), **kwargs) -> None:
+        super().__init__(**kwargs)
+        if not hasattr(ground_truth, "scene"):
+            ground_truth = RetrievalGroundTruth.from_index(ground_truth)
+        self.gt = ground_truth
+        self.k = tuple(sorted({int(v) for v in k}))
+        if not self.k or self.k[0] < 1:
+            raise ValueError(f"k must be positive integers, got {k}")
+        n = len(ground_truth)
+        pos = np.asarray(ground_truth.positives, dtype=np.int64).reshape(-1, 2)
+        self._pos_codes = np.unique(pos[:, 0] * n + pos[:, 1])
+        self.add_state("descriptors", default=[], dist_reduce_fx="cat")
+        self.add_state("ids", default=[], dist_reduce_fx="cat")
+
+    def update(self, descriptors: Tensor, ids: Tensor) -> None:
+        if descriptors.ndim != 2 or ids.ndim != 1 or len(descriptors) != len(ids):
+            raise ValueError(f"update expects descriptors (B, D) and ids (B,), got {tuple(descriptors.shape)} "
+                             f"and {tuple(ids.shape)}")
+        if len(ids) and (int(ids.min()) < 0 or int(ids.max()) >= len(self.gt)):
+            raise ValueError(f"sample ids must lie in [0, {len(self.gt)}), got {int(ids.min())}..{int(ids.max())}")
+        self.descriptors.append(descriptors.detach().float())
+        self.ids.append(ids.detach().long())
+
+    def compute(self) -> dict[str, Tensor]:
+        if not self.ids:
+            raise ValueError("RecallAtK.compute() called before any update()")
+        desc = dim_zero_cat(self.descriptors).cpu().numpy().astype(np.float32)
+        ids = dim_zero_cat(self.ids).cpu().numpy().astype(np.int64)
+        ids, first = np.unique(ids, return_index=True)
+        desc = desc[first]
+        return {k: torch.tensor(v, dtype=torch.float64) for k, v in self._recall(desc, ids).items()}
+
+    def _is_pos(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
+        codes = q * len(self.gt) + c
+        at = np.searchsorted(self._pos_codes, codes)
+        at = np.minimum(at, max(len(self._pos_codes) - 1, 0))
+        return (self._pos_codes[at] == codes) if len(self._pos_codes) else np.zeros(codes.shape, bool)
+
+    def _recall(self, desc: np.ndarray, ids: np.ndarray) -> dict[str, float]:
+        gt = self.gt
+        kmax = self.k[-1]
+        hits_all: list[np.ndarray] = []
+        diff_all: list[np.ndarray] = []
+        evaluated = np.zeros(len(gt), bool)
+        evaluated[ids] = True
+        pos = np.asarray(gt.positives, dtype=np.int64).reshape(-1, 2)
+        pos = pos[evaluated[pos[:, 0]] & evaluated[pos[:, 1]] & (gt.split[pos[:, 0]] == gt.split[pos[:, 1]])]
+        has_pos = np.zeros(len(gt), bool)
+        has_pos[pos[:, 0]] = True
+        for s in np.unique(gt.split[ids]):
+            in_s = gt.split[ids] == s
+            db_ids, db = ids[in_s], desc[in_s]
+            q_local = np.nonzero(has_pos[db_ids])[0]
+            if not len(q_local):
+                continue
+            # The query's own scene (itself included) is removed, so look that much further.
+            _, counts = np.unique(gt.scene[db_ids], return_counts=True)
+            nn = _search(db, db[q_local], kmax + int(counts.max()))
+            q_ids = db_ids[q_local]
+            cand = np.where(nn >= 0, db_ids[np.maximum(nn, 0)], -1)
+            keep = (nn >= 0) & (gt.scene[np.maximum(cand, 0)] != gt.scene[q_ids][:, None])
+            # First kmax kept candidates per query, in rank order.
+            order = np.argsort(~keep, axis=1, kind="stable")[:, :kmax]
+            ranked = np.take_along_axis(cand, order, axis=1)
+            valid = np.take_along_axis(keep, order, axis=1)
+            hit = valid & self._is_pos(np.repeat(q_ids[:, None], kmax, axis=1), np.maximum(ranked, 0))
+            hits_all.append(hit)
+            diff_all.append(gt.difficulty[q_ids])
+        if not hits_all:
+            raise ValueError("no evaluated sample has a positive among the evaluated samples of its split: "
+                             "recall is undefined (evaluate a split that has queries)")
+        hits = np.concatenate(hits_all)
+        diff = np.concatenate(diff_all)
+        found = np.cumsum(hits, axis=1) > 0  # success at rank ≤ j
+        out: dict[str, float] = {"queries": float(len(hits))}
+        for k in self.k:
+            out[f"recall@{k}"] = 100.0 * float(found[:, k - 1].mean())
+        for sub in SUBSETS:
+            m = diff == sub
+            out[f"{sub}/queries"] = float(m.sum())
+            for k in self.k:
+                out[f"{sub}/recall@{k}"] = 100.0 * float(found[m, k - 1].mean()) if m.any() else float("nan")
+        return out
