@@ -28,7 +28,10 @@ def cam_for_image_position(p_img, heading_deg, ahead=25.0):
     return np.asarray(p_img, float) - ahead * np.array([np.cos(h), np.sin(h)])
 
 
-def arrays(entries, config=IndexConfig(test_fraction=0.5)):
+HALF = IndexConfig(test_fraction=0.5)
+
+
+def arrays(entries, config=HALF):
     """entries: (scene, condition, p_img, heading_deg[, location])."""
     scene = [e[0] for e in entries]
     cond = [e[1] for e in entries]
@@ -87,7 +90,8 @@ def test_rules_use_image_positions():
 
 
 def test_same_scene_and_other_location_never_positive():
-    res = arrays([("a", "day", (0, 0), 0.0), ("a", "day", (1, 0), 0.0), ("b", "day", (2, 0), 0.0, "singapore-onenorth")])
+    res = arrays([("a", "day", (0, 0), 0.0), ("a", "day", (1, 0), 0.0),
+                  ("b", "day", (2, 0), 0.0, "singapore-onenorth")])
     assert len(res["positives"]) == 0
     assert set(res["split"]) == {"bev_only"}
 

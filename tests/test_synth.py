@@ -21,7 +21,6 @@ from bev2pr.synth import (
     render_preview,
 )
 from bev2pr.synth.nuscenes_format import TokenFactory
-
 from conftest import TINY
 
 

@@ -97,7 +97,7 @@ class RecallAtK(Metric):
         self.ids.append(ids.detach().long())
 
     def compute(self) -> dict[str, Tensor]:
-        if not self.ids:
+        if isinstance(self.ids, list) and not self.ids:  # after a DDP sync the state is one tensor
             raise ValueError("RecallAtK.compute() called before any update()")
         desc = dim_zero_cat(self.descriptors).cpu().numpy().astype(np.float32)
         ids = dim_zero_cat(self.ids).cpu().numpy().astype(np.int64)

@@ -1,0 +1,59 @@
+"""Image loading for training: samples per second without and with the on-disk cache of resized images.
+
+    python benchmarks/loading.py [--dataroot D --version V] [--workers 0 2] [--limit 200]
+
+Without ``--dataroot`` a small synthetic world at nuScenes' 1600×900 is generated first (a minute).
+Each sample is a CAM_FRONT JPEG decoded, resized and cropped to 704×256 and normalised, through a
+DataLoader over the evaluation dataset; the cache stores the 704×256 result as JPEG.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from torch.utils.data import DataLoader
+
+from bev2pr.data.datasets import EvalImages, FrontCameraImages
+from bev2pr.data.reading import read_front_camera
+from bev2pr.data.transforms import ResizeCrop
+
+
+def rate(ds, workers: int, batch: int = 16) -> float:
+    loader = DataLoader(ds, batch_size=batch, num_workers=workers, pin_memory=False)
+    t = time.perf_counter()
+    n = sum(len(b["id"]) for b in loader)
+    return n / (time.perf_counter() - t)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataroot")
+    ap.add_argument("--version", default="v1.0-trainval")
+    ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
+    ap.add_argument("--limit", type=int, default=200)
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bev2pr-loading-"))
+    root = args.dataroot
+    if root is None:
+        from bev2pr.synth import WorldConfig, generate_world
+
+        root = generate_world(tmp / "world", WorldConfig(scenes=5, frames_per_scene=40, image_size=(1600, 900)))
+    samples = read_front_camera(root, args.version)
+    rows = np.arange(min(args.limit, len(samples)))
+    ident = np.arange(len(samples))
+    print(f"{len(rows)} samples of {samples.width[0]}x{samples.height[0]} → 704x256")
+    print(f"{'workers':<9}{'no cache':>12}{'cache cold':>12}{'cache warm':>12}{'warm/none':>11}")
+    for w in args.workers:
+        plain = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop()), ident), w)
+        cache = tmp / f"cache{w}"
+        cold = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache), ident), w)
+        warm = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache), ident), w)
+        print(f"{w:<9}{plain:>12.1f}{cold:>12.1f}{warm:>12.1f}{warm / plain:>11.2f}")
+    print("(samples per second)")
+
+
+if __name__ == "__main__":
+    main()

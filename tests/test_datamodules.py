@@ -1,0 +1,149 @@
+"""Image transform, datasets and DataModules on the tiny synthetic world."""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from bev2pr.bev import BEVGroundTruth
+from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule
+from bev2pr.data.transforms import IMAGENET_MEAN, IMAGENET_STD
+
+
+@pytest.mark.parametrize("src,dst", [((1600, 900), (704, 256)), ((480, 270), (176, 64)), ((640, 640), (704, 256))])
+def test_post_rot_tran_track_pixels(src, dst):
+    """A bright dot at (u, v) lands where post_rot·(u, v, 1) + post_tran says (intensity centroid, < 0.3 px)."""
+    t = ResizeCrop(dst)
+    w, h = src
+    rng = np.random.default_rng(0)
+    post_rot, post_tran = t.matrices(w, h)
+    checked = 0
+    while checked < 5:
+        u, v = rng.uniform(0.1 * w, 0.9 * w), rng.uniform(0.1 * h, 0.95 * h)
+        pu, pv = (post_rot @ np.array([u, v, 1.0]) + post_tran)[:2]
+        if not (10 <= pu < dst[0] - 10 and 10 <= pv < dst[1] - 10):
+            continue
+        checked += 1
+        img = np.zeros((h, w, 3), np.uint8)
+        cv2.circle(img, (int(round(u * 16)), int(round(v * 16))), 16 * 6, (255, 255, 255), -1, cv2.LINE_AA, shift=4)
+        out, post_rot, post_tran = t(img)
+        assert out.shape == (dst[1], dst[0], 3)
+        g = out[..., 0].astype(float)
+        ys, xs = np.mgrid[0:g.shape[0], 0:g.shape[1]]
+        centroid = np.array([(xs * g).sum() / g.sum(), (ys * g).sum() / g.sum()])
+        # The drawn centroid sits at the circle's centre (cv2 pixel-centre convention).
+        pred = (post_rot @ np.array([u, v, 1.0]) + post_tran)[:2]
+        assert np.abs(centroid - pred).max() < 0.3, (centroid, pred)
+
+
+def test_lifting_round_trip():
+    """Undoing post_rot/post_tran and the intrinsics recovers the 3-D point (what lifting does)."""
+    K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]])
+    post_rot, post_tran = ResizeCrop((704, 256)).matrices(1600, 900)
+    X = np.array([2.0, 0.5, 17.0])
+    u, v, _ = K @ X / X[2]
+    aug = post_rot @ np.array([u, v, 1.0]) + post_tran  # augmented pixel
+    back = np.linalg.solve(post_rot, aug - post_tran)
+    lifted = np.linalg.solve(K, back * X[2])
+    assert np.allclose(lifted, X)
+
+
+@pytest.fixture(scope="module")
+def vpr_dm(tiny_root, tmp_path_factory):
+    dm = VPRDataModule(str(tiny_root), index_dir=str(tmp_path_factory.mktemp("idx")), image_size=(176, 64),
+                       batch_size=2, num_workers=0, pin_memory=False, n_negatives=3)
+    dm.setup("fit")
+    return dm
+
+
+def test_vpr_tuples(vpr_dm):
+    dm = vpr_dm
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["images"].shape == (2, 1 + 1 + 3, 3, 64, 176)
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    assert batch["images"].mean() < 1.0 and (batch["images"] * torch.tensor(IMAGENET_STD).view(3, 1, 1)
+                                             + mean).min() >= -1e-5
+    idx = dm.index
+    scenes = idx["scene_name"]
+    pos = {tuple(p) for p in idx.positives.tolist()}
+    ds = dm.train_set
+    for k in range(len(ds)):
+        rows = ds.draw(k)
+        q, p, negs = rows[0], rows[1], rows[2:]
+        assert (q, p) in pos
+        assert idx["split"][q] == "train" and all(idx["split"][n] == "train" for n in negs)
+        for n in negs:
+            assert (q, n) not in pos and scenes[n] != scenes[q]
+    # Deterministic per (seed, epoch, item); another epoch draws others.
+    assert np.array_equal(ds.draw(0), ds.draw(0))
+    before = [ds.draw(k) for k in range(len(ds))]
+    ds.set_epoch(1)
+    after = [ds.draw(k) for k in range(len(ds))]
+    assert any(not np.array_equal(a, b) for a, b in zip(before, after))
+    ds.set_epoch(0)
+
+
+def test_hard_negative_hook(vpr_dm):
+    ds = vpr_dm.train_set
+    seen = {}
+
+    def nearest_first(query, candidates, count, rng):
+        seen["called"] = (query, len(candidates))
+        return np.sort(candidates)[:count]
+
+    ds.set_negative_sampler(nearest_first)
+    try:
+        rows = ds.draw(0)
+        assert np.array_equal(rows[2:], np.sort(ds.candidates(0))[:3]) and seen["called"][0] == rows[0]
+    finally:
+        from bev2pr.data.datasets import random_negatives
+
+        ds.set_negative_sampler(random_negatives)
+
+
+def test_eval_loader_and_metric(vpr_dm):
+    dm = vpr_dm
+    metric = dm.recall_metric()
+    n = 0
+    for batch in dm.val_dataloader():
+        assert batch["image"].shape[1:] == (3, 64, 176)
+        # A descriptor that knows the place: the image position (perfect retrieval up to ties).
+        xy = torch.from_numpy(np.stack([dm.index["x"], dm.index["y"]], 1)[batch["id"].numpy()]).float()
+        metric.update(xy, batch["id"])
+        n += len(batch["id"])
+    assert n == len(dm.index.rows("test"))
+    out = metric.compute()
+    assert out["recall@1"] > 90.0
+
+
+def test_index_settings_checked(vpr_dm, tiny_root):
+    with pytest.raises(Exception, match="angle_deg: index has 30.0, asked 20.0"):
+        VPRDataModule(str(tiny_root), index_dir=vpr_dm.index_dir, angle_deg=20.0, num_workers=0).setup("fit")
+
+
+def test_bev_pretrain_batches(tiny_root, tmp_path):
+    dm = BEVPretrainDataModule(str(tiny_root), image_size=(176, 64), batch_size=3, num_workers=0,
+                               pin_memory=False, cache_dir=str(tmp_path / "cache"))
+    dm.setup("fit")
+    rows_train = set(dm.train_set.rows.tolist())
+    assert rows_train == set(dm.index.rows(["train", "bev_only"]).tolist())
+    assert set(dm.val_set.rows.tolist()) == set(dm.index.rows("test").tolist())
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["image"].shape == (3, 3, 64, 176)
+    assert batch["gt"].shape == (3, 3, 200, 200) and set(batch["gt"].unique().tolist()) <= {0.0, 1.0}
+    assert batch["intrinsics"].shape == (3, 3, 3) and batch["post_rot"].shape == (3, 3, 3)
+    assert batch["post_tran"].shape == (3, 3) and batch["bev_from_camera"].shape == (3, 4, 4)
+    # bev_from_camera maps the camera centre to (0, 0, height) and the optical axis to +x.
+    T = batch["bev_from_camera"][0].double().numpy()
+    assert np.allclose(T[:2, 3], 0, atol=1e-6) and 1.3 < T[2, 3] < 1.7
+    assert (T[:3, :3] @ [0, 0, 1.0])[0] > 0.99
+    # Ground truth equals the rasteriser's, and the cache now holds it and the resized images.
+    row = int(batch["id"][0])
+    i = int(dm.sample_of_row[row])
+    s = dm.samples
+    ref = BEVGroundTruth(tiny_root)(s.token[i], s.location[i], s.rotation[i], s.translation[i])
+    assert np.array_equal(batch["gt"][0].numpy(), ref)
+    cached = list((tmp_path / "cache").rglob("*.jpg"))
+    assert len(cached) >= 3
+    again = dm.images.load(i)[0]
+    fresh = dm.images.transform(cv2.imread(str(s.image_path(i)))[..., ::-1])[0]
+    assert np.abs(again.astype(int) - fresh).mean() < 3.0  # JPEG round trip
