@@ -12,16 +12,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from bev2pr.aggregators import NetVLAD, create_aggregator
-
-SETTINGS = {
-    "spoc": {},
-    "gem": {},
-    "netvlad": {"num_clusters": 10, "local_dim": 64},
-    "convap": {"s1": 2, "s2": 2},
-    "eigenplaces": {},
-    "mixvpr": {"in_h": 8, "in_w": 22, "out_rows": 4},
-}
+from bev2pr.aggregators import PAPER_640, NetVLAD, create_aggregator
 
 
 def netvlad_loop(agg: NetVLAD, x: torch.Tensor) -> torch.Tensor:
@@ -63,7 +54,7 @@ def main() -> None:
     x = torch.randn(args.batch, 320, 8, 22, device=args.device)
     print(f"batch {args.batch}, input 320x8x22, device {args.device}, torch threads {torch.get_num_threads()}")
     print(f"{'aggregator':<12} {'out_dim':>7} {'params':>10} {'fwd+bwd ms':>11}")
-    for name, kw in SETTINGS.items():
+    for name, kw in PAPER_640.items():
         agg = create_aggregator(name, 320, out_dim=640, **kw).to(args.device)
         n = sum(p.numel() for p in agg.parameters())
         print(f"{name:<12} {agg.out_dim:>7} {n:>10,} {time_fb(agg, x, args.repeats):>11.2f}")

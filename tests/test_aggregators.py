@@ -5,19 +5,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from bev2pr.aggregators import ConvAP, GeM, MixVPR, NetVLAD, SPoC, create_aggregator, list_aggregators
+from bev2pr.aggregators import PAPER_640, ConvAP, GeM, MixVPR, NetVLAD, SPoC, create_aggregator, list_aggregators
 
 SIX = ["convap", "eigenplaces", "gem", "mixvpr", "netvlad", "spoc"]
 
-# The settings documented in the README that give the paper's 640-d descriptor.
-SETTINGS_640 = {
-    "spoc": {},
-    "gem": {},
-    "netvlad": {"num_clusters": 10, "local_dim": 64},
-    "convap": {"s1": 2, "s2": 2},
-    "eigenplaces": {},
-    "mixvpr": {"in_h": 8, "in_w": 22, "out_rows": 4},
-}
 
 
 def test_six_builtins_listed():
@@ -44,7 +35,7 @@ def test_contract_small(name):
 
 @pytest.mark.parametrize("name,channels", list(itertools.product(SIX, [320, 1280])))
 def test_paper_640(name, channels):
-    agg = create_aggregator(name, in_channels=channels, out_dim=640, **SETTINGS_640[name])
+    agg = create_aggregator(name, in_channels=channels, out_dim=640, **PAPER_640[name])
     y = agg(torch.randn(2, channels, 8, 22))
     assert y.shape == (2, 640)
 

@@ -45,8 +45,20 @@ from bev2pr.aggregators.registry import (
 )
 from bev2pr.aggregators.spoc import SPoC
 
+#: Options that give the paper's 640-d descriptor from an EfficientNet-B0 map at 256×704 input
+#: (8×22, 320 or 1280 channels): ``create_aggregator(name, C, out_dim=640, **PAPER_640[name])``.
+PAPER_640: dict[str, dict] = {
+    "spoc": {},
+    "gem": {},
+    "netvlad": {"num_clusters": 10, "local_dim": 64},
+    "convap": {"s1": 2, "s2": 2},
+    "eigenplaces": {},
+    "mixvpr": {"in_h": 8, "in_w": 22, "out_rows": 4},
+}
+
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "PAPER_640",
     "ConvAP",
     "EigenPlaces",
     "GeM",

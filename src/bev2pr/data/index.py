@@ -200,7 +200,7 @@ class VPRIndex:
         return p[p[:, 0] == row, 1]
 
     def scene_ids(self) -> np.ndarray:
-        """``(N,)`` int id of each row's scene (order of first appearance)."""
+        """``(N,)`` int id of each row's scene (ids follow the sorted scene names)."""
         _, inv = np.unique(self.columns["scene_name"], return_inverse=True)
         return inv.astype(np.int64)
 
