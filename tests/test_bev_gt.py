@@ -86,9 +86,9 @@ def test_orientation_every_quadrant(tmp_path, heading):
     # Front-left really is top-left when printed: rows < 100 (far), columns < 100 (left).
     r, c = np.nonzero(bev[1][:100, :100])
     assert len(r) > 0
-    # The divider 3 m to the left runs down the picture at column (25 - 3) / 0.25 = 88.
+    # The divider 3 m to the left, 0.5 m wide, covers y ∈ [2.75, 3.25]: columns 87 and 88, every row.
     cols = np.nonzero(bev[0].any(axis=0))[0]
-    assert cols.min() >= 86 and cols.max() <= 89 and bev[0][:, 87:89].any(axis=1).all()
+    assert cols.tolist() == [87, 88] and bev[0][:, 87:89].all()
 
 
 def test_agrees_with_devkit_mask(tiny_root):

@@ -147,3 +147,32 @@ def test_bev_pretrain_batches(tiny_root, tmp_path):
     again = dm.images.load(i)[0]
     fresh = dm.images.transform(cv2.imread(str(s.image_path(i)))[..., ::-1])[0]
     assert np.abs(again.astype(int) - fresh).mean() < 3.0  # JPEG round trip
+
+
+def test_epochs_draw_new_tuples_through_the_loader(vpr_dm):
+    loader = vpr_dm.train_dataloader()
+    ids0 = torch.cat([b["ids"] for b in loader])
+    again = torch.cat([b["ids"] for b in loader])
+    assert torch.equal(ids0, again)  # same epoch, same tuples and order
+    loader.sampler.set_epoch(1)  # what Lightning calls at each epoch
+    ids1 = torch.cat([b["ids"] for b in loader])
+    assert not torch.equal(ids0, ids1)
+    assert sorted(ids0[:, 0].tolist()) == sorted(ids1[:, 0].tolist())  # every query once per epoch
+
+
+def test_negative_min_distance(vpr_dm):
+    from bev2pr.data.datasets import VPRTupleDataset
+
+    dm = vpr_dm
+    ds = VPRTupleDataset(dm.index, dm.images, dm.sample_of_row, n_negatives=3, negative_min_dist_m=25.0)
+    xy = np.stack([dm.index["x"], dm.index["y"]], 1)
+    for k in range(len(ds)):
+        q = ds.queries[k]
+        cand = ds.candidates(k)
+        assert (np.linalg.norm(xy[cand] - xy[q], axis=1) >= 25.0).all()
+        assert len(cand) <= len(dm.train_set.candidates(k))
+
+
+def test_crop_bottom_checked():
+    with pytest.raises(ValueError, match=r"crop_bottom=500 does not fit.*0 ≤ crop_bottom ≤ 140"):
+        ResizeCrop((704, 256), crop_bottom=500).matrices(1600, 900)

@@ -273,3 +273,28 @@ def test_default_town_index(default_poses_root, tmp_path, capsys):
     test_rows = idx.rows("test")
     assert {"easy", "semi_hard", "hard"} <= set(idx["difficulty"][test_rows])
     assert not set(idx["scene_name"][idx.rows("train")]) & set(idx["scene_name"][test_rows])
+
+
+def test_index_folder_is_checked(tiny_index, tiny_root, tmp_path):
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    with pytest.raises(DatasetError, match="holds other files"):
+        tiny_index.save(busy)
+    out = tiny_index.save(tmp_path / "idx")
+    tiny_index.save(out)  # rebuilding into an index folder is fine
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["busy", "idx"]  # no temporary folders left
+    samples = read_front_camera(tiny_root, "v1.0-trainval")
+    VPRIndex.load(out, tables_sha256=samples.tables_sha256)
+    with pytest.raises(DatasetError, match="built from other tables"):
+        VPRIndex.load(out, tables_sha256="0" * 64)
+    # positives.csv of another build: a clear error, not a KeyError.
+    (out / "positives.csv").write_text("query_token,positive_token\nabc,def\n")
+    with pytest.raises(DatasetError, match="different builds"):
+        VPRIndex.load(out)
+
+
+def test_arrays_accept_lists():
+    res = build_index_arrays(["a", "b"], ["l", "l"], ["day", "day"], [[0, 0], [1, 0]], [0.0, 0.1])
+    assert sorted(res["split"].tolist()) == ["test", "train"]  # two connected day scenes: one each
+    assert len(res["positives"]) == 0 and res["difficulty"].tolist() == ["none", "none"]

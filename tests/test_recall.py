@@ -143,3 +143,14 @@ def test_two_process_ddp_equals_one_process(tmp_path):
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
     mp.spawn(_worker, args=(2, str(tmp_path / "init"), desc, ids, gt, str(out)), nprocs=2, join=True)
     assert_same(torch.load(out, weights_only=True), expected)
+
+
+def test_subsets_follow_evaluated_positives():
+    """With conditions, a query's subset comes from the positives actually evaluated."""
+    # Query 0 (day) has an easy positive 1 (day) and a hard positive 2 (night); only 2 is evaluated.
+    gt = RetrievalGroundTruth(np.array([0, 1, 2]), np.zeros(3, int), np.array(["easy", "easy", "hard"]),
+                              np.array([[0, 1], [1, 0], [0, 2], [2, 0]]), np.array(["day", "day", "night"]))
+    m = RecallAtK(gt, k=(1,))
+    m.update(torch.tensor([[0.0], [5.0]]), torch.tensor([0, 2]))
+    out = m.compute()
+    assert out["hard/queries"] == 2 and out["easy/queries"] == 0

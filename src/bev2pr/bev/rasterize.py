@@ -3,11 +3,12 @@
 Classes (channel order): 0 lane divider (``lane_divider`` + ``road_divider``), 1 pedestrian crossing
 (``ped_crossing``), 2 lane boundary (contours of ``road_segment`` ∪ ``lane``).
 
-How they are drawn, and why: dividers and boundaries are *lines* (HDMapNet-style) of
-``line_width_m`` (default 0.5 m = 2 cells): they are thin in the world, and a band of two cells keeps
-a one-cell localisation error from erasing the target. Crossings are *filled polygons*: they are
-areas of 3–4 m, and a fill is a larger, unambiguous target that agrees with the devkit's own
-``get_map_mask`` for the layer.
+How they are drawn, and why: dividers and boundaries are *lines* (HDMapNet-style), drawn as bands
+``line_width_m`` wide (default 0.5 m = 2 cells): they are thin in the world, and a band of two cells
+keeps a one-cell localisation error from erasing the target. Crossings are *filled polygons*: they
+are areas of 3–4 m, and a fill is a larger, unambiguous target that agrees with the devkit's own
+``get_map_mask`` for the layer. Every class is rasterised with 4×4 supersampling: a cell is on when
+at least half of it is covered.
 
 The patch is centred on the image position (25 m ahead of the camera's ground point) and rotated
 with the camera heading ψ, so the raster is the BEV frame: row 0 = farthest (x = 50 m), column 0 =
@@ -23,11 +24,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 from shapely import affinity
-from shapely.geometry import LineString, MultiLineString, Polygon, box
+from shapely.geometry import Polygon, box
 from shapely.ops import unary_union
 from shapely.strtree import STRtree
 
 from bev2pr.data.geometry import BEVGrid, camera_heading
+from bev2pr.utils.io import write_image_atomic
 
 CLASSES = ("lane_divider", "ped_crossing", "lane_boundary")
 LINE_LAYERS = {0: ("lane_divider", "road_divider")}
@@ -67,21 +69,6 @@ def _to_local(geom, cx: float, cy: float, heading_deg: float):
     return affinity.rotate(g, -heading_deg, origin=(0.0, 0.0), use_radians=False)
 
 
-def _lines(geom) -> list[np.ndarray]:
-    if geom.is_empty:
-        return []
-    if isinstance(geom, LineString):
-        return [np.asarray(geom.coords)]
-    if isinstance(geom, MultiLineString) or hasattr(geom, "geoms"):
-        out = []
-        for g in geom.geoms:
-            out += _lines(g)
-        return out
-    if isinstance(geom, Polygon):
-        return [np.asarray(geom.exterior.coords)] + [np.asarray(r.coords) for r in geom.interiors]
-    return []
-
-
 def _polygons(geom) -> list[Polygon]:
     if geom.is_empty:
         return []
@@ -102,7 +89,7 @@ class RasterConfig:
 
     def key(self) -> str:
         g = self.grid
-        text = f"{g.x_min},{g.x_max},{g.y_half},{g.resolution},{self.line_width_m},v1"
+        text = f"{g.x_min},{g.x_max},{g.y_half},{g.resolution},{self.line_width_m},v2"
         return hashlib.sha1(text.encode()).hexdigest()[:10]
 
 
@@ -121,47 +108,41 @@ def rasterize_bev(geometry: MapGeometry, rotation: np.ndarray, translation: np.n
     big = affinity.rotate(box(cx - half_x - margin, cy - half_y - margin, cx + half_x + margin, cy + half_y + margin),
                           np.rad2deg(psi), origin=(cx, cy))
     out = np.zeros((3, H, W), np.uint8)
-    thick = max(1, int(round(config.line_width_m / grid.resolution)))
-
-    def px(local_xy: np.ndarray) -> np.ndarray:
-        # local x (forward from the patch centre) → row, local y (left) → column; pixel centres at integers.
-        col = (grid.y_half - local_xy[:, 1]) / grid.resolution - 0.5
-        row = (half_x - local_xy[:, 0]) / grid.resolution - 0.5
-        return np.round(np.stack([col, row], axis=1) * 8).astype(np.int32)
-
-    def draw_lines(ch: int, lines: list[np.ndarray]) -> None:
-        canvas = np.zeros((H, W), np.uint8)
-        pts = [px(ln) for ln in lines if len(ln) >= 2]
-        if pts:
-            cv2.polylines(canvas, pts, False, 1, thickness=thick, lineType=cv2.LINE_8, shift=3)
-        out[ch] |= canvas
-
     deg = np.rad2deg(psi)
-    lines = []
-    for layer in LINE_LAYERS[0]:
-        for g in geometry.query(layer, big):
-            lines += _lines(_to_local(g, cx, cy, deg).intersection(local_patch.buffer(margin)))
-    draw_lines(0, lines)
-    # Areas: a cell belongs to a crossing when at least half of it is covered (4×4 supersampling).
-    ss = 4
+    ss = 4  # supersampling: a cell is on when at least half of it is covered
+
+    def fill(polys: list[Polygon]) -> np.ndarray:
+        canvas = np.zeros((H * ss, W * ss), np.uint8)
+
+        def px(local_xy: np.ndarray) -> np.ndarray:
+            # local x (forward from the patch centre) → row, local y (left) → column; pixel centres at integers.
+            col = (grid.y_half - local_xy[:, 1]) / grid.resolution * ss - 0.5
+            row = (half_x - local_xy[:, 0]) / grid.resolution * ss - 0.5
+            return np.round(np.stack([col, row], axis=1) * 8).astype(np.int32)
+
+        for poly in polys:
+            cv2.fillPoly(canvas, [px(np.asarray(poly.exterior.coords))], 1, shift=3)
+            for hole in poly.interiors:
+                cv2.fillPoly(canvas, [px(np.asarray(hole.coords))], 0, shift=3)
+        return (canvas.reshape(H, ss, W, ss).mean(axis=(1, 3)) >= 0.5).astype(np.uint8)
+
+    def bands(lines) -> list[Polygon]:
+        """Lines as bands of ``line_width_m`` (flat ends), clipped to the raster."""
+        if lines.is_empty:
+            return []
+        return _polygons(lines.buffer(config.line_width_m / 2, cap_style="flat").intersection(local_patch))
+
+    clip = local_patch.buffer(margin, join_style="mitre")
+    dividers = [_to_local(g, cx, cy, deg).intersection(clip) for layer in LINE_LAYERS[0]
+                for g in geometry.query(layer, big)]
+    out[0] = fill(bands(unary_union(dividers))) if dividers else 0
     crossings = [_to_local(g, cx, cy, deg).intersection(local_patch) for g in geometry.query("ped_crossing", big)]
-    canvas = np.zeros((H * ss, W * ss), np.uint8)
-
-    def px_fine(local_xy: np.ndarray) -> np.ndarray:
-        col = (grid.y_half - local_xy[:, 1]) / grid.resolution * ss - 0.5
-        row = (half_x - local_xy[:, 0]) / grid.resolution * ss - 0.5
-        return np.round(np.stack([col, row], axis=1) * 8).astype(np.int32)
-
-    for poly in (p for g in crossings for p in _polygons(g)):
-        cv2.fillPoly(canvas, [px_fine(np.asarray(poly.exterior.coords))], 1, shift=3)
-        for hole in poly.interiors:
-            cv2.fillPoly(canvas, [px_fine(np.asarray(hole.coords))], 0, shift=3)
-    out[1] = canvas.reshape(H, ss, W, ss).mean(axis=(1, 3)) >= 0.5
-    road = [_to_local(g, cx, cy, deg) for layer in POLYGON_LAYERS[2] for g in geometry.query(layer, big)]
+    out[1] = fill([p for g in crossings for p in _polygons(g)])
+    road = [_to_local(g, cx, cy, deg).intersection(clip) for layer in POLYGON_LAYERS[2]
+            for g in geometry.query(layer, big)]
     if road:
-        # Union inside the enlarged patch: its cut edges lie outside the raster, so they never draw.
-        union = unary_union([g.intersection(local_patch.buffer(margin, join_style=2)) for g in road])
-        draw_lines(2, _lines(union.boundary))
+        # The union's cut edges lie on the enlarged patch, outside the raster, so they never draw.
+        out[2] = fill(bands(unary_union(road).boundary))
     return out
 
 
@@ -202,8 +183,5 @@ class BEVGroundTruth:
                     return (img[..., ::-1].transpose(2, 0, 1) > 127).astype(np.uint8)
         bev = rasterize_bev(self.geometry(location), rotation, translation, self.config)
         if self.cache_dir is not None:
-            self.cache_dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.cache_dir / f".{token}.{os.getpid()}.part.png"
-            cv2.imwrite(str(tmp), (bev.transpose(1, 2, 0)[..., ::-1] * 255).astype(np.uint8))
-            os.replace(tmp, path)
+            write_image_atomic(path, (bev.transpose(1, 2, 0)[..., ::-1] * 255).astype(np.uint8))
         return bev

@@ -7,7 +7,14 @@ import lightning as L
 from torch.utils.data import DataLoader
 
 from bev2pr.bev.rasterize import BEVGroundTruth, RasterConfig
-from bev2pr.data.datasets import BEVPretrainDataset, EvalImages, FrontCameraImages, VPRTupleDataset, align
+from bev2pr.data.datasets import (
+    BEVPretrainDataset,
+    EpochSampler,
+    EvalImages,
+    FrontCameraImages,
+    VPRTupleDataset,
+    align,
+)
 from bev2pr.data.index import IndexConfig, VPRIndex, build_index
 from bev2pr.data.reading import FrontCameraSamples, read_front_camera
 from bev2pr.data.transforms import ResizeCrop
@@ -37,7 +44,7 @@ class _NuScenesData(L.LightningDataModule):
         """Load ``index_dir`` (checking its settings) or build the index, writing it there if given."""
         samples = self.samples or read_front_camera(self.dataroot, self.version)
         if self.index_dir is not None and (Path(self.index_dir) / "meta.json").is_file():
-            return VPRIndex.load(self.index_dir, expect=self.index_config)
+            return VPRIndex.load(self.index_dir, expect=self.index_config, tables_sha256=samples.tables_sha256)
         index = build_index(samples, self.index_config)
         if self.index_dir is not None:
             index.save(self.index_dir)
@@ -52,10 +59,18 @@ class _NuScenesData(L.LightningDataModule):
         self.sample_of_row = align(self.samples, self.index)
         self.images = FrontCameraImages(self.samples, self.transform, self.cache_dir)
 
-    def _loader(self, ds, shuffle: bool, batch_size: int | None = None) -> DataLoader:
-        return DataLoader(ds, batch_size=batch_size or self.batch_size, shuffle=shuffle,
-                          num_workers=self.num_workers, pin_memory=self.pin_memory,
-                          persistent_workers=self.num_workers > 0, drop_last=False)
+    @property
+    def data_cache_dir(self) -> str | None:
+        """``cache_dir/<tables hash>``: caches of one exact dataset never mix with another's."""
+        if self.cache_dir is None:
+            return None
+        return str(Path(self.cache_dir) / self.samples.tables_sha256[:12])
+
+    def _loader(self, ds, shuffle: bool, batch_size: int | None = None, sampler=None,
+                persistent: bool = True) -> DataLoader:
+        return DataLoader(ds, batch_size=batch_size or self.batch_size, shuffle=shuffle if sampler is None else None,
+                          sampler=sampler, num_workers=self.num_workers, pin_memory=self.pin_memory,
+                          persistent_workers=persistent and self.num_workers > 0, drop_last=False)
 
 
 class BEVPretrainDataModule(_NuScenesData):
@@ -71,7 +86,7 @@ class BEVPretrainDataModule(_NuScenesData):
 
     def setup(self, stage: str | None = None) -> None:
         super().setup(stage)
-        gt = BEVGroundTruth(self.dataroot, self.cache_dir, self.raster)
+        gt = BEVGroundTruth(self.dataroot, self.data_cache_dir, self.raster)
         self.train_set = BEVPretrainDataset(self.index, self.index.rows(["train", "bev_only"]), self.images, gt,
                                             self.sample_of_row)
         self.val_set = BEVPretrainDataset(self.index, self.index.rows("test"), self.images, gt, self.sample_of_row)
@@ -86,21 +101,26 @@ class BEVPretrainDataModule(_NuScenesData):
 class VPRDataModule(_NuScenesData):
     """Stage II data: tuples of the train split and the test split for recall@k.
 
-    Training batches: ``images`` (B, 1 + P + N, 3, H, W) (query, positives, negatives) and ``ids``.
+    Training batches: ``images`` (B, 1 + P + N, 3, H, W) (query, positives, negatives) and ``ids``;
+    tuples are drawn anew each epoch (:class:`~bev2pr.data.datasets.EpochSampler`) and the training
+    loader starts fresh workers every epoch, so a negative sampler installed between epochs
+    (hard-negative mining) is used from the next epoch on.
     Validation/test batches: ``image`` (B, 3, H, W) and ``id`` (index rows) of every test sample; feed
-    them to :meth:`recall_metric`'s ``RecallAtK``.
+    them to :meth:`recall_metric`'s ``RecallAtK``. VPR-NuScenes has no validation split: validation
+    *is* the test split, as in the paper's protocol; do not select checkpoints on it when reporting.
     """
 
     def __init__(self, *args, n_positives: int = 1, n_negatives: int = 6, eval_batch_size: int | None = None,
-                 seed: int = 0, **kwargs) -> None:
+                 seed: int = 0, negative_min_dist_m: float = 0.0, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
+        self.negative_min_dist_m = negative_min_dist_m
         self.eval_batch_size = eval_batch_size
 
     def setup(self, stage: str | None = None) -> None:
         super().setup(stage)
         self.train_set = VPRTupleDataset(self.index, self.images, self.sample_of_row, "train", self.n_positives,
-                                         self.n_negatives, self.seed)
+                                         self.n_negatives, self.seed, self.negative_min_dist_m)
         self.eval_set = EvalImages(self.index.rows("test"), self.images, self.sample_of_row)
 
     def recall_metric(self, k=(1, 5, 10)):
@@ -110,9 +130,10 @@ class VPRDataModule(_NuScenesData):
         return RecallAtK(RetrievalGroundTruth.from_index(self.index), k=k)
 
     def train_dataloader(self) -> DataLoader:
-        if self.trainer is not None:
-            self.train_set.set_epoch(self.trainer.current_epoch)
-        return self._loader(self.train_set, shuffle=True)
+        trainer = self.trainer
+        sampler = EpochSampler(len(self.train_set), self.seed,
+                               epoch_fn=(lambda: trainer.current_epoch) if trainer is not None else None)
+        return self._loader(self.train_set, shuffle=True, sampler=sampler, persistent=False)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.eval_set, shuffle=False, batch_size=self.eval_batch_size)

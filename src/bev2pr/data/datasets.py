@@ -2,19 +2,20 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
 from bev2pr.bev.rasterize import BEVGroundTruth
 from bev2pr.data.geometry import bev_from_camera
 from bev2pr.data.index import VPRIndex
 from bev2pr.data.reading import DatasetError, FrontCameraSamples
 from bev2pr.data.transforms import ResizeCrop, to_tensor
+from bev2pr.utils.io import write_image_atomic
 
 NegativeSampler = Callable[[int, np.ndarray, int, np.random.Generator], np.ndarray]
 
@@ -28,8 +29,9 @@ class FrontCameraImages:
     """Loads, resizes and crops CAM_FRONT images, optionally through an on-disk cache of the result.
 
     The cache holds the transformed uint8 image as JPEG (quality 95) under
-    ``cache_dir/images_<W>x<H>_<crop>/<token>.jpg``, written atomically; with it an epoch decodes
-    704×256 JPEGs instead of 1600×900 ones.
+    ``cache_dir/<tables hash>/images_<W>x<H>_<crop>/<token>.jpg``, written atomically; with it an
+    epoch decodes 704×256 JPEGs instead of 1600×900 ones. With a cache every image is returned as
+    decoded from its cached JPEG, first epoch included, so results never depend on a warm cache.
     """
 
     def __init__(self, samples: FrontCameraSamples, transform: ResizeCrop = ResizeCrop(),
@@ -37,7 +39,7 @@ class FrontCameraImages:
         self.samples = samples
         self.transform = transform
         tag = f"images_{transform.size[0]}x{transform.size[1]}_{transform.crop_bottom}"
-        self.cache_dir = Path(cache_dir) / tag if cache_dir is not None else None
+        self.cache_dir = Path(cache_dir) / samples.tables_sha256[:12] / tag if cache_dir is not None else None
 
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(H, W, 3)`` uint8 RGB transformed image of sample ``i``, ``post_rot``, ``post_tran``."""
@@ -58,10 +60,9 @@ class FrontCameraImages:
                                f"{s.width[i]}x{s.height[i]}")
         out, post_rot, post_tran = self.transform(img[..., ::-1])
         if self.cache_dir is not None:
-            self.cache_dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.cache_dir / f".{s.token[i]}.{os.getpid()}.part.jpg"
-            cv2.imwrite(str(tmp), out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-            os.replace(tmp, self.cache_dir / f"{s.token[i]}.jpg")
+            ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]  # what every later epoch will read
+            write_image_atomic(self.cache_dir / f"{s.token[i]}.jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
         return out, post_rot, post_tran
 
     def tensor(self, i: int) -> torch.Tensor:
@@ -111,23 +112,54 @@ class BEVPretrainDataset(Dataset):
         }
 
 
+class EpochSampler(Sampler):
+    """Shuffles the items anew each epoch and hands each one out as ``(item, epoch)``.
+
+    The epoch comes from ``set_epoch`` (Lightning calls it) or, when given, from ``epoch_fn`` read at
+    the start of each pass (e.g. ``lambda: trainer.current_epoch``, which also holds under DDP, where
+    Lightning wraps this sampler). Dataset copies in worker processes then need no shared state.
+    """
+
+    def __init__(self, n: int, seed: int = 0, shuffle: bool = True, epoch_fn: Callable[[], int] | None = None) -> None:
+        self.n, self.seed, self.shuffle, self.epoch_fn = n, seed, shuffle, epoch_fn
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        epoch = int(self.epoch_fn()) if self.epoch_fn is not None else self.epoch
+        order = np.random.default_rng([self.seed, epoch]).permutation(self.n) if self.shuffle else np.arange(self.n)
+        return iter([(int(k), epoch) for k in order])
+
+
 class VPRTupleDataset(Dataset):
     """Training tuples of the paper: a query, ``n_positives`` positives, ``n_negatives`` negatives.
 
     Negatives are drawn from samples of the query's split that are neither its positives nor frames of
-    its scene. Item: ``images`` (1 + P + N, 3, H, W) in the order query, positives, negatives; ``ids``
-    (1 + P + N,). Draws depend on ``(seed, epoch, item)`` only: call :meth:`set_epoch` each epoch.
+    its scene (the paper's rule); ``negative_min_dist_m > 0`` also keeps out samples whose image
+    position is that close to the query's (MSLS-style, against near-duplicate "negatives"). Item:
+    ``images`` (1 + P + N, 3, H, W) in the order query, positives, negatives; ``ids`` (1 + P + N,).
+    Draws depend on ``(seed, epoch, item)`` only; index with ``(item, epoch)`` (see :class:`EpochSampler`)
+    or with ``item`` and :meth:`set_epoch`.
 
     Hard-negative mining: :meth:`set_negative_sampler` installs ``fn(query_row, candidate_rows, count,
     rng) -> rows``, e.g. one that picks the candidates nearest to the query's current descriptor.
+    Install it before a loader starts its workers (the DataModule's training loader starts new workers
+    every epoch, so a sampler set between epochs takes effect in the next one).
     """
 
     def __init__(self, index: VPRIndex, images: FrontCameraImages, sample_of_row: np.ndarray, split: str = "train",
-                 n_positives: int = 1, n_negatives: int = 6, seed: int = 0) -> None:
+                 n_positives: int = 1, n_negatives: int = 6, seed: int = 0, negative_min_dist_m: float = 0.0) -> None:
         if n_positives < 1 or n_negatives < 1:
             raise ValueError(f"need n_positives ≥ 1 and n_negatives ≥ 1, got {n_positives}, {n_negatives}")
         self.index, self.images, self.sample_of_row = index, images, sample_of_row
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
+        self.negative_min_dist_m = float(negative_min_dist_m)
+        self.xy = np.stack([index["x"], index["y"]], axis=1)
         self.epoch = 0
         self.negative_sampler: NegativeSampler = random_negatives
         split_rows = index.rows(split)
@@ -155,11 +187,14 @@ class VPRTupleDataset(Dataset):
         """Negative candidates of query ``k``: same split, not a positive, not its scene."""
         q = self.queries[k]
         c = self.split_rows[self.scene_ids[self.split_rows] != self.scene_ids[q]]
-        return c[~np.isin(c, self._pos[k])]
+        c = c[~np.isin(c, self._pos[k])]
+        if self.negative_min_dist_m > 0:
+            c = c[np.linalg.norm(self.xy[c] - self.xy[q], axis=1) >= self.negative_min_dist_m]
+        return c
 
-    def draw(self, k: int) -> np.ndarray:
+    def draw(self, k: int, epoch: int | None = None) -> np.ndarray:
         """Rows of the tuple of query ``k``: query, positives, negatives."""
-        rng = np.random.default_rng([self.seed, self.epoch, int(k)])
+        rng = np.random.default_rng([self.seed, self.epoch if epoch is None else int(epoch), int(k)])
         pos = self._pos[k]
         p = rng.choice(pos, size=self.n_positives, replace=len(pos) < self.n_positives)
         cand = self.candidates(k)
@@ -168,8 +203,9 @@ class VPRTupleDataset(Dataset):
         n = np.asarray(self.negative_sampler(int(self.queries[k]), cand, self.n_negatives, rng))
         return np.concatenate([[self.queries[k]], p, n]).astype(np.int64)
 
-    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
-        rows = self.draw(k)
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        k, epoch = key if isinstance(key, tuple) else (key, None)
+        rows = self.draw(k, epoch)
         imgs = torch.stack([self.images.tensor(int(self.sample_of_row[r])) for r in rows])
         return {"images": imgs, "ids": torch.from_numpy(rows)}
 

@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
 import os
@@ -27,10 +26,11 @@ from scipy.spatial import cKDTree
 
 from bev2pr.data.geometry import camera_heading, image_position
 from bev2pr.data.reading import CONDITIONS, DatasetError, FrontCameraSamples
+from bev2pr.utils.io import atomic_directory
 
 DIFFICULTIES = ("easy", "semi_hard", "hard")
 SPLITS = ("train", "test", "bev_only")
-HASHED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log")
+INDEX_FILES = ("samples.csv", "positives.csv", "meta.json")
 SAMPLE_COLUMNS = ("sample_data_token", "scene_name", "location", "timestamp", "condition", "split", "difficulty",
                   "x", "y", "heading_deg", "image", "width", "height", "cam_x", "cam_y")
 
@@ -69,6 +69,8 @@ def positive_pairs(xy: np.ndarray, heading: np.ndarray, scene: np.ndarray, locat
         scene, location: ``(N,)`` labels; pairs need different scenes and the same location.
     """
     xy = np.asarray(xy, dtype=np.float64)
+    heading = np.asarray(heading, dtype=np.float64)
+    scene, location = np.asarray(scene), np.asarray(location)
     if len(xy) < 2:
         return np.zeros((0, 2), np.int64)
     pairs = cKDTree(xy).query_pairs(r=dist_m, output_type="ndarray").astype(np.int64)
@@ -116,7 +118,7 @@ def _split_score(split_of_scene, scene_ids, cond, pairs) -> tuple:
     split = split_of_scene[scene_ids]
     keep = split[pairs[:, 0]] == split[pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
     kept = pairs[keep]
-    diffs = _difficulties(len(scene_ids), cond, kept)
+    diffs = difficulties_from_pairs(len(scene_ids), cond, kept)
     score = []
     for s in ("test", "train"):
         in_s = (split == s) & (diffs != "none")
@@ -125,8 +127,8 @@ def _split_score(split_of_scene, scene_ids, cond, pairs) -> tuple:
     return (score[0], score[1] + score[3], score[2], int(keep.sum()))
 
 
-def _difficulties(n: int, cond: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """Per-sample query difficulty from unordered positive pairs (vectorised Table 1 + precedence)."""
+def difficulties_from_pairs(n: int, cond: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """``(n,)`` query difficulty of every sample from its positive pairs (either order; Table 1 + precedence)."""
     out = np.full(n, "none", dtype="<U9")
     if len(pairs) == 0:
         return out
@@ -206,31 +208,47 @@ class VPRIndex:
 
     # --- persistence -----------------------------------------------------------------------------------
     def save(self, out: str | os.PathLike) -> Path:
-        """Write ``samples.csv``, ``positives.csv`` and ``meta.json`` atomically (temp file + rename)."""
+        """Write ``samples.csv``, ``positives.csv`` and ``meta.json`` as one folder, atomically.
+
+        The three files are written into a temporary sibling folder that then replaces ``out`` in one
+        rename, so readers never see files of two builds. ``out`` must be absent, empty or an index folder.
+        """
         out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
+        if out.exists():
+            foreign = sorted(p.name for p in out.iterdir() if p.name not in INDEX_FILES)
+            if foreign:
+                raise DatasetError(f"{out} holds other files ({', '.join(foreign[:3])}…); an index folder holds only "
+                                   f"{', '.join(INDEX_FILES)}: choose an empty or new folder")
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(SAMPLE_COLUMNS)
         cols = [self.columns[c] for c in SAMPLE_COLUMNS]
         for row in zip(*cols):
             w.writerow([_fmt(v) for v in row])
-        _atomic_write(out / "samples.csv", buf.getvalue())
+        samples_csv = buf.getvalue()
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(("query_token", "positive_token"))
         tok = self.tokens
         for q, p in self.positives:
             w.writerow((tok[q], tok[p]))
-        _atomic_write(out / "positives.csv", buf.getvalue())
-        _atomic_write(out / "meta.json", json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
+        with atomic_directory(out) as tmp:
+            (tmp / "samples.csv").write_text(samples_csv)
+            (tmp / "positives.csv").write_text(buf.getvalue())
+            (tmp / "meta.json").write_text(json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
         return out
 
     @classmethod
-    def load(cls, path: str | os.PathLike, expect: IndexConfig | None = None) -> VPRIndex:
-        """Load an index folder; with ``expect``, raise if it was built with other thresholds or split options."""
+    def load(cls, path: str | os.PathLike, expect: IndexConfig | None = None,
+             tables_sha256: str | None = None) -> VPRIndex:
+        """Load an index folder.
+
+        Args:
+            expect: raise if the index was built with other thresholds or split options.
+            tables_sha256: raise if the index was built from other tables (see ``FrontCameraSamples``).
+        """
         path = Path(path)
-        for name in ("samples.csv", "positives.csv", "meta.json"):
+        for name in INDEX_FILES:
             if not (path / name).is_file():
                 raise DatasetError(f"index folder {path} lacks {name}; build it with `bev2pr index --out {path}`")
         meta = json.loads((path / "meta.json").read_text())
@@ -240,6 +258,9 @@ class VPRIndex:
             pretty = ", ".join(f"{k}: index has {a}, asked {b}" for k, (a, b) in diff.items())
             raise DatasetError(f"index {path} was built with other settings ({pretty}); rebuild it or ask for "
                                f"the index's settings")
+        if tables_sha256 is not None and meta.get("tables_sha256") != tables_sha256:
+            raise DatasetError(f"index {path} was built from other tables than {meta.get('dataroot')}/"
+                               f"{meta.get('version')} holds now (their sha256 differs); rebuild it")
         with open(path / "samples.csv", newline="") as f:
             reader = csv.reader(f)
             header = next(reader)
@@ -253,7 +274,11 @@ class VPRIndex:
         with open(path / "positives.csv", newline="") as f:
             reader = csv.reader(f)
             next(reader)
-            pos = np.array([(row_of[q], row_of[p]) for q, p in reader], dtype=np.int64).reshape(-1, 2)
+            try:
+                pos = np.array([(row_of[q], row_of[p]) for q, p in reader], dtype=np.int64).reshape(-1, 2)
+            except KeyError as err:
+                raise DatasetError(f"{path / 'positives.csv'} names sample {err.args[0]} that samples.csv lacks: "
+                                   f"the files are of different builds; rebuild the index") from None
         return cls(config, columns, pos, meta)
 
     def table2(self) -> str:
@@ -287,20 +312,6 @@ def _parse(name: str, values: np.ndarray) -> np.ndarray:
     return values.astype(str)
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def tables_hash(dataroot: Path, version: str) -> str:
-    h = hashlib.sha256()
-    for name in HASHED_TABLES:
-        h.update(name.encode())
-        h.update((dataroot / version / f"{name}.json").read_bytes())
-    return h.hexdigest()
-
-
 def build_index_arrays(scene: np.ndarray, location: np.ndarray, condition: np.ndarray, cam_xy: np.ndarray,
                        heading: np.ndarray, config: IndexConfig = IndexConfig()) -> dict[str, np.ndarray]:
     """The rules on plain arrays (one row per sample): image positions, positives, split and difficulty.
@@ -310,6 +321,7 @@ def build_index_arrays(scene: np.ndarray, location: np.ndarray, condition: np.nd
     """
     config.validate()
     scene, location, condition = (np.asarray(a).astype(str) for a in (scene, location, condition))
+    heading = np.asarray(heading, dtype=np.float64)
     bad = sorted(set(condition) - set(CONDITIONS))
     if bad:
         raise ValueError(f"unknown condition(s) {bad}; valid: {', '.join(CONDITIONS)}")
@@ -326,7 +338,7 @@ def build_index_arrays(scene: np.ndarray, location: np.ndarray, condition: np.nd
     split = split_of_scene[scene_ids] if len(names) else np.zeros(0, "<U8")
     if len(pairs):
         pairs = pairs[split[pairs[:, 0]] == split[pairs[:, 1]]]
-    difficulty = _difficulties(len(scene), condition, pairs)
+    difficulty = difficulties_from_pairs(len(scene), condition, pairs)
     both = np.concatenate([pairs, pairs[:, ::-1]]) if len(pairs) else np.zeros((0, 2), np.int64)
     both = both[np.lexsort((both[:, 1], both[:, 0]))] if len(both) else both
     return {"x": xy[:, 0], "y": xy[:, 1], "split": split.astype(str), "difficulty": difficulty,
@@ -356,7 +368,7 @@ def build_index(samples: FrontCameraSamples, config: IndexConfig = IndexConfig()
     meta = {
         "config": asdict(config),
         "dataroot": str(samples.dataroot), "version": samples.version,
-        "tables_sha256": tables_hash(samples.dataroot, samples.version),
+        "tables_sha256": samples.tables_sha256,
         "nuscenes_devkit": pkg_version("nuscenes-devkit"), "bev2pr": __version__,
         "samples": int(len(samples)), "positive_pairs": int(len(res["positives"]) // 2),
         "isolated_scenes": sorted(set(samples.scene[res["split"] == "bev_only"])),

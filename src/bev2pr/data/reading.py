@@ -6,6 +6,7 @@ from the CAM_FRONT ``sample_data``'s own ``ego_pose`` and ``calibrated_sensor``.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -19,6 +20,7 @@ TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrat
           "scene", "sample", "sample_data", "sample_annotation", "map")
 CONDITIONS = ("day", "night", "day_rain", "night_rain")
 CHANNEL = "CAM_FRONT"
+HASHED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log")
 
 
 class DatasetError(ValueError):
@@ -78,6 +80,7 @@ class FrontCameraSamples:
     intrinsics: np.ndarray  # (N, 3, 3)
     rotation: np.ndarray  # (N, 3, 3) camera → global
     translation: np.ndarray  # (N, 3) camera centre, global
+    tables_sha256: str = ""  # of the tables that define samples and poses: names this exact data
 
     def __len__(self) -> int:
         return len(self.token)
@@ -91,6 +94,17 @@ class FrontCameraSamples:
         if missing:
             raise DatasetError(f"{len(missing)} of {len(self.image)} CAM_FRONT images are missing under "
                                f"{self.dataroot}; the first is {missing[0]}")
+
+
+def tables_hash(dataroot: Path, version: str) -> str:
+    """sha256 of the tables that define the samples and their poses."""
+    h = hashlib.sha256()
+    for name in HASHED_TABLES:
+        h.update(name.encode())
+        with open(dataroot / version / f"{name}.json", "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 22), b""):
+                h.update(chunk)
+    return h.hexdigest()
 
 
 def read_front_camera(dataroot: str | os.PathLike, version: str, nusc=None) -> FrontCameraSamples:
@@ -142,4 +156,5 @@ def read_front_camera(dataroot: str | os.PathLike, version: str, nusc=None) -> F
         timestamp=np.array(rows["timestamp"], dtype=np.int64), condition=np.array(rows["condition"]),
         image=np.array(rows["image"]), width=np.array(rows["width"]), height=np.array(rows["height"]),
         intrinsics=np.stack(rows["K"]), rotation=np.stack(rows["R"]), translation=np.stack(rows["t"]),
+        tables_sha256=tables_hash(root, version),
     )

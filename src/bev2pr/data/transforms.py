@@ -35,7 +35,10 @@ class ResizeCrop:
         s = max(out_w / width, out_h / height)
         rw, rh = max(out_w, int(round(width * s))), max(out_h, int(round(height * s)))
         crop_x = (rw - out_w) // 2
-        crop_y = max(0, rh - out_h - self.crop_bottom)
+        crop_y = rh - out_h - self.crop_bottom
+        if crop_y < 0 or self.crop_bottom < 0:
+            raise ValueError(f"crop_bottom={self.crop_bottom} does not fit: a {width}x{height} image resized to "
+                             f"{rw}x{rh} has {rh - out_h} rows to crop; use 0 ≤ crop_bottom ≤ {rh - out_h}")
         return s, crop_x, crop_y, (rw, rh)
 
     def matrices(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:

@@ -22,19 +22,24 @@ class RetrievalGroundTruth:
         split: ``(N,)`` int split id; a query ranks only samples of its own split.
         difficulty: ``(N,)`` str in ``easy``, ``semi_hard``, ``hard``, ``none``.
         positives: ``(P, 2)`` int (query id, positive id).
+        condition: optional ``(N,)`` str (``day``, ``night``, ``day_rain``, ``night_rain``); when given,
+            a query's subset is recomputed from its *evaluated* positives (Table 1), so evaluating part of
+            a split never files a query under a difficulty that only unevaluated positives give it.
     """
 
     scene: np.ndarray
     split: np.ndarray
     difficulty: np.ndarray
     positives: np.ndarray
+    condition: np.ndarray | None = None
 
     @classmethod
     def from_index(cls, index) -> RetrievalGroundTruth:
         """From a :class:`bev2pr.data.index.VPRIndex` (ids = its row numbers)."""
         _, split = np.unique(index["split"], return_inverse=True)
         return cls(index.scene_ids(), split.astype(np.int64), np.asarray(index["difficulty"]).astype(str),
-                   np.asarray(index.positives, dtype=np.int64).reshape(-1, 2))
+                   np.asarray(index.positives, dtype=np.int64).reshape(-1, 2),
+                   np.asarray(index["condition"]).astype(str))
 
     def __len__(self) -> int:
         return len(self.scene)
@@ -122,6 +127,12 @@ class RecallAtK(Metric):
         pos = pos[evaluated[pos[:, 0]] & evaluated[pos[:, 1]] & (gt.split[pos[:, 0]] == gt.split[pos[:, 1]])]
         has_pos = np.zeros(len(gt), bool)
         has_pos[pos[:, 0]] = True
+        if gt.condition is not None:
+            from bev2pr.data.index import difficulties_from_pairs
+
+            difficulty = difficulties_from_pairs(len(gt), np.asarray(gt.condition).astype(str), pos)
+        else:
+            difficulty = gt.difficulty
         for s in np.unique(gt.split[ids]):
             in_s = gt.split[ids] == s
             db_ids, db = ids[in_s], desc[in_s]
@@ -140,7 +151,7 @@ class RecallAtK(Metric):
             valid = np.take_along_axis(keep, order, axis=1)
             hit = valid & self._is_pos(np.repeat(q_ids[:, None], kmax, axis=1), np.maximum(ranked, 0))
             hits_all.append(hit)
-            diff_all.append(gt.difficulty[q_ids])
+            diff_all.append(difficulty[q_ids])
         if not hits_all:
             raise ValueError("no evaluated sample has a positive among the evaluated samples of its split: "
                              "recall is undefined (evaluate a split that has queries)")

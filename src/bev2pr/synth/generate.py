@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -29,6 +27,7 @@ from bev2pr.synth.nuscenes_format import (
 )
 from bev2pr.synth.render import CONDITIONS, Camera, Renderer
 from bev2pr.synth.world import build_town
+from bev2pr.utils.io import atomic_directory, write_image_atomic
 
 SCENES_PER_LOG = 4
 JPEG_QUALITY = 90
@@ -81,13 +80,8 @@ def _render_job(job: tuple) -> None:
     path, cam, condition, seed, heading = job
     assert _RENDERER is not None
     rgb = _RENDERER.render(cam, condition, seed=seed, heading=heading)
-    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    if not ok:
-        raise RuntimeError(f"JPEG encoding failed for {path}")
-    tmp = path + ".part"
-    with open(tmp, "wb") as f:
-        f.write(buf.tobytes())
-    os.replace(tmp, path)
+    if not write_image_atomic(Path(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+        raise OSError(f"could not write {path}")
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
@@ -112,20 +106,8 @@ def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), 
     config.validate()
     out = Path(out).absolute()
     _prepare_out(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
+    with atomic_directory(out) as tmp:
         _write(tmp, config, workers, progress)
-        if out.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            os.replace(out, trash / "old")
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
@@ -280,8 +262,6 @@ def render_preview(out_png: str | os.PathLike, config: WorldConfig = WorldConfig
     cv2.putText(top, "town (north up)", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
     out = np.hstack([grid, top])
     out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_png.with_name(out_png.name + ".part.png")
-    cv2.imwrite(str(tmp), out)
-    os.replace(tmp, out_png)
+    if not write_image_atomic(out_png, out):
+        raise OSError(f"could not write {out_png}")
     return out_png
