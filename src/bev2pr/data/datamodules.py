@@ -59,13 +59,6 @@ class _NuScenesData(L.LightningDataModule):
         self.sample_of_row = align(self.samples, self.index)
         self.images = FrontCameraImages(self.samples, self.transform, self.cache_dir)
 
-    @property
-    def data_cache_dir(self) -> str | None:
-        """``cache_dir/<tables hash>``: caches of one exact dataset never mix with another's."""
-        if self.cache_dir is None:
-            return None
-        return str(Path(self.cache_dir) / self.samples.tables_sha256[:12])
-
     def _loader(self, ds, shuffle: bool, batch_size: int | None = None, sampler=None,
                 persistent: bool = True) -> DataLoader:
         return DataLoader(ds, batch_size=batch_size or self.batch_size, shuffle=shuffle if sampler is None else None,
@@ -86,7 +79,8 @@ class BEVPretrainDataModule(_NuScenesData):
 
     def setup(self, stage: str | None = None) -> None:
         super().setup(stage)
-        gt = BEVGroundTruth(self.dataroot, self.data_cache_dir, self.raster)
+        cache = self.samples.cache_root(self.cache_dir) if self.cache_dir is not None else None
+        gt = BEVGroundTruth(self.dataroot, cache, self.raster)
         self.train_set = BEVPretrainDataset(self.index, self.index.rows(["train", "bev_only"]), self.images, gt,
                                             self.sample_of_row)
         self.val_set = BEVPretrainDataset(self.index, self.index.rows("test"), self.images, gt, self.sample_of_row)

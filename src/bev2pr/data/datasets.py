@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -39,7 +38,7 @@ class FrontCameraImages:
         self.samples = samples
         self.transform = transform
         tag = f"images_{transform.size[0]}x{transform.size[1]}_{transform.crop_bottom}"
-        self.cache_dir = Path(cache_dir) / samples.tables_sha256[:12] / tag if cache_dir is not None else None
+        self.cache_dir = samples.cache_root(cache_dir) / tag if cache_dir is not None else None
 
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(H, W, 3)`` uint8 RGB transformed image of sample ``i``, ``post_rot``, ``post_tran``."""

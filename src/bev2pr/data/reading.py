@@ -85,6 +85,10 @@ class FrontCameraSamples:
     def __len__(self) -> int:
         return len(self.token)
 
+    def cache_root(self, cache_dir: str | os.PathLike) -> Path:
+        """``cache_dir/<tables hash>``: caches of this exact dataset never mix with another's."""
+        return Path(cache_dir) / self.tables_sha256[:12]
+
     def image_path(self, i: int) -> Path:
         return self.dataroot / self.image[i]
 

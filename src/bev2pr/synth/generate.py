@@ -26,7 +26,7 @@ from bev2pr.synth.nuscenes_format import (
     yaw_rotation,
 )
 from bev2pr.synth.render import CONDITIONS, Camera, Renderer
-from bev2pr.synth.world import build_town
+from bev2pr.synth.world import Town, build_town
 from bev2pr.utils.io import atomic_directory, write_image_atomic
 
 SCENES_PER_LOG = 4
@@ -111,11 +111,16 @@ def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), 
     return out
 
 
-def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) -> None:
-    global _RENDERER
+def _town_and_drives(cfg: WorldConfig) -> tuple[Town, list[ScenePlan], bool]:
+    """The town of a config, its scene drives, and whether it drives on the left (Singapore)."""
     drive_left = cfg.location.startswith("singapore")
     town = build_town(cfg.seed, *cfg.grid)
-    plans = plan_scenes(town, cfg.scenes, cfg.seed, drive_left=drive_left, frames=cfg.frames_per_scene)
+    return town, plan_scenes(town, cfg.scenes, cfg.seed, drive_left=drive_left, frames=cfg.frames_per_scene), drive_left
+
+
+def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) -> None:
+    global _RENDERER
+    town, plans, drive_left = _town_and_drives(cfg)
     tok = TokenFactory(cfg.seed)
     W, H = cfg.image_size
     K = scaled_intrinsics(W, H)
@@ -224,9 +229,7 @@ def render_preview(out_png: str | os.PathLike, config: WorldConfig = WorldConfig
     every scene's drive and the camera position (red) with its view direction.
     """
     config.validate()
-    drive_left = config.location.startswith("singapore")
-    town = build_town(config.seed, *config.grid)
-    plans = plan_scenes(town, config.scenes, config.seed, drive_left=drive_left, frames=config.frames_per_scene)
+    town, plans, _ = _town_and_drives(config)
     plan = plans[scene % len(plans)]
     frame = _straightest_frame(plan) if frame is None else min(frame, len(plan.positions) - 1)
     renderer = Renderer(town)

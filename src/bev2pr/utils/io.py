@@ -36,6 +36,14 @@ def atomic_directory(out: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary sibling of ``path`` and rename it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def write_image_atomic(path: Path, image: np.ndarray, params: list[int] | None = None) -> bool:
     """Encode ``image`` (BGR or gray uint8) by the suffix of ``path`` and rename it into place.
 
