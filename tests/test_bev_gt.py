@@ -119,8 +119,8 @@ def test_cache_is_used_and_atomic(tiny_root, tmp_path):
     samples = read_front_camera(tiny_root, "v1.0-trainval")
     gt = BEVGroundTruth(tiny_root, cache_dir=tmp_path)
     a = gt(samples.token[3], samples.location[3], samples.rotation[3], samples.translation[3])
-    files = list(gt.cache_dir.iterdir())
-    assert [f.name for f in files] == [f"{samples.token[3]}.png"]
+    files = [p.relative_to(gt.cache_dir) for p in gt.cache_dir.rglob("*") if p.is_file()]
+    assert [str(f) for f in files] == [f"{gt.map_key(samples.location[3])}/{samples.token[3]}.png"]
     fresh = BEVGroundTruth(tiny_root, cache_dir=tmp_path)
     fresh._maps = {}  # a cache hit needs no map
 

@@ -20,6 +20,7 @@ from bev2pr.data import (
     read_front_camera,
 )
 from bev2pr.synth import WorldConfig, generate_world
+from bev2pr.utils.io import OutputExistsError
 
 
 def cam_for_image_position(p_img, heading_deg, ahead=25.0):
@@ -193,7 +194,8 @@ def tiny_index(tiny_root):
 
 def test_index_files_round_trip(tiny_index, tmp_path):
     out = tiny_index.save(tmp_path / "idx")
-    assert sorted(p.name for p in out.iterdir()) == ["meta.json", "positives.csv", "samples.csv"]
+    assert sorted(p.name for p in out.iterdir()) == [".bev2pr-output.json", "meta.json", "positives.csv",
+                                                     "samples.csv"]
     header = (out / "samples.csv").read_text().splitlines()[0].split(",")
     for col in ["sample_data_token", "scene_name", "location", "timestamp", "condition", "split", "difficulty",
                 "x", "y", "heading_deg", "image"]:
@@ -279,18 +281,20 @@ def test_index_folder_is_checked(tiny_index, tiny_root, tmp_path):
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "notes.txt").write_text("mine")
-    with pytest.raises(DatasetError, match="holds other files"):
+    with pytest.raises(OutputExistsError, match="not an output of `bev2pr index`"):
         tiny_index.save(busy)
     out = tiny_index.save(tmp_path / "idx")
-    tiny_index.save(out)  # rebuilding into an index folder is fine
+    with pytest.raises(OutputExistsError, match="pass --overwrite"):
+        tiny_index.save(out)
+    tiny_index.save(out, overwrite=True)  # rebuilding an index folder is fine
     assert sorted(p.name for p in tmp_path.iterdir()) == ["busy", "idx"]  # no temporary folders left
     samples = read_front_camera(tiny_root, "v1.0-trainval")
     VPRIndex.load(out, tables_sha256=samples.tables_sha256)
-    with pytest.raises(DatasetError, match="built from other tables"):
+    with pytest.raises(DatasetError, match=r"was built from the tables of .* not from those of the tables given"):
         VPRIndex.load(out, tables_sha256="0" * 64)
     # positives.csv of another build: a clear error, not a KeyError.
     (out / "positives.csv").write_text("query_token,positive_token\nabc,def\n")
-    with pytest.raises(DatasetError, match="different builds"):
+    with pytest.raises(DatasetError, match="positives.csv: line 2 names sample abc .* different builds"):
         VPRIndex.load(out)
 
 

@@ -9,27 +9,6 @@ import torch
 
 import bev2pr.aggregators as aggs
 
-
-@pytest.fixture
-def plugin_path(tmp_path, monkeypatch):
-    """A fake installed distribution: a module plus a *.dist-info/entry_points.txt on sys.path."""
-
-    def make(entries: dict[str, str], modules: dict[str, str]):
-        for name, src in modules.items():
-            (tmp_path / f"{name}.py").write_text(textwrap.dedent(src))
-        info = tmp_path / "fakeplugin-0.1.dist-info"
-        info.mkdir(exist_ok=True)
-        (info / "METADATA").write_text("Metadata-Version: 2.1\nName: fakeplugin\nVersion: 0.1\n")
-        lines = "\n".join(f"{k} = {v}" for k, v in entries.items())
-        (info / "entry_points.txt").write_text(f"[bev2pr.aggregators]\n{lines}\n")
-        monkeypatch.syspath_prepend(str(tmp_path))
-        return tmp_path
-
-    yield make
-    monkeypatch.undo()
-    aggs.load_plugins(reload=True)
-
-
 GOOD = """
 import torch
 import torch.nn.functional as F
@@ -56,8 +35,8 @@ def test_names_case_insensitive():
     assert isinstance(aggs.create_aggregator("conv-ap".replace("-", ""), 8, out_dim=32), aggs.ConvAP)
 
 
-def test_plugin_discovered(plugin_path):
-    plugin_path({"maxagg": "myplug_good:MaxAgg"}, {"myplug_good": GOOD})
+def test_plugin_discovered(fake_plugins):
+    fake_plugins({"maxagg": "myplug_good:MaxAgg"}, {"myplug_good": GOOD})
     aggs.load_plugins(reload=True)
     assert "maxagg" in aggs.list_aggregators()
     agg = aggs.create_aggregator("maxagg", in_channels=4)
@@ -65,33 +44,34 @@ def test_plugin_discovered(plugin_path):
     assert torch.allclose(agg(x).norm(dim=1), torch.ones(2))
 
 
-def test_broken_plugin_warns_and_others_work(plugin_path):
-    plugin_path(
+def test_broken_plugin_warns_and_others_work(fake_plugins):
+    fake_plugins(
         {"broken": "myplug_broken:Agg", "maxagg2": "myplug_good2:MaxAgg"},
         {"myplug_broken": "raise ImportError('no such thing')\n", "myplug_good2": GOOD},
     )
-    with pytest.warns(RuntimeWarning, match=r"broken = 'myplug_broken:Agg'.*ImportError: no such thing"):
+    with pytest.warns(RuntimeWarning, match=r"broken = .myplug_broken:Agg.\) from package .badplugins. "
+                                            r"failed to import: ImportError: no such thing"):
         aggs.load_plugins(reload=True)
     names = aggs.list_aggregators()
     assert "broken" not in names and "maxagg2" in names and "netvlad" in names
     aggs.create_aggregator("gem", 4)
 
 
-def test_builtin_wins_name_clash(plugin_path):
-    plugin_path({"gem": "myplug_clash:MaxAgg"}, {"myplug_clash": GOOD})
+def test_builtin_wins_name_clash(fake_plugins):
+    fake_plugins({"gem": "myplug_clash:MaxAgg"}, {"myplug_clash": GOOD})
     with pytest.warns(RuntimeWarning, match="built-in"):
         aggs.load_plugins(reload=True)
     assert aggs.get_aggregator_class("gem") is aggs.GeM
 
 
-def test_aggregator_without_out_dim_rejected(plugin_path):
+def test_aggregator_without_out_dim_rejected(fake_plugins):
     src = (
         "from torch import nn\n"
         "class NoDim(nn.Module):\n"
         "    def __init__(self, c, out_dim=None):\n"
         "        super().__init__()\n"
     )
-    plugin_path({"nodim": "myplug_nodim:NoDim"}, {"myplug_nodim": src})
+    fake_plugins({"nodim": "myplug_nodim:NoDim"}, {"myplug_nodim": src})
     aggs.load_plugins(reload=True)
     with pytest.raises(TypeError, match="out_dim"):
         aggs.create_aggregator("nodim", 4)

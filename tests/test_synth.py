@@ -1,5 +1,6 @@
 """The synthetic town: devkit round trips, projection, determinism, conditions, revisits, bad input."""
 import hashlib
+import json
 import re
 from pathlib import Path
 
@@ -178,18 +179,21 @@ def test_refuses_non_empty_out(tiny_root, tmp_path):
     out = tmp_path / "taken"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    with pytest.raises(FileExistsError, match="--overwrite"):
-        generate_world(out, TINY, progress=False)
+    for overwrite in (False, True):
+        with pytest.raises(FileExistsError, match="not an output of `bev2pr synth`"):
+            generate_world(out, TINY, progress=False, overwrite=overwrite)
     assert (out / "keep.txt").read_text() == "mine"
 
 
-def test_overwrite_replaces(tmp_path):
+def test_overwrite_replaces_own_output(tmp_path):
     cfg = WorldConfig(scenes=1, seed=1, image_size=(96, 54), frames_per_scene=2, grid=(2, 2))
     out = tmp_path / "w"
-    out.mkdir()
-    (out / "old.txt").write_text("x")
+    generate_world(out, cfg, progress=False, workers=1)
+    (out / cfg.version / "scene.json").write_text("[]")  # edited: replaced by the new world
+    with pytest.raises(FileExistsError, match="pass --overwrite"):
+        generate_world(out, cfg, progress=False, workers=1)
     generate_world(out, cfg, overwrite=True, progress=False, workers=1)
-    assert not (out / "old.txt").exists() and (out / cfg.version / "scene.json").is_file()
+    assert len(json.loads((out / cfg.version / "scene.json").read_text())) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
 
 
@@ -228,7 +232,7 @@ def test_cli_synth_and_preview(tmp_path, capsys):
     assert (out / "v1.0-trainval" / "sample_data.json").is_file()
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 200 and img.shape[1] > 2 * img.shape[0]
-    with pytest.raises(SystemExit, match="not empty"):
+    with pytest.raises(SystemExit, match="pass --overwrite"):
         cli_main(["synth", "--out", str(out), "--scenes", "1", "--no-progress"])
     with pytest.raises(SystemExit, match="boston-seaport"):
         cli_main(["synth", "--out", str(tmp_path / "x"), "--location", "paris"])

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 
@@ -12,8 +13,49 @@ def _image_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"image size must be WIDTHxHEIGHT, e.g. 800x450; got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be WIDTHxHEIGHT in pixels, e.g. 800x450; got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"must be WIDTHxHEIGHT with positive sides, e.g. 800x450; got {text!r}")
     return w, h
+
+
+def _int(low: int, high: int | None = None):
+    """argparse type: an integer in ``[low, high]`` (argparse prefixes the flag's name to the message)."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if v < low or (high is not None and v > high):
+            raise argparse.ArgumentTypeError(f"must be ≥ {low}, got {v}" if high is None
+                                             else f"must lie in [{low}, {high}], got {v}")
+        return v
+
+    return parse
+
+
+def _float(low: float, high: float | None = None, low_open: bool = False, high_open: bool = False):
+    """argparse type: a finite number in the interval ``low … high`` (open or closed ends)."""
+    if high is None:
+        want = f"be {'>' if low_open else '≥'} {low:g}"
+    else:
+        want = f"lie in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        bad_low = v <= low if low_open else v < low
+        bad_high = high is not None and (v >= high if high_open else v > high)
+        if bad_low or bad_high:
+            raise argparse.ArgumentTypeError(f"must {want}, got {v:g}")
+        return v
+
+    return parse
 
 
 def _add_synth(sub) -> None:
@@ -27,26 +69,31 @@ def _add_synth(sub) -> None:
         description="Generate a procedural town in genuine nuScenes format (tables, map expansion, CAM_FRONT "
                     "JPEGs) under Day, Night, Day&Rain and Night&Rain. A test and demo world, not real roads.",
     )
-    p.add_argument("--out", help="dataroot to write (refused if it exists and is not empty, unless --overwrite)")
-    p.add_argument("--scenes", type=int, default=d.scenes, help=f"number of ~20 s scenes (default {d.scenes})")
-    p.add_argument("--seed", type=int, default=d.seed, help=f"world seed (default {d.seed})")
+    p.add_argument("--out", help="dataroot to write: a new or empty folder, or an earlier `bev2pr synth` output "
+                                 "with --overwrite")
+    p.add_argument("--scenes", type=_int(1, 10_000), default=d.scenes,
+                   help=f"number of ~20 s scenes, 1 to 10000 (default {d.scenes})")
+    p.add_argument("--seed", type=_int(0), default=d.seed, help=f"world seed, ≥ 0 (default {d.seed})")
     p.add_argument("--image-size", type=_image_size, default=d.image_size, metavar="WxH",
                    help="CAM_FRONT image size (default 800x450)")
     p.add_argument("--location", default=d.location,
                    help=f"nuScenes map name, one of: {', '.join(LOCATIONS)} (default {d.location})")
     p.add_argument("--version", default=d.version, help=f"table folder name (default {d.version})")
-    p.add_argument("--frames", type=int, default=d.frames_per_scene, help="keyframes per scene (default 40 = 20 s)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    p.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    p.add_argument("--frames", type=_int(2, 2_000), default=d.frames_per_scene,
+                   help="keyframes per scene, 2 to 2000 (default 40 = 20 s)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out that an earlier `bev2pr synth` wrote (and an existing --preview)")
+    p.add_argument("--workers", type=_int(1, 256), default=None, help="render processes, 1 to 256 (default: the "
+                                                                      "cores, at most 8)")
     p.add_argument("--preview", metavar="PNG", help="also write a preview: one place in the four conditions "
                                                    "beside the top-down map")
-    p.add_argument("--preview-width", type=int, default=480, help="width of each preview tile (default 480)")
+    p.add_argument("--preview-width", type=_int(64, 2048), default=480, help="width of each preview tile (default 480)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_synth)
 
 
 def _run_synth(args: argparse.Namespace) -> int:
-    from bev2pr.synth.generate import WorldConfig, generate_world, render_preview
+    from bev2pr.synth.generate import WorldConfig, check_preview_path, generate_world, render_preview
 
     if not args.out and not args.preview:
         raise SystemExit("bev2pr synth: give --out DIR (the dataroot to write), --preview PNG, or both")
@@ -54,15 +101,24 @@ def _run_synth(args: argparse.Namespace) -> int:
                       version=args.version, frames_per_scene=args.frames)
     try:
         cfg.validate()
+        if args.preview:
+            check_preview_path(args.preview, args.overwrite)  # before minutes of rendering, not after
         if args.out:
             root = generate_world(args.out, cfg, overwrite=args.overwrite, workers=args.workers,
                                   progress=not args.no_progress)
             print(f"wrote {root} (version {cfg.version}, location {cfg.location}, {cfg.scenes} scenes)")
         if args.preview:
-            print(f"wrote {render_preview(args.preview, cfg, width=args.preview_width)}")
-    except (ValueError, FileExistsError) as err:
-        raise SystemExit(f"bev2pr synth: {err}") from None
+            print(f"wrote {render_preview(args.preview, cfg, width=args.preview_width, overwrite=args.overwrite)}")
+    except (ValueError, OSError) as err:
+        raise SystemExit(f"bev2pr synth: {_oserror(err)}") from None
     return 0
+
+
+def _oserror(err: Exception) -> str:
+    """One line for an error; OS errors say which path and why (``Permission denied: 'data/x'``)."""
+    if isinstance(err, OSError) and not isinstance(err, FileExistsError) and err.strerror:
+        return f"{err.strerror}: {err.filename}" if err.filename is not None else err.strerror
+    return str(err)
 
 
 def _add_index(sub) -> None:
@@ -79,33 +135,40 @@ def _add_index(sub) -> None:
     p.add_argument("--dataroot", required=True, help="nuScenes dataroot (real or `bev2pr synth` output)")
     p.add_argument("--version", default="v1.0-trainval", help="table folder (default v1.0-trainval)")
     p.add_argument("--out", required=True, help="folder for the index files")
-    p.add_argument("--dist", type=float, default=d.dist_m, help=f"positive distance threshold, m (default {d.dist_m})")
-    p.add_argument("--angle", type=float, default=d.angle_deg,
-                   help=f"positive view-angle threshold, degrees (default {d.angle_deg})")
-    p.add_argument("--ahead", type=float, default=d.ahead_m,
+    p.add_argument("--dist", type=_float(0, low_open=True), default=d.dist_m,
+                   help=f"positive distance threshold, m, > 0 (default {d.dist_m})")
+    p.add_argument("--angle", type=_float(0, 180, low_open=True), default=d.angle_deg,
+                   help=f"positive view-angle threshold, degrees in (0, 180] (default {d.angle_deg})")
+    p.add_argument("--ahead", type=_float(0), default=d.ahead_m,
                    help=f"image position ahead of the camera, m (default {d.ahead_m})")
-    p.add_argument("--seed", type=int, default=d.seed, help=f"split seed (default {d.seed})")
-    p.add_argument("--test-fraction", type=float, default=d.test_fraction,
-                   help=f"fraction of each condition's scenes in test (default {d.test_fraction})")
+    p.add_argument("--seed", type=_int(0), default=d.seed, help=f"split seed, ≥ 0 (default {d.seed})")
+    p.add_argument("--test-fraction", type=_float(0, 1, low_open=True, high_open=True), default=d.test_fraction,
+                   help=f"fraction of each condition's scenes in test, in (0, 1) (default {d.test_fraction})")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out that `bev2pr index` wrote")
+    p.add_argument("--strict-conditions", action="store_true",
+                   help="fail when a scene description names no condition (instead of reading it as Day and "
+                        "warning)")
     p.add_argument("--skip-image-check", action="store_true", help="do not check that every image file exists")
     p.set_defaults(func=_run_index)
 
 
 def _run_index(args: argparse.Namespace) -> int:
     from bev2pr.data.index import IndexConfig, build_index
-    from bev2pr.data.reading import DatasetError, read_front_camera
+    from bev2pr.data.reading import read_front_camera
+    from bev2pr.utils.io import check_output_dir
 
     cfg = IndexConfig(dist_m=args.dist, angle_deg=args.angle, ahead_m=args.ahead, seed=args.seed,
                       test_fraction=args.test_fraction)
     try:
         cfg.validate()
-        samples = read_front_camera(args.dataroot, args.version)
+        check_output_dir(args.out, "index", args.overwrite)  # before reading the whole dataroot
+        samples = read_front_camera(args.dataroot, args.version, strict_conditions=args.strict_conditions)
         if not args.skip_image_check:
             samples.check_images()
         index = build_index(samples, cfg)
-        out = index.save(args.out)
-    except (DatasetError, ValueError) as err:
-        raise SystemExit(f"bev2pr index: {err}") from None
+        out = index.save(args.out, overwrite=args.overwrite)
+    except (ValueError, OSError) as err:
+        raise SystemExit(f"bev2pr index: {_oserror(err)}") from None
     print(index.table2())
     print(f"wrote {out}/samples.csv, positives.csv, meta.json ({len(index)} samples, "
           f"{index.meta['positive_pairs']} positive pairs)")
@@ -122,7 +185,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return args.func(args)
+    from bev2pr.utils.io import terminate_as_exit
+
+    try:
+        with terminate_as_exit():  # SIGTERM runs the same cleanup as Ctrl-C
+            return args.func(args)
+    except KeyboardInterrupt:
+        print(f"bev2pr {args.command}: interrupted; nothing half-written was left behind", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -21,10 +21,12 @@ change to bev2pr: it declares an entry point in the group ``bev2pr.aggregators``
 
 and, once installed, ``create_aggregator("myagg", in_channels=320, out_dim=640)`` builds it.
 Entry points are imported lazily, on the first call to :func:`list_aggregators`,
-:func:`create_aggregator` or :func:`get_aggregator_class`. A plugin that fails to import is skipped
-with a warning naming the entry point and its exception; a plugin whose name is already taken (by
-a built-in or an earlier plugin) is skipped with a warning: built-ins always win, so an installed
-package can never silently change what ``"netvlad"`` means.
+:func:`create_aggregator` or :func:`get_aggregator_class`. A plugin that fails in any way (its import
+raises anything, ``SystemExit`` included, or it names no ``nn.Module`` class) is skipped with a warning
+naming the entry point, its package and the error; asking for it by name raises
+:class:`AggregatorNotFoundError` saying why, and :func:`plugin_errors` lists them. A plugin whose name
+is already taken (by a built-in or an earlier plugin) is skipped with a warning: built-ins always win,
+so an installed package can never silently change what ``"netvlad"`` means.
 
 Built-ins (paper §III-D): ``spoc``, ``netvlad``, ``gem``, ``convap``, ``eigenplaces``, ``mixvpr``.
 """
@@ -36,11 +38,13 @@ from bev2pr.aggregators.mixvpr import MixVPR
 from bev2pr.aggregators.netvlad import NetVLAD
 from bev2pr.aggregators.registry import (
     ENTRY_POINT_GROUP,
+    AggregatorNotFoundError,
     create_aggregator,
     get_aggregator_class,
     is_aggregator,
     list_aggregators,
     load_plugins,
+    plugin_errors,
     register_aggregator,
 )
 from bev2pr.aggregators.spoc import SPoC
@@ -58,6 +62,7 @@ PAPER_640: dict[str, dict] = {
 
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "AggregatorNotFoundError",
     "PAPER_640",
     "ConvAP",
     "EigenPlaces",
@@ -71,5 +76,6 @@ __all__ = [
     "is_aggregator",
     "list_aggregators",
     "load_plugins",
+    "plugin_errors",
     "register_aggregator",
 ]

@@ -1,6 +1,7 @@
 """Name → class registry of aggregators, with lazy discovery of entry-point plugins."""
 from __future__ import annotations
 
+import inspect
 import warnings
 from collections.abc import Callable
 from importlib.metadata import entry_points
@@ -15,7 +16,15 @@ T = TypeVar("T", bound=type[nn.Module])
 _BUILTINS: dict[str, type[nn.Module]] = {}
 _PLUGINS: dict[str, type[nn.Module]] = {}
 _PLUGIN_ORIGIN: dict[str, str] = {}
+_FAILED: dict[str, str] = {}  # name → why the plugin of that name is unavailable
 _plugins_loaded = False
+
+
+class AggregatorNotFoundError(KeyError):
+    """An aggregator name that is not available; the message says why and lists the valid names."""
+
+    def __str__(self) -> str:  # KeyError would quote the whole message
+        return str(self.args[0]) if self.args else ""
 
 
 def _normalise(name: str) -> str:
@@ -39,62 +48,104 @@ def register_aggregator(name: str) -> Callable[[T], T]:
     return decorator
 
 
+def _distribution(ep) -> str:
+    dist = getattr(ep, "dist", None)
+    name = getattr(dist, "name", None) if dist is not None else None
+    return f"package {name!r}" if name else "an unknown package"
+
+
 def load_plugins(reload: bool = False) -> dict[str, str]:
     """Import the aggregators declared in the ``bev2pr.aggregators`` entry point group.
 
     Called implicitly on first use of the registry; call it with ``reload=True`` after installing a
-    plugin into a running interpreter. Returns ``{name: "module:Class"}`` of the plugins loaded.
+    plugin into a running interpreter. A plugin that fails in any way — its import raises anything,
+    ``SystemExit`` included; it names no ``nn.Module`` class; its name is taken — is skipped with a
+    warning naming the entry point, its package and the error, and asking for it by name says why.
+    Loading always completes and is idempotent. Returns ``{name: "module:Class"}`` of the plugins loaded.
     """
     global _plugins_loaded
     if _plugins_loaded and not reload:
         return dict(_PLUGIN_ORIGIN)
-    _PLUGINS.clear()
-    _PLUGIN_ORIGIN.clear()
-    _plugins_loaded = True
-    for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+    plugins: dict[str, type[nn.Module]] = {}
+    origin: dict[str, str] = {}
+    failed: dict[str, str] = {}
+
+    def skip(key: str, text: str) -> None:
+        failed.setdefault(key, text)
+        warnings.warn(f"bev2pr aggregator {text}; it is skipped", RuntimeWarning, stacklevel=3)
+
+    try:
+        eps = sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name)
+    except Exception as exc:  # noqa: BLE001 - broken metadata of some installed package
+        warnings.warn(f"bev2pr could not list aggregator plugins ({type(exc).__name__}: {exc}); only built-ins "
+                      f"are available", RuntimeWarning, stacklevel=2)
+        eps = []
+    for ep in eps:
         key = _normalise(ep.name)
-        where = f"{ep.name} = {ep.value!r}"
+        where = f"plugin {ep.name!r} ({ep.name} = {ep.value!r}) from {_distribution(ep)}"
         if key in _BUILTINS:
-            warnings.warn(
-                f"bev2pr aggregator plugin {where} is skipped: {key!r} is a built-in aggregator name and "
-                f"built-ins take precedence; rename the entry point",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+            # Not recorded as failed: the name still means the built-in.
+            warnings.warn(f"bev2pr aggregator {where} is skipped: {key!r} is a built-in aggregator name and "
+                          f"built-ins take precedence; rename the entry point", RuntimeWarning, stacklevel=2)
             continue
-        if key in _PLUGINS:
-            warnings.warn(
-                f"bev2pr aggregator plugin {where} is skipped: {key!r} is already provided by "
-                f"{_PLUGIN_ORIGIN[key]!r}",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+        if key in plugins:
+            warnings.warn(f"bev2pr aggregator {where} is skipped: {key!r} is already provided by "
+                          f"{origin[key]!r}", RuntimeWarning, stacklevel=2)
             continue
         try:
             cls = ep.load()
-        except Exception as exc:  # noqa: BLE001 - any failure of third-party code must not break us
-            warnings.warn(
-                f"bev2pr aggregator plugin {where} failed to import and is skipped: "
-                f"{type(exc).__name__}: {exc}",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - third-party code must not break the registry
+            kind = "called sys.exit" if isinstance(exc, SystemExit) else type(exc).__name__
+            skip(key, f"{where} failed to import: {kind}: {exc}")
             continue
         if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
-            warnings.warn(
-                f"bev2pr aggregator plugin {where} is skipped: it points to {cls!r}, not a torch.nn.Module class",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+            skip(key, f"{where} points to {cls!r:.80}, not a torch.nn.Module class")
             continue
-        _PLUGINS[key] = cls
-        _PLUGIN_ORIGIN[key] = ep.value
+        plugins[key] = cls
+        origin[key] = ep.value
+    # Swap in the complete result at once: a failure above never leaves the registry half loaded.
+    _PLUGINS.clear()
+    _PLUGINS.update(plugins)
+    _PLUGIN_ORIGIN.clear()
+    _PLUGIN_ORIGIN.update(origin)
+    _FAILED.clear()
+    _FAILED.update({k: v for k, v in failed.items() if k not in plugins})
+    _plugins_loaded = True
     return dict(_PLUGIN_ORIGIN)
+
+
+def plugin_errors() -> dict[str, str]:
+    """``{name: why}`` of the declared plugins that could not be loaded."""
+    load_plugins()
+    return dict(_FAILED)
 
 
 def _all() -> dict[str, type[nn.Module]]:
     load_plugins()
     return {**_PLUGINS, **_BUILTINS}
+
+
+def _signature_mismatch(cls: type, in_channels: int, out_dim: int | None, kwargs: dict) -> bool:
+    """Whether ``cls(in_channels, out_dim=..., **kwargs)`` fails to bind to the constructor's signature."""
+    try:
+        inspect.signature(cls).bind(in_channels, out_dim=out_dim, **kwargs)
+    except TypeError:
+        return True
+    except ValueError:  # no signature available
+        return False
+    return False
+
+
+def _call_text(in_channels: int, out_dim: int | None, kwargs: dict) -> str:
+    return ", ".join([f"in_channels={in_channels}", f"out_dim={out_dim}", *(f"{k}={v!r}" for k, v in kwargs.items())])
+
+
+def _options(cls: type) -> str:
+    try:
+        params = list(inspect.signature(cls).parameters.values())
+    except ValueError:
+        return "unknown"
+    return ", ".join(str(p) for p in params) or "none"
 
 
 def list_aggregators() -> list[str]:
@@ -107,11 +158,21 @@ def is_aggregator(name: str) -> bool:
 
 
 def get_aggregator_class(name: str) -> type[nn.Module]:
-    """The class registered under ``name``; raises ``KeyError`` listing the valid names."""
+    """The class registered under ``name``.
+
+    Raises:
+        AggregatorNotFoundError: (a ``KeyError``) for an unknown name, or a plugin that failed to load,
+            saying why and listing the valid names.
+    """
+    if not isinstance(name, str):
+        raise TypeError(f"aggregator name must be a string, got {type(name).__name__} {name!r}")
     registry = _all()
     key = _normalise(name)
     if key not in registry:
-        raise KeyError(f"unknown aggregator {name!r}; available aggregators: {', '.join(sorted(registry))}")
+        valid = f"available aggregators: {', '.join(sorted(registry))}"
+        if key in _FAILED:
+            raise AggregatorNotFoundError(f"aggregator {_FAILED[key]}; {valid}")
+        raise AggregatorNotFoundError(f"unknown aggregator {name!r}; {valid}")
     return registry[key]
 
 
@@ -128,9 +189,16 @@ def create_aggregator(name: str, in_channels: int, out_dim: int | None = None, *
         A module mapping ``(B, C, H, W)`` to L2-normalised ``(B, D)``, with ``.out_dim == D``.
     """
     cls = get_aggregator_class(name)
-    if not isinstance(in_channels, int) or in_channels <= 0:
+    if isinstance(in_channels, bool) or not isinstance(in_channels, int) or in_channels <= 0:
         raise ValueError(f"in_channels must be a positive int, got {in_channels!r}")
-    module = cls(in_channels, out_dim=out_dim, **kwargs)
+    try:
+        module = cls(in_channels, out_dim=out_dim, **kwargs)
+    except TypeError as err:
+        if not _signature_mismatch(cls, in_channels, out_dim, kwargs):
+            raise
+        raise TypeError(f"aggregator {name!r} ({cls.__module__}.{cls.__qualname__}) does not accept "
+                        f"{_call_text(in_channels, out_dim, kwargs)}: {err}; its options: "
+                        f"{_options(cls)}") from None
     dim = getattr(module, "out_dim", None)
     if not isinstance(dim, int):
         raise TypeError(

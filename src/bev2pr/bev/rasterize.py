@@ -17,6 +17,7 @@ leftmost (y = +25 m).
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,14 +83,30 @@ def _polygons(geom) -> list[Polygon]:
     return []
 
 
+#: Bumped whenever :func:`rasterize_bev` draws differently: cached rasters of another version are not reused.
+RASTER_VERSION = 2
+
+
 @dataclass(frozen=True)
 class RasterConfig:
+    """How ground truth is drawn: the BEV grid and the width of line classes (m)."""
+
     grid: BEVGrid = BEVGrid()
     line_width_m: float = 0.5
 
-    def key(self) -> str:
+    def __post_init__(self) -> None:
         g = self.grid
-        text = f"{g.x_min},{g.x_max},{g.y_half},{g.resolution},{self.line_width_m},v2"
+        for name, v in (("line_width_m", self.line_width_m), ("grid.resolution", g.resolution),
+                        ("grid.y_half", g.y_half)):
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if not (np.isfinite(g.x_min) and np.isfinite(g.x_max) and g.x_max > g.x_min):
+            raise ValueError(f"grid.x_max must be finite and > grid.x_min, got x_min={g.x_min!r}, x_max={g.x_max!r}")
+
+    def key(self) -> str:
+        """Short hash of everything that changes the drawing: grid, line width, rasteriser version."""
+        g = self.grid
+        text = f"{g.x_min},{g.x_max},{g.y_half},{g.resolution},{self.line_width_m},v{RASTER_VERSION}"
         return hashlib.sha1(text.encode()).hexdigest()[:10]
 
 
@@ -146,8 +163,93 @@ def rasterize_bev(geometry: MapGeometry, rotation: np.ndarray, translation: np.n
     return out
 
 
+MAP_LAYERS = ("polygon", "line", "node", "canvas_edge", "lane_divider", "road_divider", "ped_crossing",
+              "road_segment", "lane")
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_map_geometry(dataroot: Path, location: str) -> MapGeometry:
+    """The :class:`MapGeometry` of ``maps/expansion/<location>.json`` through ``NuScenesMap``.
+
+    Raises one :class:`DatasetError` naming the file and what is wrong: missing, not JSON, a version
+    below 1.3, a layer missing, a reference to a node, line or polygon the file lacks.
+    """
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    from bev2pr.data.errors import DatasetError
+
+    path = map_expansion_path(dataroot, location)
+    if not path.is_file():
+        raise DatasetError(f"map expansion {path} is missing; nuScenes keeps it at "
+                           f"<dataroot>/maps/expansion/<location>.json (map expansion v1.3)")
+    try:
+        return MapGeometry(NuScenesMap(str(dataroot), location))
+    except Exception as err:  # noqa: BLE001 - the devkit raises anything from KeyError to bare Exception
+        problem = _map_problem(path)
+        if problem:
+            raise DatasetError(f"{path} {problem}") from None
+        raise DatasetError(f"nuscenes-devkit could not load the map {path}: {type(err).__name__}: {err}") from err
+
+
+def _map_problem(path: Path) -> str | None:
+    """What is wrong with a map expansion file, read directly (only called after the devkit failed)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except ValueError as err:
+        return f"is not valid JSON ({err}); was it cut short by an interrupted download? Download it again"
+    if not isinstance(data, dict):
+        return f"must hold a JSON object of map layers, found {type(data).__name__}"
+    version = data.get("version")
+    if not isinstance(version, str) or version < "1.3":
+        return f"has map version {version!r}; nuscenes-devkit needs the map expansion v1.3 (\"version\": \"1.3\")"
+    missing = [k for k in MAP_LAYERS if k not in data]
+    if missing:
+        return f"lacks the layer(s) {', '.join(missing)}; a v1.3 map expansion has them all"
+    dangling = _dangling_map_token(data)
+    if dangling:
+        return f"{dangling}; the map expansion is incomplete or of mixed versions, download it again"
+    return None
+
+
+def _dangling_map_token(data: dict) -> str | None:
+    """The first reference of the map expansion to a node, line or polygon that it lacks, described."""
+    try:
+        have = {k: {r["token"] for r in data[k]} for k in ("node", "line", "polygon")}
+        refs = [("polygon", r, "exterior_node_tokens", "node") for r in data["polygon"]]
+        refs += [("line", r, "node_tokens", "node") for r in data["line"]]
+        for layer in ("lane_divider", "road_divider"):
+            refs += [(layer, r, "line_token", "line") for r in data[layer]]
+        for layer in ("ped_crossing", "road_segment", "lane"):
+            refs += [(layer, r, "polygon_token", "polygon") for r in data[layer]]
+        for layer, rec, key, target in refs:
+            tokens = rec[key] if isinstance(rec[key], list) else [rec[key]]
+            for tok in tokens:
+                if tok not in have[target]:
+                    return (f"holds a {layer} record {rec.get('token')} whose field '{key}' names {target} "
+                            f"{tok!r}, which the file lacks")
+    except (KeyError, TypeError) as err:
+        return f"a record lacks the field {err}" if isinstance(err, KeyError) else f"a malformed record ({err})"
+    return None
+
+
+def map_expansion_path(dataroot: Path, location: str) -> Path:
+    return Path(dataroot) / "maps" / "expansion" / f"{location}.json"
+
+
 class BEVGroundTruth:
     """Ground truth rasters of a dataroot's samples, cached per sample as PNG (atomic writes).
+
+    The cache of a sample lives at ``cache_dir/bev_gt_<raster key>/<location>-<map hash>/<token>.png``:
+    the raster key covers the grid, the line width and :data:`RASTER_VERSION`; the map hash is the
+    sha256 of ``maps/expansion/<location>.json``; ``cache_dir`` itself is per tables hash (poses), see
+    ``FrontCameraSamples.cache_root``. A change to any of them is a cache miss, never a stale raster.
 
     Args:
         dataroot: the nuScenes dataroot (its ``maps/expansion`` is read through ``NuScenesMap``).
@@ -161,27 +263,43 @@ class BEVGroundTruth:
         self.config = config
         self.cache_dir = Path(cache_dir) / f"bev_gt_{config.key()}" if cache_dir is not None else None
         self._maps: dict[str, MapGeometry] = {}
+        self._map_keys: dict[str, str] = {}
+
+    def map_key(self, location: str) -> str:
+        """``<location>-<sha256[:12]>`` of the location's map expansion file (checked to exist)."""
+        if location not in self._map_keys:
+            from bev2pr.data.errors import DatasetError
+
+            path = map_expansion_path(self.dataroot, location)
+            if not path.is_file():
+                raise DatasetError(f"map expansion {path} is missing; nuScenes keeps it at "
+                                   f"<dataroot>/maps/expansion/<location>.json (map expansion v1.3)")
+            self._map_keys[location] = f"{location}-{file_sha256(path)[:12]}"
+        return self._map_keys[location]
+
+    def prepare(self, locations) -> None:
+        """Check and hash the map files of ``locations`` now (before worker processes copy this object)."""
+        for loc in sorted(set(locations)):
+            self.map_key(loc)
 
     def geometry(self, location: str) -> MapGeometry:
         if location not in self._maps:
-            from nuscenes.map_expansion.map_api import NuScenesMap
-
-            path = self.dataroot / "maps" / "expansion" / f"{location}.json"
-            if not path.is_file():
-                raise FileNotFoundError(f"map expansion {path} is missing; nuScenes keeps it at "
-                                        f"<dataroot>/maps/expansion/<location>.json (map expansion v1.3)")
-            self._maps[location] = MapGeometry(NuScenesMap(str(self.dataroot), location))
+            self._maps[location] = load_map_geometry(self.dataroot, location)
         return self._maps[location]
+
+    def cache_path(self, token: str, location: str) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        return self.cache_dir / self.map_key(location) / f"{token}.png"
 
     def __call__(self, token: str, location: str, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
         """``(3, H, W)`` uint8 raster of one sample (from the cache when present)."""
-        if self.cache_dir is not None:
-            path = self.cache_dir / f"{token}.png"
-            if path.is_file():
-                img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-                if img is not None:
-                    return (img[..., ::-1].transpose(2, 0, 1) > 127).astype(np.uint8)
+        path = self.cache_path(token, location)
+        if path is not None and path.is_file():
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is not None and img.shape[:2] == self.config.grid.shape:
+                return (img[..., ::-1].transpose(2, 0, 1) > 127).astype(np.uint8)
         bev = rasterize_bev(self.geometry(location), rotation, translation, self.config)
-        if self.cache_dir is not None:
+        if path is not None:
             write_image_atomic(path, (bev.transpose(1, 2, 0)[..., ::-1] * 255).astype(np.uint8))
         return bev

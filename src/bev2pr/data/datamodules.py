@@ -1,6 +1,7 @@
 """LightningDataModules: Stage I (BEV pre-training) and Stage II (VPR tuples + retrieval evaluation)."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import lightning as L
@@ -18,6 +19,12 @@ from bev2pr.data.datasets import (
 from bev2pr.data.index import IndexConfig, VPRIndex, build_index
 from bev2pr.data.reading import FrontCameraSamples, read_front_camera
 from bev2pr.data.transforms import ResizeCrop
+from bev2pr.utils.io import check_output_dir
+
+
+def _check_int(name: str, value, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
 
 
 class _NuScenesData(L.LightningDataModule):
@@ -29,6 +36,8 @@ class _NuScenesData(L.LightningDataModule):
                  dist_m: float = 10.0, angle_deg: float = 30.0, split_seed: int = 0,
                  test_fraction: float = 0.3) -> None:
         super().__init__()
+        _check_int("batch_size", batch_size, 1)
+        _check_int("num_workers", num_workers, 0)
         self.save_hyperparameters()
         self.dataroot, self.version = dataroot, version
         self.index_dir = index_dir
@@ -37,6 +46,7 @@ class _NuScenesData(L.LightningDataModule):
         self.cache_dir = cache_dir
         self.index_config = IndexConfig(dist_m=dist_m, angle_deg=angle_deg, seed=split_seed,
                                         test_fraction=test_fraction)
+        self.index_config.validate()
         self.samples: FrontCameraSamples | None = None
         self.index: VPRIndex | None = None
 
@@ -44,7 +54,10 @@ class _NuScenesData(L.LightningDataModule):
         """Load ``index_dir`` (checking its settings) or build the index, writing it there if given."""
         samples = self.samples or read_front_camera(self.dataroot, self.version)
         if self.index_dir is not None and (Path(self.index_dir) / "meta.json").is_file():
-            return VPRIndex.load(self.index_dir, expect=self.index_config, tables_sha256=samples.tables_sha256)
+            return VPRIndex.load(self.index_dir, expect=self.index_config, tables_sha256=samples.tables_sha256,
+                                 source=f"{samples.dataroot / samples.version}")
+        if self.index_dir is not None:
+            check_output_dir(self.index_dir, "index", flag="index_dir")  # before minutes of building
         index = build_index(samples, self.index_config)
         if self.index_dir is not None:
             index.save(self.index_dir)
@@ -81,6 +94,7 @@ class BEVPretrainDataModule(_NuScenesData):
         super().setup(stage)
         cache = self.samples.cache_root(self.cache_dir) if self.cache_dir is not None else None
         gt = BEVGroundTruth(self.dataroot, cache, self.raster)
+        gt.prepare(self.samples.location)  # a missing map fails here, not in a worker
         self.train_set = BEVPretrainDataset(self.index, self.index.rows(["train", "bev_only"]), self.images, gt,
                                             self.sample_of_row)
         self.val_set = BEVPretrainDataset(self.index, self.index.rows("test"), self.images, gt, self.sample_of_row)
@@ -107,6 +121,12 @@ class VPRDataModule(_NuScenesData):
     def __init__(self, *args, n_positives: int = 1, n_negatives: int = 6, eval_batch_size: int | None = None,
                  seed: int = 0, negative_min_dist_m: float = 0.0, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        _check_int("n_positives", n_positives, 1)
+        _check_int("n_negatives", n_negatives, 1)
+        if eval_batch_size is not None:
+            _check_int("eval_batch_size", eval_batch_size, 1)
+        if not (math.isfinite(negative_min_dist_m) and negative_min_dist_m >= 0):
+            raise ValueError(f"negative_min_dist_m must be a finite number ≥ 0, got {negative_min_dist_m!r}")
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m = negative_min_dist_m
         self.eval_batch_size = eval_batch_size

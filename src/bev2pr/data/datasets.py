@@ -1,8 +1,10 @@
 """Torch datasets over a VPR index: front-camera images, BEV pre-training samples, VPR tuples."""
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,7 +16,7 @@ from bev2pr.data.geometry import bev_from_camera
 from bev2pr.data.index import VPRIndex
 from bev2pr.data.reading import DatasetError, FrontCameraSamples
 from bev2pr.data.transforms import ResizeCrop, to_tensor
-from bev2pr.utils.io import write_image_atomic
+from bev2pr.utils.io import write_bytes_atomic
 
 NegativeSampler = Callable[[int, np.ndarray, int, np.random.Generator], np.ndarray]
 
@@ -24,48 +26,76 @@ def random_negatives(query: int, candidates: np.ndarray, count: int, rng: np.ran
     return rng.choice(candidates, size=count, replace=len(candidates) < count)
 
 
+#: Bumped whenever the cached image would differ (resize interpolation, encoding): old entries are not reused.
+IMAGE_CACHE_VERSION = 1
+CACHE_JPEG_QUALITY = 95
+
+
 class FrontCameraImages:
     """Loads, resizes and crops CAM_FRONT images, optionally through an on-disk cache of the result.
 
-    The cache holds the transformed uint8 image as JPEG (quality 95) under
-    ``cache_dir/<tables hash>/images_<W>x<H>_<crop>/<token>.jpg``, written atomically; with it an
-    epoch decodes 704×256 JPEGs instead of 1600×900 ones. With a cache every image is returned as
-    decoded from its cached JPEG, first epoch included, so results never depend on a warm cache.
+    The cache holds the transformed uint8 image as JPEG (quality 95) at
+    ``cache_dir/<tables hash>/images_<W>x<H>_<crop>_v<version>/<token>-<source>.jpg``, written
+    atomically, where ``<source>`` hashes the source file's size and modification time: a cached image
+    is reused only for the same tables, transform, cache version and source file. With it an epoch
+    decodes 704×256 JPEGs instead of 1600×900 ones. With a cache every image is returned as decoded
+    from its cached JPEG, first epoch included, so results never depend on a warm cache.
     """
 
     def __init__(self, samples: FrontCameraSamples, transform: ResizeCrop = ResizeCrop(),
                  cache_dir: str | os.PathLike | None = None) -> None:
         self.samples = samples
         self.transform = transform
-        tag = f"images_{transform.size[0]}x{transform.size[1]}_{transform.crop_bottom}"
+        tag = f"images_{transform.size[0]}x{transform.size[1]}_{transform.crop_bottom}_v{IMAGE_CACHE_VERSION}"
         self.cache_dir = samples.cache_root(cache_dir) / tag if cache_dir is not None else None
+
+    def cache_path(self, i: int) -> Path | None:
+        """Where sample ``i``'s transformed image is cached (``None`` without a cache or a source file)."""
+        if self.cache_dir is None:
+            return None
+        try:
+            st = self.samples.image_path(i).stat()
+        except OSError:
+            return None
+        source = hashlib.sha1(f"{st.st_size}:{st.st_mtime_ns}".encode()).hexdigest()[:10]
+        return self.cache_dir / f"{self.samples.token[i]}-{source}.jpg"
 
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(H, W, 3)`` uint8 RGB transformed image of sample ``i``, ``post_rot``, ``post_tran``."""
         s = self.samples
         post_rot, post_tran = self.transform.matrices(int(s.width[i]), int(s.height[i]))
-        if self.cache_dir is not None:
-            path = self.cache_dir / f"{s.token[i]}.jpg"
-            if path.is_file():
-                img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-                if img is not None:
-                    return img[..., ::-1], post_rot, post_tran
+        path = self.cache_path(i)
+        if path is not None and path.is_file():
+            img = _read_whole_jpeg(path)
+            if img is not None and img.shape[:2] == self.transform.size[::-1]:
+                return img[..., ::-1], post_rot, post_tran
         src = s.image_path(i)
         img = cv2.imread(str(src), cv2.IMREAD_COLOR)
         if img is None:
-            raise DatasetError(f"cannot read image {src} (sample_data {s.token[i]})")
+            raise DatasetError(f"cannot read image {src} (sample_data {s.token[i]}): missing or not an image file")
         if img.shape[1] != s.width[i] or img.shape[0] != s.height[i]:
             raise DatasetError(f"{src} is {img.shape[1]}x{img.shape[0]} but sample_data says "
                                f"{s.width[i]}x{s.height[i]}")
         out, post_rot, post_tran = self.transform(img[..., ::-1])
-        if self.cache_dir is not None:
-            ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]  # what every later epoch will read
-            write_image_atomic(self.cache_dir / f"{s.token[i]}.jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+        if path is not None:
+            ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, CACHE_JPEG_QUALITY])
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]  # exactly what every later epoch will read
+            write_bytes_atomic(path, buf.tobytes())
         return out, post_rot, post_tran
 
     def tensor(self, i: int) -> torch.Tensor:
         return to_tensor(self.load(i)[0])
+
+
+def _read_whole_jpeg(path: Path) -> np.ndarray | None:
+    """A cached JPEG as BGR, or None when it is unreadable or cut short (no end-of-image marker)."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    if not data.endswith(b"\xff\xd9"):
+        return None  # libjpeg would decode the missing part as grey, with only a note on stderr
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
 
 
 def align(samples: FrontCameraSamples, index: VPRIndex) -> np.ndarray:

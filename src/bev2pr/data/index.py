@@ -14,8 +14,10 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -26,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from bev2pr.data.geometry import camera_heading, image_position
 from bev2pr.data.reading import CONDITIONS, DatasetError, FrontCameraSamples
-from bev2pr.utils.io import atomic_directory
+from bev2pr.utils.io import atomic_output_dir
 
 DIFFICULTIES = ("easy", "semi_hard", "hard")
 SPLITS = ("train", "test", "bev_only")
@@ -95,10 +97,16 @@ class IndexConfig:
     test_fraction: float = 0.3
 
     def validate(self) -> None:
-        if not (self.dist_m > 0 and 0 < self.angle_deg <= 180 and self.ahead_m >= 0):
-            raise ValueError(f"invalid thresholds {self}: need dist_m > 0, 0 < angle_deg ≤ 180, ahead_m ≥ 0")
-        if not 0 < self.test_fraction < 1:
-            raise ValueError(f"test_fraction must lie in (0, 1), got {self.test_fraction}")
+        """Raise ``ValueError`` naming the first invalid field and its valid range."""
+        checks = (("dist_m", lambda v: v > 0, "> 0"), ("angle_deg", lambda v: 0 < v <= 180, "in (0, 180]"),
+                  ("ahead_m", lambda v: v >= 0, "≥ 0"), ("test_fraction", lambda v: 0 < v < 1, "in (0, 1)"))
+        for name, ok, want in checks:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) \
+                    or not ok(v):
+                raise ValueError(f"{name} must be a finite number {want}, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
 
 
 def scene_graph(pairs: np.ndarray, scene_ids: np.ndarray, n_scenes: int) -> np.ndarray:
@@ -207,18 +215,13 @@ class VPRIndex:
         return inv.astype(np.int64)
 
     # --- persistence -----------------------------------------------------------------------------------
-    def save(self, out: str | os.PathLike) -> Path:
+    def save(self, out: str | os.PathLike, overwrite: bool = False) -> Path:
         """Write ``samples.csv``, ``positives.csv`` and ``meta.json`` as one folder, atomically.
 
-        The three files are written into a temporary sibling folder that then replaces ``out`` in one
-        rename, so readers never see files of two builds. ``out`` must be absent, empty or an index folder.
+        The files are written into a hidden sibling folder that then replaces ``out`` in one rename, so
+        readers never see files of two builds. ``out`` must be absent or empty, or — with ``overwrite`` —
+        an earlier output of ``bev2pr index`` (see :func:`bev2pr.utils.io.atomic_output_dir`).
         """
-        out = Path(out)
-        if out.exists():
-            foreign = sorted(p.name for p in out.iterdir() if p.name not in INDEX_FILES)
-            if foreign:
-                raise DatasetError(f"{out} holds other files ({', '.join(foreign[:3])}…); an index folder holds only "
-                                   f"{', '.join(INDEX_FILES)}: choose an empty or new folder")
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(SAMPLE_COLUMNS)
@@ -232,54 +235,63 @@ class VPRIndex:
         tok = self.tokens
         for q, p in self.positives:
             w.writerow((tok[q], tok[p]))
-        with atomic_directory(out) as tmp:
+        with atomic_output_dir(out, "index", overwrite) as tmp:
             (tmp / "samples.csv").write_text(samples_csv)
             (tmp / "positives.csv").write_text(buf.getvalue())
             (tmp / "meta.json").write_text(json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
-        return out
+        return Path(out)
 
     @classmethod
     def load(cls, path: str | os.PathLike, expect: IndexConfig | None = None,
-             tables_sha256: str | None = None) -> VPRIndex:
+             tables_sha256: str | None = None, source: str | None = None) -> VPRIndex:
         """Load an index folder.
 
         Args:
             expect: raise if the index was built with other thresholds or split options.
             tables_sha256: raise if the index was built from other tables (see ``FrontCameraSamples``).
+            source: the table folder ``tables_sha256`` was read from, for the message.
+
+        Raises:
+            DatasetError: naming the file, the line and the field, for a missing, truncated or edited index.
         """
         path = Path(path)
+        rebuild = f"rebuild it with `bev2pr index --out {path} --overwrite`"
+        if not path.is_dir():
+            raise DatasetError(f"index folder {path} does not exist; build it with `bev2pr index --out {path}`")
         for name in INDEX_FILES:
             if not (path / name).is_file():
                 raise DatasetError(f"index folder {path} lacks {name}; build it with `bev2pr index --out {path}`")
-        meta = json.loads((path / "meta.json").read_text())
-        config = IndexConfig(**meta["config"])
+        meta = _load_meta(path / "meta.json", rebuild)
+        config = meta["config"]
         if expect is not None and expect != config:
             diff = {k: (v, getattr(expect, k)) for k, v in asdict(config).items() if getattr(expect, k) != v}
             pretty = ", ".join(f"{k}: index has {a}, asked {b}" for k, (a, b) in diff.items())
             raise DatasetError(f"index {path} was built with other settings ({pretty}); rebuild it or ask for "
                                f"the index's settings")
         if tables_sha256 is not None and meta.get("tables_sha256") != tables_sha256:
-            raise DatasetError(f"index {path} was built from other tables than {meta.get('dataroot')}/"
-                               f"{meta.get('version')} holds now (their sha256 differs); rebuild it")
-        with open(path / "samples.csv", newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader)
-            data = list(reader)
-        missing = [c for c in SAMPLE_COLUMNS if c not in header]
-        if missing:
-            raise DatasetError(f"{path / 'samples.csv'} lacks the column(s) {', '.join(missing)}")
-        raw = {h: np.array([r[k] for r in data]) for k, h in enumerate(header)}
-        columns = {c: _parse(c, raw[c]) for c in SAMPLE_COLUMNS}
+            built = f"{meta.get('dataroot')}/{meta.get('version')}"
+            now = source or "the tables given"
+            raise DatasetError(f"index {path} was built from the tables of {built} (sha256 "
+                               f"{str(meta.get('tables_sha256'))[:12]}), not from those of {now} (sha256 "
+                               f"{tables_sha256[:12]}): another dataroot, or tables changed since; {rebuild}")
+        columns = _load_samples(path / "samples.csv", rebuild)
         row_of = {t: i for i, t in enumerate(columns["sample_data_token"])}
+        pos = []
         with open(path / "positives.csv", newline="") as f:
             reader = csv.reader(f)
-            next(reader)
-            try:
-                pos = np.array([(row_of[q], row_of[p]) for q, p in reader], dtype=np.int64).reshape(-1, 2)
-            except KeyError as err:
-                raise DatasetError(f"{path / 'positives.csv'} names sample {err.args[0]} that samples.csv lacks: "
-                                   f"the files are of different builds; rebuild the index") from None
-        return cls(config, columns, pos, meta)
+            if next(reader, None) != ["query_token", "positive_token"]:
+                raise DatasetError(f"{path / 'positives.csv'}: line 1 must be the header "
+                                   f"'query_token,positive_token'; {rebuild}")
+            for line, rec in enumerate(reader, start=2):
+                if len(rec) != 2:
+                    raise DatasetError(f"{path / 'positives.csv'}: line {line} has {len(rec)} fields, expected 2 "
+                                       f"(query_token, positive_token); {rebuild}")
+                missing = [t for t in rec if t not in row_of]
+                if missing:
+                    raise DatasetError(f"{path / 'positives.csv'}: line {line} names sample {missing[0]} that "
+                                       f"samples.csv lacks: the files are of different builds; {rebuild}")
+                pos.append((row_of[rec[0]], row_of[rec[1]]))
+        return cls(config, columns, np.array(pos, dtype=np.int64).reshape(-1, 2), meta)
 
     def table2(self) -> str:
         """The paper's Table 2 for this index: per split, samples per condition and per difficulty."""
@@ -304,12 +316,81 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def _parse(name: str, values: np.ndarray) -> np.ndarray:
-    if name in ("timestamp", "width", "height"):
-        return values.astype(np.int64)
-    if name in ("x", "y", "heading_deg", "cam_x", "cam_y"):
-        return values.astype(np.float64)
-    return values.astype(str)
+INT_COLUMNS = ("timestamp", "width", "height")
+FLOAT_COLUMNS = ("x", "y", "heading_deg", "cam_x", "cam_y")
+ALLOWED_VALUES = {"condition": CONDITIONS, "split": SPLITS, "difficulty": (*DIFFICULTIES, "none")}
+
+
+def _load_meta(path: Path, rebuild: str) -> dict:
+    """``meta.json`` with its ``config`` parsed into an :class:`IndexConfig` (one clear error otherwise)."""
+    try:
+        meta = json.loads(path.read_text())
+    except ValueError as err:
+        raise DatasetError(f"{path} is not valid JSON ({err}); was it cut short? {rebuild}") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+        raise DatasetError(f"{path} must be a JSON object with a 'config' object (the index settings); {rebuild}")
+    fields = {f.name for f in dataclasses.fields(IndexConfig)}
+    raw = meta["config"]
+    if set(raw) != fields:
+        missing, extra = sorted(fields - set(raw)), sorted(set(raw) - fields)
+        raise DatasetError(f"{path}: 'config' must hold exactly {', '.join(sorted(fields))}"
+                           + (f"; missing {', '.join(missing)}" if missing else "")
+                           + (f"; unknown {', '.join(extra)}" if extra else "") + f"; {rebuild}")
+    config = IndexConfig(**raw)
+    try:
+        config.validate()
+    except ValueError as err:
+        raise DatasetError(f"{path}: 'config' is invalid: {err}; {rebuild}") from None
+    return {**meta, "config": config}
+
+
+def _load_samples(path: Path, rebuild: str) -> dict[str, np.ndarray]:
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, [])
+        missing = [c for c in SAMPLE_COLUMNS if c not in header]
+        if missing:
+            raise DatasetError(f"{path} lacks the column(s) {', '.join(missing)}; {rebuild}")
+        data = []
+        for line, rec in enumerate(reader, start=2):
+            if len(rec) != len(header):
+                raise DatasetError(f"{path}: line {line} has {len(rec)} fields, the header {len(header)}; {rebuild}")
+            data.append(rec)
+    if not data:
+        raise DatasetError(f"{path} holds no samples; {rebuild}")
+    col = {h: k for k, h in enumerate(header)}
+    columns = {}
+    for c in SAMPLE_COLUMNS:
+        values = [r[col[c]] for r in data]
+        kind = int if c in INT_COLUMNS else float if c in FLOAT_COLUMNS else str
+        if kind is str:
+            arr = np.array(values).astype(str)
+            bad = ~np.isin(arr, ALLOWED_VALUES[c]) if c in ALLOWED_VALUES else np.zeros(len(arr), bool)
+            want = f"one of {', '.join(ALLOWED_VALUES.get(c, ()))}"
+        else:
+            arr, bad = _numbers(values, kind)
+            want = "an integer" if kind is int else "a finite number"
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise DatasetError(f"{path}: line {k + 2}, column {c} is {values[k]!r}, expected {want}; {rebuild}")
+        columns[c] = arr
+    tokens, counts = np.unique(columns["sample_data_token"], return_counts=True)
+    if (counts > 1).any():
+        raise DatasetError(f"{path}: sample {tokens[counts > 1][0]} appears {counts.max()} times; {rebuild}")
+    return columns
+
+
+def _numbers(values: list[str], kind: type) -> tuple[np.ndarray, np.ndarray]:
+    """Parse strings as ``kind``; returns the array and a mask of the values that are not valid ``kind``."""
+    out = np.zeros(len(values), np.int64 if kind is int else np.float64)
+    bad = np.zeros(len(values), bool)
+    for k, v in enumerate(values):
+        try:
+            out[k] = kind(v)
+            bad[k] = kind is float and not math.isfinite(out[k])
+        except (ValueError, OverflowError):
+            bad[k] = True
+    return out, bad
 
 
 def build_index_arrays(scene: np.ndarray, location: np.ndarray, condition: np.ndarray, cam_xy: np.ndarray,

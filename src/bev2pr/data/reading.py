@@ -7,37 +7,72 @@ from the CAM_FRONT ``sample_data``'s own ``ego_pose`` and ``calibrated_sensor``.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pyquaternion import Quaternion
 
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
-          "scene", "sample", "sample_data", "sample_annotation", "map")
+from bev2pr.data.errors import DatasetError
+from bev2pr.data.tables import INT, STR, TABLES, TableReader, load_nuscenes, load_table, vector
+
 CONDITIONS = ("day", "night", "day_rain", "night_rain")
 CHANNEL = "CAM_FRONT"
 HASHED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log")
 
+# The words that set a scene's condition (case-insensitive, whole words). nuScenes names night and rain
+# in the description and leaves day and dry unsaid, so a description without any of them reads as Day.
+_NIGHT = re.compile(r"\b(?:night|night-?time)\b")
+_DAY = re.compile(r"\b(?:day|daytime|daylight)\b")
+_RAIN = re.compile(r"\brain(?:y|ing|fall)?\b")
+_NO_RAIN = re.compile(r"\b(?:no|not|without)\s+rain(?:y|ing|fall)?\b")
 
-class DatasetError(ValueError):
-    """A dataroot, table, image or index that is not what bev2pr needs; the message says what is expected."""
+
+class ConditionWarning(UserWarning):
+    """Scene descriptions that name no condition and are read as Day (dry)."""
 
 
 def condition_from_description(description: str) -> str:
-    """``day`` / ``night`` / ``day_rain`` / ``night_rain`` from the words *night* and *rain* (case-insensitive)."""
+    """``day`` / ``night`` / ``day_rain`` / ``night_rain`` from a scene description.
+
+    *Night* (or *nighttime*) makes it night, *rain* (*rainy*, *raining*, *rainfall*) makes it rain
+    unless negated (*no rain*, *not raining*, *without rain*), all case-insensitive whole words;
+    anything else is day and dry, as nuScenes leaves them unsaid.
+    """
     d = description.lower()
-    night = re.search(r"\bnight\b", d) is not None
-    rain = re.search(r"\brain\w*\b", d) is not None
-    return ("night" if night else "day") + ("_rain" if rain else "")
+    rain = _RAIN.search(_NO_RAIN.sub(" ", d)) is not None
+    return ("night" if _NIGHT.search(d) else "day") + ("_rain" if rain else "")
+
+
+def names_condition(description: str) -> bool:
+    """Whether the description holds any condition word (night, day, rain and their variants)."""
+    d = description.lower()
+    return bool(_NIGHT.search(d) or _DAY.search(d) or _RAIN.search(d))
+
+
+def report_implicit_conditions(scenes: list[tuple[str, str]], where: str, strict: bool = False) -> None:
+    """Warn (or, with ``strict``, raise) about ``(name, description)`` pairs that name no condition."""
+    silent = [(n, d) for n, d in scenes if not names_condition(d)]
+    if not silent:
+        return
+    names = ", ".join(n for n, _ in silent[:3]) + (", …" if len(silent) > 3 else "")
+    text = (f"{len(silent)} of {len(scenes)} scenes in {where} name no condition in their description and are "
+            f"read as Day (nuScenes leaves day and dry unsaid): {names}")
+    if strict:
+        raise DatasetError(text + "; without strict conditions (--strict-conditions) they are accepted")
+    warnings.warn(text + "; --strict-conditions (strict_conditions=True) makes this an error",
+                  ConditionWarning, stacklevel=3)
 
 
 def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
     """Raise one :class:`DatasetError` naming the missing path unless ``dataroot/version`` holds all 13 tables."""
     root = Path(dataroot)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"nuScenes dataroot {root} is a file; expected a folder holding '{version}/' (the tables), "
+                           f"'samples/' and 'maps/'")
     if not root.is_dir():
         raise DatasetError(f"nuScenes dataroot {root} does not exist; expected a folder holding '{version}/' "
                            f"(the tables), 'samples/' and 'maps/'")
@@ -50,12 +85,9 @@ def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
     if missing:
         raise DatasetError(f"{tdir} lacks the table(s) {', '.join(f'{m}.json' for m in missing)}; a nuScenes "
                            f"version folder holds all 13: {', '.join(TABLES)}")
-    try:
-        maps = json.loads((tdir / "map.json").read_text())
-    except json.JSONDecodeError as err:
-        raise DatasetError(f"{tdir / 'map.json'} is not valid JSON: {err}") from None
-    for rec in maps:
-        png = root / rec.get("filename", "")
+    reader = TableReader(tdir, lambda t, tok: None)
+    for rec in load_table(tdir / "map.json"):
+        png = root / reader.field("map", rec, "filename", STR)
         if not png.is_file():
             raise DatasetError(f"map raster {png} (named in {tdir / 'map.json'}) is missing; nuScenes ships it "
                                f"under <dataroot>/maps/ and nuscenes-devkit needs it to load")
@@ -111,48 +143,84 @@ def tables_hash(dataroot: Path, version: str) -> str:
     return h.hexdigest()
 
 
-def read_front_camera(dataroot: str | os.PathLike, version: str, nusc=None) -> FrontCameraSamples:
+def _matrix_3x3(v) -> bool:
+    return isinstance(v, list) and len(v) == 3 and all(vector(3)[0](r) for r in v) and v[0][0] > 0 and v[1][1] > 0
+
+
+INTRINSICS = (_matrix_3x3, "a 3x3 matrix of numbers with positive focal lengths")
+POSITIVE_INT = (lambda v: INT[0](v) and v > 0, "a positive integer")
+QUATERNION = (lambda v: vector(4)[0](v) and sum(x * x for x in v) > 1e-12, "a non-zero quaternion [w, x, y, z]")
+
+
+def read_front_camera(dataroot: str | os.PathLike, version: str, nusc=None,
+                      strict_conditions: bool = False) -> FrontCameraSamples:
     """Read the CAM_FRONT keyframes of ``dataroot/version`` with nuscenes-devkit.
 
     Args:
         dataroot: the nuScenes dataroot (real or synthetic).
         version: the table folder, e.g. ``v1.0-trainval`` or ``v1.0-mini``.
         nusc: an already loaded ``nuscenes.nuscenes.NuScenes`` of the same dataroot (saves loading twice).
+        strict_conditions: raise, instead of warning (:class:`ConditionWarning`), when a scene
+            description names no condition (see :func:`condition_from_description`).
+
+    Raises:
+        DatasetError: a missing or broken dataroot, naming the file, the record and the field.
     """
     root = check_dataroot(dataroot, version)
     if nusc is None:
-        from nuscenes.nuscenes import NuScenes
-
-        nusc = NuScenes(version=version, dataroot=str(root), verbose=False)
+        nusc = load_nuscenes(root, version)
+    tab = TableReader(root / version, nusc.get)
     rows: dict[str, list] = {k: [] for k in ("token", "sample_token", "scene", "location", "timestamp", "condition",
                                              "image", "width", "height", "K", "R", "t")}
-    for scene in sorted(nusc.scene, key=lambda s: s["name"]):
-        log = nusc.get("log", scene["log_token"])
-        cond = condition_from_description(scene.get("description", ""))
-        tok = scene["first_sample_token"]
-        while tok:
-            sample = nusc.get("sample", tok)
-            sd_token = sample["data"].get(CHANNEL)
+    described = []
+    for scene in sorted(nusc.scene, key=lambda s: str(s.get("name", ""))):
+        name = tab.field("scene", scene, "name", STR)
+        log = tab.follow("scene", scene, "log_token", "log")
+        location = tab.field("log", log, "location", STR)
+        description = scene.get("description", "")
+        if not isinstance(description, str):
+            raise DatasetError(f"{tab.where('scene', scene)}: field 'description' is {description!r:.60}, "
+                               f"expected a string")
+        described.append((name, description))
+        cond = condition_from_description(description)
+        sample = tab.follow("scene", scene, "first_sample_token", "sample")
+        seen = set()
+        while True:
+            if sample["token"] in seen:
+                raise DatasetError(f"{tab.where('sample', sample)}: the 'next' chain of scene {name} comes back "
+                                   f"to this sample; a scene's samples must form a chain")
+            seen.add(sample["token"])
+            if sample.get("scene_token") != scene["token"]:
+                raise DatasetError(f"{tab.where('sample', sample)} is reached from scene {name} but its field "
+                                   f"'scene_token' names {sample.get('scene_token')!r}")
+            sd_token = sample.get("data", {}).get(CHANNEL)
             if sd_token is not None:
                 sd = nusc.get("sample_data", sd_token)
-                ep = nusc.get("ego_pose", sd["ego_pose_token"])
-                cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-                R_ego = Quaternion(ep["rotation"]).rotation_matrix
+                ep = tab.follow("sample_data", sd, "ego_pose_token", "ego_pose")
+                cs = tab.follow("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
+                R_ego = Quaternion(tab.field("ego_pose", ep, "rotation", QUATERNION)).rotation_matrix
+                R_cam = Quaternion(tab.field("calibrated_sensor", cs, "rotation", QUATERNION)).rotation_matrix
                 rows["token"].append(sd_token)
-                rows["sample_token"].append(tok)
-                rows["scene"].append(scene["name"])
-                rows["location"].append(log["location"])
-                rows["timestamp"].append(int(sd["timestamp"]))
+                rows["sample_token"].append(sample["token"])
+                rows["scene"].append(name)
+                rows["location"].append(location)
+                rows["timestamp"].append(int(tab.field("sample_data", sd, "timestamp", INT)))
                 rows["condition"].append(cond)
-                rows["image"].append(sd["filename"])
-                rows["width"].append(int(sd["width"]))
-                rows["height"].append(int(sd["height"]))
-                rows["K"].append(np.asarray(cs["camera_intrinsic"], dtype=np.float64))
-                rows["R"].append(R_ego @ Quaternion(cs["rotation"]).rotation_matrix)
-                rows["t"].append(np.asarray(ep["translation"]) + R_ego @ np.asarray(cs["translation"]))
-            tok = sample["next"]
+                rows["image"].append(tab.field("sample_data", sd, "filename", STR))
+                rows["width"].append(int(tab.field("sample_data", sd, "width", POSITIVE_INT)))
+                rows["height"].append(int(tab.field("sample_data", sd, "height", POSITIVE_INT)))
+                rows["K"].append(np.asarray(tab.field("calibrated_sensor", cs, "camera_intrinsic", INTRINSICS),
+                                            dtype=np.float64))
+                rows["R"].append(R_ego @ R_cam)
+                rows["t"].append(np.asarray(tab.field("ego_pose", ep, "translation", vector(3)))
+                                 + R_ego @ np.asarray(tab.field("calibrated_sensor", cs, "translation", vector(3))))
+            nxt = tab.field("sample", sample, "next", STR)
+            if not nxt:
+                break
+            sample = tab.follow("sample", sample, "next", "sample")
     if not rows["token"]:
         raise DatasetError(f"{root / version} has no {CHANNEL} keyframes")
+    report_implicit_conditions(described, str(root / version), strict_conditions)
     return FrontCameraSamples(
         dataroot=root, version=version,
         token=np.array(rows["token"]), sample_token=np.array(rows["sample_token"]),

@@ -29,6 +29,17 @@ class ResizeCrop:
     size: tuple[int, int] = (704, 256)
     crop_bottom: int = 0
 
+    def __post_init__(self) -> None:
+        size = tuple(self.size)
+        if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0
+                                     for v in size):
+            raise ValueError(f"image size must be (width, height) in positive pixels, e.g. (704, 256); got "
+                             f"{self.size!r}")
+        object.__setattr__(self, "size", (int(size[0]), int(size[1])))
+        if isinstance(self.crop_bottom, bool) or not isinstance(self.crop_bottom, (int, np.integer)) \
+                or self.crop_bottom < 0:
+            raise ValueError(f"crop_bottom must be an integer ≥ 0 (rows kept below the crop), got {self.crop_bottom!r}")
+
     def params(self, width: int, height: int) -> tuple[float, int, int, tuple[int, int]]:
         """``(scale, crop_x, crop_y, resized (w, h))`` for an input of ``width × height``."""
         out_w, out_h = self.size

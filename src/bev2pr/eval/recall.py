@@ -11,6 +11,7 @@ from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
 SUBSETS = ("easy", "semi_hard", "hard")
+CONDITIONS = ("day", "night", "day_rain", "night_rain")
 
 
 @dataclass
@@ -32,6 +33,26 @@ class RetrievalGroundTruth:
     difficulty: np.ndarray
     positives: np.ndarray
     condition: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.scene)
+        for name in ("split", "difficulty", "condition"):
+            v = getattr(self, name)
+            if v is not None and len(v) != n:
+                raise ValueError(f"RetrievalGroundTruth.{name} has {len(v)} entries but scene has {n}: one per sample")
+        for name, valid in (("difficulty", (*SUBSETS, "none")), ("condition", CONDITIONS)):
+            v = getattr(self, name)
+            if v is not None:
+                bad = sorted(set(np.asarray(v).astype(str)) - set(valid))
+                if bad:
+                    raise ValueError(f"RetrievalGroundTruth.{name} holds {', '.join(map(repr, bad[:3]))}; valid: "
+                                     f"{', '.join(valid)}")
+        pos = np.asarray(self.positives)
+        if pos.size and (pos.ndim != 2 or pos.shape[1] != 2 or not np.issubdtype(pos.dtype, np.integer)):
+            raise ValueError(f"RetrievalGroundTruth.positives must be (P, 2) integer sample ids, got {pos.dtype} "
+                             f"{pos.shape}")
+        if pos.size and (pos.min() < 0 or pos.max() >= n):
+            raise ValueError(f"RetrievalGroundTruth.positives name sample ids outside [0, {n})")
 
     @classmethod
     def from_index(cls, index) -> RetrievalGroundTruth:
@@ -83,9 +104,11 @@ class RecallAtK(Metric):
         if not hasattr(ground_truth, "scene"):
             ground_truth = RetrievalGroundTruth.from_index(ground_truth)
         self.gt = ground_truth
-        self.k = tuple(sorted({int(v) for v in k}))
-        if not self.k or self.k[0] < 1:
-            raise ValueError(f"k must be positive integers, got {k}")
+        ks = (k,) if isinstance(k, (int, np.integer)) else tuple(k)
+        if not ks or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1 for v in ks):
+            raise ValueError(f"k must be positive integers, e.g. (1, 5, 10); got {k!r}")
+        self.k = tuple(sorted({int(v) for v in ks}))
+        self._dim: int | None = None  # descriptor length, fixed by the first update
         n = len(ground_truth)
         pos = np.asarray(ground_truth.positives, dtype=np.int64).reshape(-1, 2)
         self._pos_codes = np.unique(pos[:, 0] * n + pos[:, 1])
@@ -93,13 +116,42 @@ class RecallAtK(Metric):
         self.add_state("ids", default=[], dist_reduce_fx="cat")
 
     def update(self, descriptors: Tensor, ids: Tensor) -> None:
+        """Collect ``(B, D)`` floating-point descriptors of the samples with integer ids ``(B,)``.
+
+        Raises:
+            TypeError: non-tensor input, descriptors that are not floating point, ids that are not integers.
+            ValueError: shapes that do not match, ids out of range, or any NaN / infinite descriptor value
+                (a diverged model or a broken checkpoint would otherwise give a meaningless recall).
+        """
+        if not isinstance(descriptors, Tensor) or not isinstance(ids, Tensor):
+            raise TypeError(f"update expects tensors, got {type(descriptors).__name__} and {type(ids).__name__}")
+        if not descriptors.is_floating_point():
+            raise TypeError(f"descriptors must be floating point, got {descriptors.dtype}")
+        if ids.is_floating_point() or ids.is_complex() or ids.dtype == torch.bool:
+            raise TypeError(f"ids must be an integer tensor (sample ids, e.g. batch['id']), got {ids.dtype}")
         if descriptors.ndim != 2 or ids.ndim != 1 or len(descriptors) != len(ids):
             raise ValueError(f"update expects descriptors (B, D) and ids (B,), got {tuple(descriptors.shape)} "
                              f"and {tuple(ids.shape)}")
+        if descriptors.shape[1] == 0 or (self._dim is not None and descriptors.shape[1] != self._dim):
+            raise ValueError(f"descriptors must keep one positive length D across updates; got D = "
+                             f"{descriptors.shape[1]}" + (f" after D = {self._dim}" if self._dim is not None else ""))
+        finite = torch.isfinite(descriptors)
+        if not bool(finite.all()):
+            bad_rows = (~finite).any(dim=1)
+            first = ids[bad_rows][:5].tolist()
+            raise ValueError(f"descriptors hold {int((~finite).sum())} NaN or infinite values in {int(bad_rows.sum())} "
+                             f"of {len(ids)} rows (sample ids {first}{'…' if int(bad_rows.sum()) > 5 else ''}); "
+                             f"recall of such descriptors is meaningless: check the model (diverged training? "
+                             f"a broken checkpoint?)")
         if len(ids) and (int(ids.min()) < 0 or int(ids.max()) >= len(self.gt)):
             raise ValueError(f"sample ids must lie in [0, {len(self.gt)}), got {int(ids.min())}..{int(ids.max())}")
+        self._dim = int(descriptors.shape[1])
         self.descriptors.append(descriptors.detach().float())
         self.ids.append(ids.detach().long())
+
+    def reset(self) -> None:
+        super().reset()
+        self._dim = None
 
     def compute(self) -> dict[str, Tensor]:
         if isinstance(self.ids, list) and not self.ids:  # after a DDP sync the state is one tensor

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import re
+import signal
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -27,10 +29,15 @@ from bev2pr.synth.nuscenes_format import (
 )
 from bev2pr.synth.render import CONDITIONS, Camera, Renderer
 from bev2pr.synth.world import Town, build_town
-from bev2pr.utils.io import atomic_directory, write_image_atomic
+from bev2pr.utils.io import atomic_output_dir, write_image_atomic
 
 SCENES_PER_LOG = 4
 JPEG_QUALITY = 90
+MAX_IMAGE_SIDE = 4096
+MAX_IMAGES = 500_000  # 15× the CAM_FRONT keyframes of nuScenes; more would not fit the job list in memory
+MAX_WORKERS = 256
+VERSION_NAME = re.compile(r"[A-Za-z0-9._-]+")
+RESERVED_FOLDERS = ("maps", "samples", "sweeps")  # the dataroot's other folders
 
 
 @dataclass(frozen=True)
@@ -46,15 +53,37 @@ class WorldConfig:
     frames_per_scene: int = 40
 
     def validate(self) -> None:
+        """Raise ``ValueError`` naming the first invalid field and what would be valid."""
         if self.location not in LOCATIONS:
             raise ValueError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
+        for name in ("scenes", "seed", "frames_per_scene"):
+            if not _is_int(getattr(self, name)):
+                raise ValueError(f"{name} must be an integer, got {getattr(self, name)!r}")
+        if not (len(self.image_size) == 2 and all(_is_int(v) for v in self.image_size)):
+            raise ValueError(f"image_size must be (width, height) in pixels, got {self.image_size!r}")
         w, h = self.image_size
-        if w < 64 or h < 36:
-            raise ValueError(f"image size {w}x{h} is too small; use at least 64x36 (WIDTHxHEIGHT)")
+        if w < 64 or h < 36 or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
+            raise ValueError(f"image size {w}x{h} is out of range; use 64x36 up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} "
+                             f"(WIDTHxHEIGHT; nuScenes is 1600x900)")
         if self.scenes < 1:
             raise ValueError(f"scenes must be ≥ 1, got {self.scenes}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be ≥ 0, got {self.seed}")
         if self.frames_per_scene < 2:
             raise ValueError(f"frames_per_scene must be ≥ 2, got {self.frames_per_scene}")
+        if self.scenes * self.frames_per_scene > MAX_IMAGES:
+            raise ValueError(f"{self.scenes} scenes × {self.frames_per_scene} frames = "
+                             f"{self.scenes * self.frames_per_scene:,} images is more than {MAX_IMAGES:,}; ask for "
+                             f"fewer scenes or frames")
+        if not (len(self.grid) == 2 and all(_is_int(v) and v >= 2 for v in self.grid)):
+            raise ValueError(f"grid must be two integers ≥ 2 (column and row streets), got {self.grid!r}")
+        if not VERSION_NAME.fullmatch(self.version) or self.version in (".", "..", *RESERVED_FOLDERS):
+            raise ValueError(f"version {self.version!r} is not a table folder name; use letters, digits, '.', '_' "
+                             f"and '-' (e.g. v1.0-trainval), not {', '.join(RESERVED_FOLDERS)}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
 
 def camera_for(ego_xy: np.ndarray, heading: np.ndarray, mount_R: np.ndarray, mount_t: np.ndarray,
@@ -80,16 +109,14 @@ def _render_job(job: tuple) -> None:
     path, cam, condition, seed, heading = job
     assert _RENDERER is not None
     rgb = _RENDERER.render(cam, condition, seed=seed, heading=heading)
-    if not write_image_atomic(Path(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
-        raise OSError(f"could not write {path}")
+    write_image_atomic(Path(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY], strict=True)
 
 
-def _prepare_out(out: Path, overwrite: bool) -> None:
-    if out.exists():
-        if not out.is_dir():
-            raise FileExistsError(f"--out {out} exists and is not a directory")
-        if any(out.iterdir()) and not overwrite:
-            raise FileExistsError(f"--out {out} exists and is not empty; pass --overwrite to replace it")
+def _worker_init() -> None:
+    # The parent handles Ctrl-C and SIGTERM (and then terminates the pool); workers just stop.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
 
 
 def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), overwrite: bool = False,
@@ -99,16 +126,23 @@ def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), 
     The dataroot holds ``<version>/*.json`` (all 13 tables), ``maps/<token>.png``,
     ``maps/expansion/<location>.json`` and ``samples/CAM_FRONT/*.jpg``, and loads unchanged with
     ``nuscenes.nuscenes.NuScenes(version, dataroot)`` and ``NuScenesMap(dataroot, location)``.
-    It is written into a temporary sibling folder and renamed into place when complete.
+    It is written into a hidden sibling folder and renamed into place when complete
+    (:func:`bev2pr.utils.io.atomic_output_dir`): an existing ``out`` is replaced only with
+    ``overwrite`` and only if it is an earlier ``bev2pr synth`` output; an interrupted run leaves
+    nothing behind.
 
     Returns the dataroot path.
+
+    Raises:
+        ValueError: an invalid ``config`` or ``workers``.
+        bev2pr.utils.io.OutputExistsError: ``out`` may not be written (the message says why).
     """
     config.validate()
-    out = Path(out).absolute()
-    _prepare_out(out, overwrite)
-    with atomic_directory(out) as tmp:
+    if workers is not None and (not _is_int(workers) or not 1 <= workers <= MAX_WORKERS):
+        raise ValueError(f"workers must be an integer from 1 to {MAX_WORKERS} (or None for all cores), got {workers!r}")
+    with atomic_output_dir(out, "synth", overwrite) as tmp:
         _write(tmp, config, workers, progress)
-    return out
+    return Path(out).absolute()
 
 
 def _town_and_drives(cfg: WorldConfig) -> tuple[Town, list[ScenePlan], bool]:
@@ -197,11 +231,11 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
 
     # Render.
     _RENDERER = Renderer(town)
-    n_workers = workers if workers is not None else min(os.cpu_count() or 1, 8)
+    n_workers = min(workers if workers is not None else min(os.cpu_count() or 1, 8), len(jobs))
     bar = tqdm(total=len(jobs), desc="bev2pr synth: rendering", unit="img", disable=not progress)
     try:
         if n_workers > 1 and "fork" in mp.get_all_start_methods():
-            with mp.get_context("fork").Pool(n_workers) as pool:
+            with mp.get_context("fork").Pool(n_workers, initializer=_worker_init) as pool:
                 for _ in pool.imap_unordered(_render_job, jobs, chunksize=4):
                     bar.update()
         else:
@@ -221,14 +255,30 @@ def _straightest_frame(plan: ScenePlan) -> int:
     return int(np.argmin(turn))
 
 
+def check_preview_path(out_png: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Raise unless ``out_png`` names a ``.png`` file that may be written (an existing one only with overwrite)."""
+    out_png = Path(out_png)
+    if out_png.suffix.lower() != ".png":
+        raise ValueError(f"--preview {out_png} must name a .png file")
+    if out_png.is_dir():
+        raise FileExistsError(f"--preview {out_png} is a folder; name a .png file")
+    if out_png.exists() and not overwrite:
+        raise FileExistsError(f"--preview {out_png} already exists; pass --overwrite to replace it")
+    return out_png
+
+
 def render_preview(out_png: str | os.PathLike, config: WorldConfig = WorldConfig(), scene: int = 0,
-                   frame: int | None = None, width: int = 480) -> Path:
+                   frame: int | None = None, width: int = 480, overwrite: bool = False) -> Path:
     """A PNG of one place under the four conditions beside the top-down map of the town.
 
     The place is frame ``frame`` of scene ``scene`` (default: its straightest stretch); the map shows
-    every scene's drive and the camera position (red) with its view direction.
+    every scene's drive and the camera position (red) with its view direction. An existing file is
+    replaced only with ``overwrite``.
     """
     config.validate()
+    out_png = check_preview_path(out_png, overwrite)
+    if not _is_int(width) or not 64 <= width <= MAX_IMAGE_SIDE // 2:
+        raise ValueError(f"preview width must be an integer from 64 to {MAX_IMAGE_SIDE // 2}, got {width!r}")
     town, plans, _ = _town_and_drives(config)
     plan = plans[scene % len(plans)]
     frame = _straightest_frame(plan) if frame is None else min(frame, len(plan.positions) - 1)
@@ -264,7 +314,5 @@ def render_preview(out_png: str | os.PathLike, config: WorldConfig = WorldConfig
     top = cv2.resize(top, (int(top.shape[1] * scale), grid.shape[0]), interpolation=cv2.INTER_AREA)
     cv2.putText(top, "town (north up)", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
     out = np.hstack([grid, top])
-    out_png = Path(out_png)
-    if not write_image_atomic(out_png, out):
-        raise OSError(f"could not write {out_png}")
+    write_image_atomic(out_png, out, strict=True)
     return out_png
