@@ -3,7 +3,7 @@
     python benchmarks/loading.py [--dataroot D --version V] [--workers 0 2] [--limit 200]
 
 Without ``--dataroot`` a small synthetic world at nuScenes' 1600×900 is generated first (a minute).
-Each sample is a CAM_FRONT JPEG decoded, resized and cropped to 704×256 and normalised, through a
+Each sample is a CAM_FRONT JPEG decoded, resized and cropped to 704×256 (uint8), through a
 DataLoader over the evaluation dataset; the cache stores the 704×256 result as JPEG.
 """
 from __future__ import annotations
@@ -43,14 +43,13 @@ def main() -> None:
         root = generate_world(tmp / "world", WorldConfig(scenes=5, frames_per_scene=40, image_size=(1600, 900)))
     samples = read_front_camera(root, args.version)
     rows = np.arange(min(args.limit, len(samples)))
-    ident = np.arange(len(samples))
     print(f"{len(rows)} samples of {samples.width[0]}x{samples.height[0]} → 704x256")
     print(f"{'workers':<9}{'no cache':>12}{'cache cold':>12}{'cache warm':>12}{'warm/none':>11}")
     for w in args.workers:
-        plain = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop()), ident), w)
+        plain = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop())), w)
         cache = tmp / f"cache{w}"
-        cold = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache), ident), w)
-        warm = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache), ident), w)
+        cold = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache)), w)
+        warm = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache)), w)
         print(f"{w:<9}{plain:>12.1f}{cold:>12.1f}{warm:>12.1f}{warm / plain:>11.2f}")
     print("(samples per second)")
 

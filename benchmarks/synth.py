@@ -12,7 +12,8 @@ import time
 
 import numpy as np
 
-from bev2pr.synth import CONDITIONS, Renderer, build_town, plan_scenes, scaled_intrinsics
+from bev2pr.protocol import CONDITIONS
+from bev2pr.synth import Renderer, build_town, plan_scenes, scaled_intrinsics
 from bev2pr.synth.generate import camera_for
 from bev2pr.synth.nuscenes_format import CAM_MOUNT, camera_mount_rotation
 

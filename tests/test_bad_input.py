@@ -19,14 +19,14 @@ import pytest
 import torch
 
 import bev2pr.aggregators as aggs
-from bev2pr.bev import BEVGroundTruth, RasterConfig
-from bev2pr.bev import rasterize as rasterize_mod
 from bev2pr.cli import main as cli_main
-from bev2pr.data import DatasetError, ResizeCrop, VPRIndex, condition_from_description, read_front_camera
+from bev2pr.data import BEVGroundTruth, DatasetError, IndexConfig, RasterConfig, ResizeCrop, VPRIndex, read_front_camera
 from bev2pr.data import datasets as datasets_mod
+from bev2pr.data import ground_truth as rasterize_mod
 from bev2pr.data.datasets import FrontCameraImages
-from bev2pr.data.reading import ConditionWarning, names_condition
+from bev2pr.data.reading import ConditionWarning
 from bev2pr.eval import RecallAtK, RetrievalGroundTruth
+from bev2pr.protocol import condition_from_description, names_condition
 from bev2pr.synth import WorldConfig, generate_world
 from bev2pr.utils.io import OUTPUT_MARKER, PARTIAL_MARKER, clean_leftovers
 
@@ -153,6 +153,24 @@ def test_preview_file_is_not_overwritten(tmp_path, capsys):
     assert "pass --overwrite" in run_cli(["synth", "--preview", str(png)], capsys)
     assert png.read_bytes() == b"my picture"
     assert "must name a .png" in run_cli(["synth", "--preview", str(tmp_path / "x.jpg")], capsys)
+    dangling = tmp_path / "link.png"
+    dangling.symlink_to(tmp_path / "nowhere.png")
+    assert "is a symbolic link" in run_cli(["synth", "--preview", str(dangling), "--overwrite"], capsys)
+    assert dangling.is_symlink()
+
+
+def test_out_below_a_file(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    msg = run_cli(["synth", "--out", str(tmp_path / "afile" / "w"), "--no-progress"], capsys)
+    assert f"{tmp_path / 'afile'} is a file, so no folder can be made below it" in msg
+
+
+def test_many_scenes_get_valid_dates(tmp_path):
+    """More than a month of logs: dates roll over instead of failing."""
+    cfg = WorldConfig(scenes=130, seed=1, image_size=(64, 36), frames_per_scene=2, grid=(2, 2))
+    root = generate_world(tmp_path / "w", cfg, progress=False, workers=2)
+    logs = json.loads((root / VERSION / "log.json").read_text())
+    assert len(logs) > 31 and len({r["date_captured"] for r in logs}) == len(logs)
 
 
 # --- interruptions ---------------------------------------------------------------------------------------
@@ -189,6 +207,8 @@ def test_signals_leave_nothing_behind(sig, to_group, rc, tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == rc, err
     assert "Traceback" not in err
+    said = "interrupted" if sig == signal.SIGINT else f"stopped by {signal.Signals(sig).name}"
+    assert f"bev2pr synth: {said}; nothing half-written was left behind" in err
     assert listing(tmp_path) == []
 
 
@@ -210,9 +230,10 @@ def test_leftovers_of_a_killed_run_are_removed_by_the_next(tmp_path):
     proc.communicate(timeout=60)
     time.sleep(0.2)
     assert partial.is_dir()
-    with pytest.warns(RuntimeWarning, match="left by an interrupted run"):
+    with pytest.warns(RuntimeWarning, match="left by an interrupted run") as caught:
         generate_world(tmp_path / "w", SMALL, progress=False, workers=1)
     assert listing(tmp_path) == ["w"]
+    assert caught[0].filename == __file__  # attributed to the caller, not to a line inside bev2pr
 
 
 def _dead_pid() -> int:
@@ -274,7 +295,7 @@ def _gt_call_counter(monkeypatch) -> dict:
 def _gt(root: Path, cache: Path, config: RasterConfig | None = None):
     config = config or RasterConfig()
     samples = read_front_camera(root, VERSION)
-    gt = BEVGroundTruth(root, samples.cache_root(cache), config)
+    gt = BEVGroundTruth(root, samples.cache_root(cache), config.grid(), config.line_width_m)
     return gt(samples.token[0], samples.location[0], samples.rotation[0], samples.translation[0])
 
 
@@ -360,6 +381,29 @@ def test_image_cache_misses_on_every_input(world_copy, tmp_path, monkeypatch):
     miss("tables")
 
 
+def test_map_edited_after_setup_never_poisons_the_cache(world_copy, tmp_path):
+    """Rasters are filed under the hash of the map bytes they were drawn from."""
+    samples = read_front_camera(world_copy, VERSION)
+    loc, args = samples.location[0], (samples.token[0], samples.location[0], samples.rotation[0],
+                                      samples.translation[0])
+    cache = samples.cache_root(tmp_path / "cache")
+    original = BEVGroundTruth(world_copy)(*args)
+    path = world_copy / "maps" / "expansion" / f"{loc}.json"
+    text = path.read_text()
+    gt = BEVGroundTruth(world_copy, cache)
+    gt.prepare([loc])  # hashed as it was
+    m = json.loads(text)
+    for node in m["node"]:
+        node["x"] += 3.0
+    path.write_text(json.dumps(m))  # edited after set-up, before the first raster
+    edited = gt(*args)
+    assert not np.array_equal(edited, original)
+    path.write_text(text)  # and back
+    again = BEVGroundTruth(world_copy, cache)
+    again.prepare([loc])
+    assert np.array_equal(again(*args), original)
+
+
 def test_truncated_cache_entry_is_not_served(world_copy, tmp_path):
     samples = read_front_camera(world_copy, VERSION)
     images = FrontCameraImages(samples, ResizeCrop((176, 64)), tmp_path / "cache")
@@ -441,8 +485,12 @@ TABLE_CASES = [
     ("ego_pose", _set("translation", [1.0, "x", 0.0]), r"ego_pose\.json: record {token}: field 'translation' .* "
                                                        r"expected a list of 3 numbers"),
     ("calibrated_sensor", _set("camera_intrinsic", [[0, 0, 0], [0, 1, 0], [0, 0, 1]]),
-     r"calibrated_sensor\.json: record {token}: field 'camera_intrinsic' .* positive focal lengths"),
+     r"calibrated_sensor\.json: record {token}: field 'camera_intrinsic' .* pinhole matrix .* with fx, fy > 0"),
     ("log", _drop("location"), r"log\.json: record {token} lacks the field 'location'"),
+    ("scene", _drop("description"), r"scene\.json: record {token} lacks the field 'description' \(a string\)"),
+    ("sample_data", _set("filename", "/etc/hostname"), r"sample_data\.json: record {token}: field 'filename' is "
+                                                       r"'/etc/hostname', expected a path relative to the dataroot"),
+    ("sample_data", _set("filename", "../../x.jpg"), r"field 'filename' is '\.\./\.\./x\.jpg', expected a path"),
 ]
 
 
@@ -522,12 +570,17 @@ def test_looping_sample_chain_is_an_error(tables):
      r"boston-seaport\.json holds a polygon record \w+ whose field 'exterior_node_tokens' names node '\w+', "
      r"which the file lacks"),
     (lambda path: path.write_text("[]"), r"must hold a JSON object of map layers, found list"),
-], ids=["truncated", "old-version", "missing-layer", "missing-file", "no-nodes", "a-list"])
+    (lambda path: (path.unlink(), path.mkdir()), r"map expansion .*boston-seaport\.json is a folder"),
+    (lambda path: path.write_text(json.dumps({**(m := json.loads(path.read_text())),
+                                              "lane_divider": [{k: v for k, v in r.items() if k != "line_token"}
+                                                               for r in m["lane_divider"]]})),
+     r"holds a lane_divider record \w+ without the field 'line_token'"),
+], ids=["truncated", "old-version", "missing-layer", "missing-file", "no-nodes", "a-list", "a-folder", "no-line"])
 def test_broken_map_expansion(change, pattern, world_copy):
     from bev2pr.data import BEVPretrainDataModule
 
     change(world_copy / "maps" / "expansion" / "boston-seaport.json")
-    dm = BEVPretrainDataModule(str(world_copy), image_size=(176, 64), num_workers=0, pin_memory=False)
+    dm = BEVPretrainDataModule(str(world_copy), transform=ResizeCrop((176, 64)), num_workers=0, pin_memory=False)
     with pytest.raises(DatasetError, match=pattern):
         dm.setup("fit")
         dm.train_set[0]
@@ -598,6 +651,9 @@ INDEX_FLAGS = [
     (["--test-fraction", "1.5"], "argument --test-fraction: must lie in (0, 1), got 1.5"),
     (["--test-fraction", "1"], "argument --test-fraction: must lie in (0, 1), got 1"),
     (["--seed", "-1"], "argument --seed: must be ≥ 0, got -1"),
+    (["--angle", "180.0001"], "argument --angle: must lie in (0, 180], got 180.0001"),
+    (["--version", ""], "version '' is not a table folder name"),
+    (["--version", "../tiny/v1.0-trainval"], "version '../tiny/v1.0-trainval' is not a table folder name"),
 ]
 
 
@@ -618,17 +674,31 @@ def test_index_flags(flags, message, tiny_root, tmp_path, capsys):
 @pytest.mark.parametrize("kwargs,message", [
     ({"batch_size": 0}, "batch_size must be an integer ≥ 1, got 0"),
     ({"num_workers": -1}, "num_workers must be an integer ≥ 0, got -1"),
-    ({"image_size": (0, 0)}, r"image size must be \(width, height\) in positive pixels"),
-    ({"crop_bottom": -3}, "crop_bottom must be an integer ≥ 0"),
-    ({"dist_m": float("inf")}, "dist_m must be a finite number > 0, got inf"),
+    ({"transform": lambda: ResizeCrop((0, 0))}, r"image size must be \(width, height\) in positive pixels"),
+    ({"transform": lambda: ResizeCrop((-16, 8))}, r"image size must be \(width, height\) in positive pixels"),
+    ({"transform": lambda: ResizeCrop(crop_bottom=-3)}, "crop_bottom must be an integer ≥ 0"),
+    ({"index": lambda: IndexConfig(dist_m=float("inf"))}, "dist_m must be a finite number > 0, got inf"),
     ({"n_negatives": 0}, "n_negatives must be an integer ≥ 1, got 0"),
     ({"negative_min_dist_m": float("nan")}, "negative_min_dist_m must be a finite number ≥ 0, got nan"),
+    ({"transform": lambda: ResizeCrop(704)}, r"image size must be \(width, height\)"),
 ])
 def test_datamodule_arguments(kwargs, message, tiny_root):
     from bev2pr.data import VPRDataModule
 
     with pytest.raises(ValueError, match=message):
-        VPRDataModule(str(tiny_root), **kwargs)
+        VPRDataModule(str(tiny_root), **{k: v() if callable(v) else v for k, v in kwargs.items()})
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"transform": ResizeCrop((176, 64), crop_bottom=1000)}, r"crop_bottom=1000 does not fit"),
+    ({"negative_min_dist_m": 1e6}, r"negative_min_dist_m = 1e\+06 m exceeds the \d+ m that the train split spans"),
+])
+def test_datamodule_settings_fail_at_setup(kwargs, message, tiny_root, tmp_path):
+    from bev2pr.data import VPRDataModule
+
+    dm = VPRDataModule(str(tiny_root), num_workers=0, **kwargs)
+    with pytest.raises(ValueError, match=message):
+        dm.setup("fit")
 
 
 def test_index_dir_that_is_not_an_index(tiny_root, tmp_path, monkeypatch):
@@ -646,6 +716,7 @@ def test_index_dir_that_is_not_an_index(tiny_root, tmp_path, monkeypatch):
 # --- the registry ----------------------------------------------------------------------------------------
 
 BAD_PLUGINS = {
+    "malformed": ("bad_value:Agg:extra!!", "x = 1\n", r"is not of the form 'module:Class'"),
     "exits": ("bad_exit:Agg", "import sys\nsys.exit('usage: tool [-h]')\n", r"called sys\.exit: usage: tool \[-h\]"),
     "raises": ("bad_raise:Agg", "raise RuntimeError('boom')\n", "RuntimeError: boom"),
     "missing": ("bad_missing:Nope", "x = 1\n", "AttributeError"),
@@ -695,16 +766,18 @@ def test_plugin_calling_sys_exit_on_first_use(fake_plugins, tmp_path):
 
 
 def test_interrupted_plugin_import_leaves_the_registry_whole(fake_plugins):
-    aggs.load_plugins(reload=True)
-    fake_plugins({"good": "ok_plugin:Agg", "zz_interrupt": "bad_kbd:Agg"},
+    """A KeyboardInterrupt while importing a plugin goes through, but the registry loads the others first and
+    remembers that one as failed: later calls work instead of raising the interrupt again and again."""
+    fake_plugins({"good": "ok_plugin:Agg", "zz_interrupt": "bad_kbd:Agg", "zzz_after": "ok_plugin:Agg"},
                  {"ok_plugin": "from torch import nn\nclass Agg(nn.Module):\n    out_dim = 1\n",
                   "bad_kbd": "raise KeyboardInterrupt\n"})
-    before = aggs.list_aggregators()
     with warnings.catch_warnings(), pytest.raises(KeyboardInterrupt):
         warnings.simplefilter("ignore")
         aggs.load_plugins(reload=True)
-    assert aggs.list_aggregators() == before  # the last complete registry, nothing half-loaded
-    assert isinstance(aggs.create_aggregator("gem", in_channels=8), aggs.GeM)
+    names = aggs.list_aggregators()  # no second interrupt
+    assert {"good", "zzz_after", "spoc"} <= set(names) and "zz_interrupt" not in names
+    with pytest.raises(KeyError, match="was interrupted while importing"):
+        aggs.create_aggregator("zz_interrupt", in_channels=8)
 
 
 def test_aggregator_options_checked():
@@ -715,6 +788,14 @@ def test_aggregator_options_checked():
         aggs.create_aggregator(None, in_channels=8)
     with pytest.raises(ValueError, match="in_channels must be a positive int"):
         aggs.create_aggregator("gem", in_channels=True)
+    with pytest.raises(ValueError, match="out_dim must be a positive int or None"):
+        aggs.create_aggregator("gem", in_channels=8, out_dim=2.5)
+    with pytest.raises(ValueError, match=r"GeM needs a finite p > 0"):
+        aggs.create_aggregator("gem", in_channels=8, p=float("nan"))
+    with pytest.raises(ValueError, match=r"EigenPlaces needs a finite p > 0"):
+        aggs.create_aggregator("eigenplaces", in_channels=8, p=0.0)
+    with pytest.raises(ValueError, match="NetVLAD num_clusters must be a positive integer, got 0"):
+        aggs.create_aggregator("netvlad", in_channels=8, num_clusters=0)
 
 
 def test_unknown_aggregator_message_is_unquoted():
@@ -768,6 +849,20 @@ def test_descriptor_length_and_k(metric):
             RecallAtK(metric.gt, k=k)
 
 
+def test_huge_k_is_recall_at_all(metric):
+    desc = torch.tensor([[0.0], [0.1], [5.0], [9.0]])
+    metric.update(desc, torch.arange(4))
+    out = RecallAtK(metric.gt, k=(1, 10 ** 9))
+    out.update(desc, torch.arange(4))
+    res = out.compute()
+    assert res["recall@1000000000"] == 100.0 and res["recall@1"] == 100.0
+
+
+def test_metric_needs_ground_truth():
+    with pytest.raises(TypeError, match="RecallAtK needs a RetrievalGroundTruth or a VPRIndex, got NoneType"):
+        RecallAtK(None)
+
+
 def test_ground_truth_checked():
     with pytest.raises(ValueError, match=r"positives name sample ids outside \[0, 2\)"):
         RetrievalGroundTruth(scene=np.array([0, 1]), split=np.zeros(2), difficulty=np.array(["easy"] * 2),
@@ -775,6 +870,12 @@ def test_ground_truth_checked():
     with pytest.raises(ValueError, match="RetrievalGroundTruth.condition holds 'dusk'; valid: day, night"):
         RetrievalGroundTruth(scene=np.array([0, 1]), split=np.zeros(2), difficulty=np.array(["easy"] * 2),
                              positives=np.zeros((0, 2), np.int64), condition=np.array(["day", "dusk"]))
+    with pytest.raises(ValueError, match=r"positives pair samples of one scene \(e\.g\. 0 and 0\)"):
+        RetrievalGroundTruth(scene=np.array([0, 1]), split=np.zeros(2), difficulty=np.array(["easy"] * 2),
+                             positives=np.array([[0, 0]]))
+    with pytest.raises(ValueError, match="positives pair samples of one scene"):
+        RetrievalGroundTruth(scene=np.array([0, 0, 1]), split=np.zeros(3), difficulty=np.array(["easy"] * 3),
+                             positives=np.array([[0, 1]]))
     with pytest.raises(ValueError, match="split has 3 entries but scene has 2"):
         RetrievalGroundTruth(scene=np.array([0, 1]), split=np.zeros(3), difficulty=np.array(["easy"] * 2),
                              positives=np.zeros((0, 2), np.int64))

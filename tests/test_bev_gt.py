@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 from nuscenes.map_expansion.map_api import NuScenesMap
 
-from bev2pr.bev import BEVGroundTruth, MapGeometry, draw_bev, draw_bev_on_image, rasterize_bev
-from bev2pr.data import BEVGrid, camera_from_bev, read_front_camera
+from bev2pr.bev import draw_bev, draw_bev_on_image
+from bev2pr.data import BEVGroundTruth, MapGeometry, rasterize_bev, read_front_camera
+from bev2pr.geometry import BEVGrid, camera_from_bev
 from bev2pr.synth.nuscenes_format import EGO_FROM_CAM_BASE, camera_mount_rotation
 
 LAYERS = ["polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
@@ -154,7 +155,8 @@ def test_pictures(tiny_root):
     import cv2
 
     img = cv2.imread(str(samples.image_path(0)))[..., ::-1].copy()
-    over = draw_bev_on_image(img, bev, samples.intrinsics[0], samples.rotation[0], samples.translation[0])
+    over = draw_bev_on_image(img, bev, samples.intrinsics[0], camera_from_bev(samples.rotation[0],
+                                                                            samples.translation[0]))
     assert over.shape == img.shape
     changed = np.abs(over.astype(int) - img).sum(-1) > 0
     assert changed[img.shape[0] // 2:].mean() > changed[: img.shape[0] // 3].mean()  # ground, not sky

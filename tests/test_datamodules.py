@@ -4,9 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from bev2pr.bev import BEVGroundTruth
-from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule
-from bev2pr.data.transforms import IMAGENET_MEAN, IMAGENET_STD
+from bev2pr.data import BEVGroundTruth, BEVPretrainDataModule, IndexConfig, ResizeCrop, VPRDataModule
+from bev2pr.eval import RecallAtK, RetrievalGroundTruth
 
 
 @pytest.mark.parametrize("src,dst", [((1600, 900), (704, 256)), ((480, 270), (176, 64)), ((640, 640), (704, 256))])
@@ -49,8 +48,8 @@ def test_lifting_round_trip():
 
 @pytest.fixture(scope="module")
 def vpr_dm(tiny_root, tmp_path_factory):
-    dm = VPRDataModule(str(tiny_root), index_dir=str(tmp_path_factory.mktemp("idx")), image_size=(176, 64),
-                       batch_size=2, num_workers=0, pin_memory=False, n_negatives=3)
+    dm = VPRDataModule(str(tiny_root), index_dir=str(tmp_path_factory.mktemp("idx") / "index"),
+                       transform=ResizeCrop((176, 64)), batch_size=2, num_workers=0, pin_memory=False, n_negatives=3)
     dm.setup("fit")
     return dm
 
@@ -59,9 +58,8 @@ def test_vpr_tuples(vpr_dm):
     dm = vpr_dm
     batch = next(iter(dm.train_dataloader()))
     assert batch["images"].shape == (2, 1 + 1 + 3, 3, 64, 176)
-    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-    assert batch["images"].mean() < 1.0 and (batch["images"] * torch.tensor(IMAGENET_STD).view(3, 1, 1)
-                                             + mean).min() >= -1e-5
+    assert batch["images"].dtype == torch.uint8  # the model normalises with its backbone's statistics
+    assert 20 < batch["images"].float().mean() < 235
     idx = dm.index
     scenes = idx["scene_name"]
     pos = {tuple(p) for p in idx.positives.tolist()}
@@ -102,7 +100,7 @@ def test_hard_negative_hook(vpr_dm):
 
 def test_eval_loader_and_metric(vpr_dm):
     dm = vpr_dm
-    metric = dm.recall_metric()
+    metric = RecallAtK(RetrievalGroundTruth.from_index(dm.index))
     n = 0
     for batch in dm.val_dataloader():
         assert batch["image"].shape[1:] == (3, 64, 176)
@@ -117,11 +115,12 @@ def test_eval_loader_and_metric(vpr_dm):
 
 def test_index_settings_checked(vpr_dm, tiny_root):
     with pytest.raises(Exception, match="angle_deg: index has 30.0, asked 20.0"):
-        VPRDataModule(str(tiny_root), index_dir=vpr_dm.index_dir, angle_deg=20.0, num_workers=0).setup("fit")
+        VPRDataModule(str(tiny_root), index_dir=vpr_dm.index_dir, index=IndexConfig(angle_deg=20.0),
+                      num_workers=0).setup("fit")
 
 
 def test_bev_pretrain_batches(tiny_root, tmp_path):
-    dm = BEVPretrainDataModule(str(tiny_root), image_size=(176, 64), batch_size=3, num_workers=0,
+    dm = BEVPretrainDataModule(str(tiny_root), transform=ResizeCrop((176, 64)), batch_size=3, num_workers=0,
                                pin_memory=False, cache_dir=str(tmp_path / "cache"))
     dm.setup("fit")
     rows_train = set(dm.train_set.rows.tolist())
@@ -129,7 +128,8 @@ def test_bev_pretrain_batches(tiny_root, tmp_path):
     assert set(dm.val_set.rows.tolist()) == set(dm.index.rows("test").tolist())
     batch = next(iter(dm.train_dataloader()))
     assert batch["image"].shape == (3, 3, 64, 176)
-    assert batch["gt"].shape == (3, 3, 200, 200) and set(batch["gt"].unique().tolist()) <= {0.0, 1.0}
+    assert batch["gt"].shape == (3, 3, 200, 200) and set(batch["gt"].unique().tolist()) <= {0, 1}
+    assert len(batch["token"]) == 3 and batch["token"][0] == dm.samples.token[int(batch["id"][0])]
     assert batch["intrinsics"].shape == (3, 3, 3) and batch["post_rot"].shape == (3, 3, 3)
     assert batch["post_tran"].shape == (3, 3) and batch["bev_from_camera"].shape == (3, 4, 4)
     # bev_from_camera maps the camera centre to (0, 0, height) and the optical axis to +x.
@@ -137,8 +137,7 @@ def test_bev_pretrain_batches(tiny_root, tmp_path):
     assert np.allclose(T[:2, 3], 0, atol=1e-6) and 1.3 < T[2, 3] < 1.7
     assert (T[:3, :3] @ [0, 0, 1.0])[0] > 0.99
     # Ground truth equals the rasteriser's, and the cache now holds it and the resized images.
-    row = int(batch["id"][0])
-    i = int(dm.sample_of_row[row])
+    i = int(batch["id"][0])
     s = dm.samples
     ref = BEVGroundTruth(tiny_root)(s.token[i], s.location[i], s.rotation[i], s.translation[i])
     assert np.array_equal(batch["gt"][0].numpy(), ref)
@@ -164,7 +163,7 @@ def test_negative_min_distance(vpr_dm):
     from bev2pr.data.datasets import VPRTupleDataset
 
     dm = vpr_dm
-    ds = VPRTupleDataset(dm.index, dm.images, dm.sample_of_row, n_negatives=3, negative_min_dist_m=25.0)
+    ds = VPRTupleDataset(dm.index, dm.images, n_negatives=3, negative_min_dist_m=25.0)
     xy = np.stack([dm.index["x"], dm.index["y"]], 1)
     for k in range(len(ds)):
         q = ds.queries[k]

@@ -7,18 +7,16 @@ import pytest
 
 from bev2pr.cli import main as cli_main
 from bev2pr.data import (
-    CONDITIONS,
     DatasetError,
     IndexConfig,
     VPRIndex,
     build_index,
     build_index_arrays,
-    condition_from_description,
-    pair_difficulty,
     positive_pairs,
-    query_difficulty,
     read_front_camera,
 )
+from bev2pr.geometry import image_position
+from bev2pr.protocol import CONDITIONS, condition_from_description, pair_difficulty, query_difficulty
 from bev2pr.synth import WorldConfig, generate_world
 from bev2pr.utils.io import OutputExistsError
 
@@ -48,8 +46,6 @@ def pairs_of(res):
 
 def raw_pairs(entries):
     """Positive pairs before any split, from cameras placed to see ``p_img``."""
-    from bev2pr.data import image_position
-
     cam = np.array([cam_for_image_position(e[2], e[3]) for e in entries])
     heading = np.deg2rad([e[3] for e in entries])
     xy = image_position(cam, heading)

@@ -12,8 +12,8 @@ from nuscenes.nuscenes import NuScenes
 from pyquaternion import Quaternion
 
 from bev2pr.cli import main as cli_main
+from bev2pr.protocol import CONDITIONS
 from bev2pr.synth import (
-    CONDITIONS,
     LOCATIONS,
     WorldConfig,
     build_town,

@@ -1,9 +1,10 @@
-"""The ``bev2pr`` command: ``bev2pr synth …``, ``bev2pr index …``."""
+"""The ``bev2pr`` command: ``bev2pr synth …``, ``bev2pr index …``, ``bev2pr bev …`` (LightningCLI)."""
 from __future__ import annotations
 
 import argparse
 import math
 import sys
+import warnings
 from collections.abc import Sequence
 
 from bev2pr import __version__
@@ -52,7 +53,7 @@ def _float(low: float, high: float | None = None, low_open: bool = False, high_o
         bad_low = v <= low if low_open else v < low
         bad_high = high is not None and (v >= high if high_open else v > high)
         if bad_low or bad_high:
-            raise argparse.ArgumentTypeError(f"must {want}, got {v:g}")
+            raise argparse.ArgumentTypeError(f"must {want}, got {text}")
         return v
 
     return parse
@@ -175,24 +176,53 @@ def _run_index(args: argparse.Namespace) -> int:
     return 0
 
 
+LIGHTNING_COMMANDS = {"bev": "Stage I, the camera-to-BEV model: bev2pr bev {fit,validate,test,predict} --config …"}
+
+
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    return f"{category.__name__}: {message}\n"  # a command's user needs the message, not our source line
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``bev2pr ARGV``; Ctrl-C, SIGTERM and SIGHUP end it with one line and no traceback."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv[0] if argv and not argv[0].startswith("-") else ""
+    warnings.formatwarning = _format_warning
+    try:
+        from bev2pr.utils.io import Terminated, terminate_as_exit
+    except KeyboardInterrupt:
+        print(f"bev2pr {command}: interrupted before it began", file=sys.stderr)
+        return 130
+    try:
+        with terminate_as_exit():  # SIGTERM and SIGHUP run the same cleanup as Ctrl-C
+            return _run(argv)
+    except KeyboardInterrupt:
+        print(f"bev2pr {command}: interrupted; nothing half-written was left behind", file=sys.stderr)
+        return 130
+    except Terminated as stop:
+        print(f"bev2pr {command}: stopped by {stop.signal_name}; nothing half-written was left behind",
+              file=sys.stderr)
+        return stop.code
+
+
+def _run(argv: list[str]) -> int:
+    if argv and argv[0] in LIGHTNING_COMMANDS:
+        from bev2pr.lightning_cli import run_bev
+
+        run_bev(argv[1:])
+        return 0
     parser = argparse.ArgumentParser(prog="bev2pr", description="BEV-enhanced visual place recognition (BEV²PR).")
     parser.add_argument("--version", action="version", version=f"bev2pr {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     _add_synth(sub)
     _add_index(sub)
+    for name, text in LIGHTNING_COMMANDS.items():
+        sub.add_parser(name, help=text, add_help=False)  # handled above; listed for --help
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
-    from bev2pr.utils.io import terminate_as_exit
-
-    try:
-        with terminate_as_exit():  # SIGTERM runs the same cleanup as Ctrl-C
-            return args.func(args)
-    except KeyboardInterrupt:
-        print(f"bev2pr {args.command}: interrupted; nothing half-written was left behind", file=sys.stderr)
-        return 130
+    return args.func(args)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 """Small pieces shared by several aggregators."""
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -23,6 +25,12 @@ class OptionalProjection(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.proj(x)
+
+
+def check_gem(p: float, eps: float, who: str) -> None:
+    """GeM's exponent and floor must be finite and positive (NaN would give NaN descriptors)."""
+    if not (math.isfinite(p) and p > 0 and math.isfinite(eps) and eps > 0):
+        raise ValueError(f"{who} needs a finite p > 0 and eps > 0, got p={p!r}, eps={eps!r}")
 
 
 def check_map(x: torch.Tensor, in_channels: int, who: str) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from bev2pr.aggregators._common import check_map, l2n
+from bev2pr.aggregators._common import check_gem, check_map, l2n
 from bev2pr.aggregators.gem import gem_pool
 from bev2pr.aggregators.registry import register_aggregator
 
@@ -21,6 +21,7 @@ class EigenPlaces(nn.Module):
         normalize_input: bool = True,
     ) -> None:
         super().__init__()
+        check_gem(p, eps, "EigenPlaces")
         self.in_channels = in_channels
         self.out_dim = 512 if out_dim is None else int(out_dim)
         self.normalize_input = normalize_input

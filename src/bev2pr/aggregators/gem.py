@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from bev2pr.aggregators._common import OptionalProjection, check_map, l2n
+from bev2pr.aggregators._common import OptionalProjection, check_gem, check_map, l2n
 from bev2pr.aggregators.registry import register_aggregator
 
 
@@ -25,6 +25,7 @@ class GeM(nn.Module):
         self, in_channels: int, out_dim: int | None = None, p: float = 3.0, eps: float = 1e-6, learn_p: bool = True
     ) -> None:
         super().__init__()
+        check_gem(p, eps, "GeM")
         self.in_channels = in_channels
         self.eps = eps
         self.p = nn.Parameter(torch.tensor(float(p)), requires_grad=learn_p)

@@ -38,6 +38,9 @@ class NetVLAD(nn.Module):
         bias: bool = True,
     ) -> None:
         super().__init__()
+        for name, v in (("num_clusters", num_clusters), ("local_dim", local_dim)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"NetVLAD {name} must be a positive integer, got {v!r}")
         self.in_channels = in_channels
         self.num_clusters = num_clusters
         self.normalize_input = normalize_input

@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import inspect
-import warnings
+import re
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
 from torch import nn
+
+from bev2pr.utils.warn import warn
 
 ENTRY_POINT_GROUP = "bev2pr.aggregators"
 
@@ -25,6 +27,9 @@ class AggregatorNotFoundError(KeyError):
 
     def __str__(self) -> str:  # KeyError would quote the whole message
         return str(self.args[0]) if self.args else ""
+
+
+_ENTRY_VALUE = re.compile(r"[A-Za-z_][\w.]*\s*:\s*[A-Za-z_][\w.]*")
 
 
 def _normalise(name: str) -> str:
@@ -59,9 +64,11 @@ def load_plugins(reload: bool = False) -> dict[str, str]:
 
     Called implicitly on first use of the registry; call it with ``reload=True`` after installing a
     plugin into a running interpreter. A plugin that fails in any way — its import raises anything,
-    ``SystemExit`` included; it names no ``nn.Module`` class; its name is taken — is skipped with a
-    warning naming the entry point, its package and the error, and asking for it by name says why.
-    Loading always completes and is idempotent. Returns ``{name: "module:Class"}`` of the plugins loaded.
+    ``SystemExit`` included; its value is not ``module:Class``; it names no ``nn.Module`` class; its
+    name is taken — is skipped with a warning naming the entry point, its package and the error, and
+    asking for it by name says why. Loading always completes and is idempotent: a ``KeyboardInterrupt``
+    raised while importing a plugin marks that plugin as failed, the others still load, and then the
+    interrupt is raised again. Returns ``{name: "module:Class"}`` of the plugins loaded.
     """
     global _plugins_loaded
     if _plugins_loaded and not reload:
@@ -70,33 +77,42 @@ def load_plugins(reload: bool = False) -> dict[str, str]:
     origin: dict[str, str] = {}
     failed: dict[str, str] = {}
 
+    interrupted: KeyboardInterrupt | None = None
+
     def skip(key: str, text: str) -> None:
         failed.setdefault(key, text)
-        warnings.warn(f"bev2pr aggregator {text}; it is skipped", RuntimeWarning, stacklevel=3)
+        warn(f"bev2pr aggregator {text}; it is skipped", RuntimeWarning)
 
     try:
         eps = sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name)
     except Exception as exc:  # noqa: BLE001 - broken metadata of some installed package
-        warnings.warn(f"bev2pr could not list aggregator plugins ({type(exc).__name__}: {exc}); only built-ins "
-                      f"are available", RuntimeWarning, stacklevel=2)
+        warn(f"bev2pr could not list aggregator plugins ({type(exc).__name__}: {exc}); only built-ins are "
+             f"available", RuntimeWarning)
         eps = []
     for ep in eps:
         key = _normalise(ep.name)
         where = f"plugin {ep.name!r} ({ep.name} = {ep.value!r}) from {_distribution(ep)}"
         if key in _BUILTINS:
             # Not recorded as failed: the name still means the built-in.
-            warnings.warn(f"bev2pr aggregator {where} is skipped: {key!r} is a built-in aggregator name and "
-                          f"built-ins take precedence; rename the entry point", RuntimeWarning, stacklevel=2)
+            warn(f"bev2pr aggregator {where} is skipped: {key!r} is a built-in aggregator name and built-ins "
+                 f"take precedence; rename the entry point", RuntimeWarning)
             continue
         if key in plugins:
-            warnings.warn(f"bev2pr aggregator {where} is skipped: {key!r} is already provided by "
-                          f"{origin[key]!r}", RuntimeWarning, stacklevel=2)
+            warn(f"bev2pr aggregator {where} is skipped: {key!r} is already provided by {origin[key]!r}",
+                 RuntimeWarning)
+            continue
+        if not _ENTRY_VALUE.fullmatch(ep.value):
+            skip(key, f"{where} is not of the form 'module:Class' (e.g. mypkg.aggregators:MyAgg)")
             continue
         try:
             cls = ep.load()
         except (Exception, SystemExit) as exc:  # noqa: BLE001 - third-party code must not break the registry
             kind = "called sys.exit" if isinstance(exc, SystemExit) else type(exc).__name__
             skip(key, f"{where} failed to import: {kind}: {exc}")
+            continue
+        except KeyboardInterrupt as exc:  # load the rest, then let the interrupt through
+            skip(key, f"{where} was interrupted while importing (KeyboardInterrupt)")
+            interrupted = interrupted or exc
             continue
         if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
             skip(key, f"{where} points to {cls!r:.80}, not a torch.nn.Module class")
@@ -111,6 +127,8 @@ def load_plugins(reload: bool = False) -> dict[str, str]:
     _FAILED.clear()
     _FAILED.update({k: v for k, v in failed.items() if k not in plugins})
     _plugins_loaded = True
+    if interrupted is not None:
+        raise interrupted
     return dict(_PLUGIN_ORIGIN)
 
 
@@ -191,6 +209,8 @@ def create_aggregator(name: str, in_channels: int, out_dim: int | None = None, *
     cls = get_aggregator_class(name)
     if isinstance(in_channels, bool) or not isinstance(in_channels, int) or in_channels <= 0:
         raise ValueError(f"in_channels must be a positive int, got {in_channels!r}")
+    if out_dim is not None and (isinstance(out_dim, bool) or not isinstance(out_dim, int) or out_dim <= 0):
+        raise ValueError(f"out_dim must be a positive int or None (the aggregator's natural size), got {out_dim!r}")
     try:
         module = cls(in_channels, out_dim=out_dim, **kwargs)
     except TypeError as err:

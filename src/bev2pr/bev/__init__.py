@@ -1,6 +1,11 @@
-"""BEV: ground-truth rasters and pictures (the camera-to-BEV model arrives with Stage I)."""
-from bev2pr.bev.rasterize import CLASSES, BEVGroundTruth, MapGeometry, RasterConfig, rasterize_bev
+"""BEV: the camera-to-BEV model of Stage I, its training module, and pictures of BEV maps.
+
+Models never import ``bev2pr.data``: they receive tensors (see :class:`BEVPretrainModule`).
+"""
+from bev2pr.bev.lift import DepthBins, VoxelPooling, frustum, lift
+from bev2pr.bev.model import BEVEncoder, BEVHead, CameraToBEV, DepthContextHead
+from bev2pr.bev.module import BEVPretrainModule
 from bev2pr.bev.visualize import draw_bev, draw_bev_on_image
 
-__all__ = ["CLASSES", "BEVGroundTruth", "MapGeometry", "RasterConfig", "draw_bev", "draw_bev_on_image",
-           "rasterize_bev"]
+__all__ = ["BEVEncoder", "BEVHead", "BEVPretrainModule", "CameraToBEV", "DepthBins", "DepthContextHead",
+           "VoxelPooling", "draw_bev", "draw_bev_on_image", "frustum", "lift"]

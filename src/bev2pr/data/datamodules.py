@@ -1,4 +1,10 @@
-"""LightningDataModules: Stage I (BEV pre-training) and Stage II (VPR tuples + retrieval evaluation)."""
+"""LightningDataModules: Stage I (BEV pre-training) and Stage II (VPR tuples + retrieval evaluation).
+
+One source for each sample: the index folder holds every sample's camera (intrinsics, pose, image
+size), so ``setup`` reads the index and not the devkit. The devkit is read once, in ``prepare_data``
+(rank 0), when the index folder does not exist yet; that is also where the images are checked.
+Without ``index_dir`` the index is built in memory in ``setup`` (on every rank).
+"""
 from __future__ import annotations
 
 import math
@@ -7,18 +13,14 @@ from pathlib import Path
 import lightning as L
 from torch.utils.data import DataLoader
 
-from bev2pr.bev.rasterize import BEVGroundTruth, RasterConfig
-from bev2pr.data.datasets import (
-    BEVPretrainDataset,
-    EpochSampler,
-    EvalImages,
-    FrontCameraImages,
-    VPRTupleDataset,
-    align,
-)
+from bev2pr.data.datasets import BEVPretrainDataset, EpochSampler, EvalImages, FrontCameraImages, VPRTupleDataset
+from bev2pr.data.errors import DatasetError
+from bev2pr.data.ground_truth import BEVGroundTruth, RasterConfig
 from bev2pr.data.index import IndexConfig, VPRIndex, build_index
-from bev2pr.data.reading import FrontCameraSamples, read_front_camera
+from bev2pr.data.reading import FrontCameraSamples, check_dataroot, read_front_camera, tables_hash
 from bev2pr.data.transforms import ResizeCrop
+from bev2pr.geometry import BEVGrid
+from bev2pr.utils.config import as_config, init_args, plain
 from bev2pr.utils.io import check_output_dir
 
 
@@ -28,48 +30,53 @@ def _check_int(name: str, value, low: int) -> None:
 
 
 class _NuScenesData(L.LightningDataModule):
-    """Shared set-up: read the dataroot, load (or build) the index, prepare the image loader."""
+    """Shared set-up: the index (loaded, or built once), the samples it holds, the image loader."""
 
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
-                 image_size: tuple[int, int] = (704, 256), crop_bottom: int = 0, batch_size: int = 8,
+                 index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(), batch_size: int = 8,
                  num_workers: int = 4, pin_memory: bool = True, cache_dir: str | None = None,
-                 dist_m: float = 10.0, angle_deg: float = 30.0, split_seed: int = 0,
-                 test_fraction: float = 0.3) -> None:
+                 strict_conditions: bool = False) -> None:
         super().__init__()
         _check_int("batch_size", batch_size, 1)
         _check_int("num_workers", num_workers, 0)
-        self.save_hyperparameters()
-        self.dataroot, self.version = dataroot, version
+        index, transform = as_config(IndexConfig, index, "index"), as_config(ResizeCrop, transform, "transform")
+        index.validate()
+        self.dataroot, self.version = str(dataroot), version
         self.index_dir = index_dir
-        self.transform = ResizeCrop(tuple(image_size), crop_bottom)
+        self.index_config, self.transform = index, transform
         self.batch_size, self.num_workers, self.pin_memory = batch_size, num_workers, pin_memory
         self.cache_dir = cache_dir
-        self.index_config = IndexConfig(dist_m=dist_m, angle_deg=angle_deg, seed=split_seed,
-                                        test_fraction=test_fraction)
-        self.index_config.validate()
-        self.samples: FrontCameraSamples | None = None
+        self.strict_conditions = strict_conditions
         self.index: VPRIndex | None = None
+        self.samples: FrontCameraSamples | None = None
 
-    def prepare_index(self) -> VPRIndex:
-        """Load ``index_dir`` (checking its settings) or build the index, writing it there if given."""
-        samples = self.samples or read_front_camera(self.dataroot, self.version)
-        if self.index_dir is not None and (Path(self.index_dir) / "meta.json").is_file():
-            return VPRIndex.load(self.index_dir, expect=self.index_config, tables_sha256=samples.tables_sha256,
-                                 source=f"{samples.dataroot / samples.version}")
-        if self.index_dir is not None:
-            check_output_dir(self.index_dir, "index", flag="index_dir")  # before minutes of building
-        index = build_index(samples, self.index_config)
-        if self.index_dir is not None:
-            index.save(self.index_dir)
-        return index
+    def _read(self) -> FrontCameraSamples:
+        samples = read_front_camera(self.dataroot, self.version, strict_conditions=self.strict_conditions)
+        samples.check_images()
+        return samples
+
+    def prepare_data(self) -> None:
+        """Build and save the index when ``index_dir`` has none yet (the only place that reads the devkit)."""
+        if self.index_dir is None or (Path(self.index_dir) / "meta.json").is_file():
+            return
+        check_output_dir(self.index_dir, "index", flag="index_dir")  # before minutes of building
+        build_index(self._read(), self.index_config).save(self.index_dir)
+
+    def _load_index(self) -> VPRIndex:
+        if self.index_dir is None:
+            return build_index(self._read(), self.index_config)
+        if not (Path(self.index_dir) / "meta.json").is_file():
+            self.prepare_data()  # set up without a Trainer: build it here
+        root = check_dataroot(self.dataroot, self.version)
+        return VPRIndex.load(self.index_dir, expect=self.index_config, tables_sha256=tables_hash(root, self.version),
+                             source=str(root / self.version))
 
     def setup(self, stage: str | None = None) -> None:
-        if self.samples is None:
-            self.samples = read_front_camera(self.dataroot, self.version)
-            self.samples.check_images()
         if self.index is None:
-            self.index = self.prepare_index()
-        self.sample_of_row = align(self.samples, self.index)
+            self.index = self._load_index()
+            self.samples = self.index.samples(self.dataroot)
+        for w, h in sorted(set(zip(self.samples.width.tolist(), self.samples.height.tolist()))):
+            self.transform.params(w, h)  # a crop that does not fit fails here, not in a worker
         self.images = FrontCameraImages(self.samples, self.transform, self.cache_dir)
 
     def _loader(self, ds, shuffle: bool, batch_size: int | None = None, sampler=None,
@@ -80,24 +87,52 @@ class _NuScenesData(L.LightningDataModule):
 
 
 class BEVPretrainDataModule(_NuScenesData):
-    """Stage I data: trains on the ``train`` and ``bev_only`` scenes, validates on ``test``.
+    """Stage I data: trains on the ``train`` and ``bev_only`` scenes, validates and tests on ``test``.
 
-    Batches are dicts of :class:`bev2pr.data.datasets.BEVPretrainDataset` items stacked on dim 0.
-    Ground truth rasters are cached under ``cache_dir`` when given.
+    Batches are dicts of :class:`~bev2pr.data.datasets.BEVPretrainDataset` items stacked on dim 0
+    (``token`` a list). Predictions run over the ``test`` split.
+
+    Args:
+        dataroot: nuScenes dataroot, real or from ``bev2pr synth``.
+        version: table folder, e.g. ``v1.0-trainval``.
+        index_dir: the VPR-NuScenes index folder (``bev2pr index --out``); built there once when absent.
+            ``None``: built in memory on every set-up.
+        index: the index's thresholds and split; must match those of ``index_dir``. Its ``ahead_m`` is
+            the centre of the BEV map.
+        transform: resize and crop of the images to the network input.
+        raster: how the ground truth is drawn (line width, map size, resolution).
+        batch_size: samples per batch.
+        num_workers: DataLoader worker processes.
+        pin_memory: pin batches in page-locked memory (faster copies to a GPU).
+        cache_dir: keeps resized images and ground truth on disk between runs (``None``: no cache).
+        strict_conditions: fail on scene descriptions that name no condition (index building only).
     """
 
-    def __init__(self, *args, line_width_m: float = 0.5, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.raster = RasterConfig(line_width_m=line_width_m)
+    def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
+                 index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(),
+                 raster: RasterConfig = RasterConfig(), batch_size: int = 8, num_workers: int = 4,
+                 pin_memory: bool = True, cache_dir: str | None = None, strict_conditions: bool = False) -> None:
+        super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
+                         cache_dir, strict_conditions)
+        self.raster = as_config(RasterConfig, raster, "raster")
+        args = locals()
+        self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
+
+    @property
+    def bev_grid(self) -> BEVGrid:
+        """The grid of the ground truth: ``raster``'s size and resolution, centred ``index.ahead_m`` ahead."""
+        return self.raster.grid(self.index_config.ahead_m)
 
     def setup(self, stage: str | None = None) -> None:
         super().setup(stage)
         cache = self.samples.cache_root(self.cache_dir) if self.cache_dir is not None else None
-        gt = BEVGroundTruth(self.dataroot, cache, self.raster)
-        gt.prepare(self.samples.location)  # a missing map fails here, not in a worker
-        self.train_set = BEVPretrainDataset(self.index, self.index.rows(["train", "bev_only"]), self.images, gt,
-                                            self.sample_of_row)
-        self.val_set = BEVPretrainDataset(self.index, self.index.rows("test"), self.images, gt, self.sample_of_row)
+        gt = BEVGroundTruth(self.dataroot, cache, self.bev_grid, self.raster.line_width_m)
+        gt.prepare(self.samples.location)  # a missing or broken map fails here, not in a worker
+        self.train_set = BEVPretrainDataset(self.index.rows(["train", "bev_only"]), self.images, gt)
+        self.val_set = BEVPretrainDataset(self.index.rows("test"), self.images, gt)
+        if not len(self.train_set) or not len(self.val_set):
+            raise DatasetError(f"the index of {self.dataroot} has {len(self.train_set)} train + bev_only and "
+                               f"{len(self.val_set)} test samples; Stage I needs both")
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, shuffle=True)
@@ -105,22 +140,50 @@ class BEVPretrainDataModule(_NuScenesData):
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, shuffle=False)
 
+    def test_dataloader(self) -> DataLoader:
+        return self.val_dataloader()
+
+    def predict_dataloader(self) -> DataLoader:
+        return self.val_dataloader()
+
 
 class VPRDataModule(_NuScenesData):
     """Stage II data: tuples of the train split and the test split for recall@k.
 
-    Training batches: ``images`` (B, 1 + P + N, 3, H, W) (query, positives, negatives) and ``ids``;
-    tuples are drawn anew each epoch (:class:`~bev2pr.data.datasets.EpochSampler`) and the training
-    loader starts fresh workers every epoch, so a negative sampler installed between epochs
-    (hard-negative mining) is used from the next epoch on.
-    Validation/test batches: ``image`` (B, 3, H, W) and ``id`` (index rows) of every test sample; feed
-    them to :meth:`recall_metric`'s ``RecallAtK``. VPR-NuScenes has no validation split: validation
-    *is* the test split, as in the paper's protocol; do not select checkpoints on it when reporting.
+    Training batches: ``images`` (B, 1 + P + N, 3, H, W) uint8 (query, positives, negatives) and
+    ``ids``; tuples are drawn anew each epoch (:class:`~bev2pr.data.datasets.EpochSampler`) and the
+    training loader starts fresh workers every epoch, so a negative sampler installed between epochs
+    (hard-negative mining) is used from the next epoch on. Validation/test batches: ``image``
+    (B, 3, H, W) uint8, ``id`` (index rows) and ``token`` of every test sample; a LightningModule
+    builds its ``RecallAtK`` from :attr:`index`. VPR-NuScenes has no validation split: validation *is*
+    the test split, as in the paper's protocol; do not select checkpoints on it when reporting.
+
+    Args:
+        dataroot: nuScenes dataroot, real or from ``bev2pr synth``.
+        version: table folder, e.g. ``v1.0-trainval``.
+        index_dir: the VPR-NuScenes index folder (``bev2pr index --out``); built there once when absent.
+        index: the index's thresholds and split; must match those of ``index_dir``.
+        transform: resize and crop of the images to the network input.
+        batch_size: tuples per training batch.
+        num_workers: DataLoader worker processes.
+        pin_memory: pin batches in page-locked memory.
+        cache_dir: keeps resized images on disk between runs (``None``: no cache).
+        strict_conditions: fail on scene descriptions that name no condition (index building only).
+        n_positives: positives per tuple.
+        n_negatives: negatives per tuple (paper: 6).
+        eval_batch_size: images per validation / test batch (default ``batch_size``).
+        seed: seed of the tuple draws (with the epoch and the item).
+        negative_min_dist_m: also keep samples closer than this to the query out of its negatives
+            (0: the paper's rule).
     """
 
-    def __init__(self, *args, n_positives: int = 1, n_negatives: int = 6, eval_batch_size: int | None = None,
-                 seed: int = 0, negative_min_dist_m: float = 0.0, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
+                 index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(), batch_size: int = 8,
+                 num_workers: int = 4, pin_memory: bool = True, cache_dir: str | None = None,
+                 strict_conditions: bool = False, n_positives: int = 1, n_negatives: int = 6,
+                 eval_batch_size: int | None = None, seed: int = 0, negative_min_dist_m: float = 0.0) -> None:
+        super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
+                         cache_dir, strict_conditions)
         _check_int("n_positives", n_positives, 1)
         _check_int("n_negatives", n_negatives, 1)
         if eval_batch_size is not None:
@@ -130,18 +193,14 @@ class VPRDataModule(_NuScenesData):
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m = negative_min_dist_m
         self.eval_batch_size = eval_batch_size
+        args = locals()
+        self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
 
     def setup(self, stage: str | None = None) -> None:
         super().setup(stage)
-        self.train_set = VPRTupleDataset(self.index, self.images, self.sample_of_row, "train", self.n_positives,
-                                         self.n_negatives, self.seed, self.negative_min_dist_m)
-        self.eval_set = EvalImages(self.index.rows("test"), self.images, self.sample_of_row)
-
-    def recall_metric(self, k=(1, 5, 10)):
-        """A fresh :class:`bev2pr.eval.RecallAtK` for this index."""
-        from bev2pr.eval.recall import RecallAtK, RetrievalGroundTruth
-
-        return RecallAtK(RetrievalGroundTruth.from_index(self.index), k=k)
+        self.train_set = VPRTupleDataset(self.index, self.images, "train", self.n_positives, self.n_negatives,
+                                         self.seed, self.negative_min_dist_m)
+        self.eval_set = EvalImages(self.index.rows("test"), self.images)
 
     def train_dataloader(self) -> DataLoader:
         trainer = self.trainer

@@ -11,11 +11,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from bev2pr.bev.rasterize import BEVGroundTruth
-from bev2pr.data.geometry import bev_from_camera
+from bev2pr.data.errors import DatasetError
+from bev2pr.data.ground_truth import BEVGroundTruth
 from bev2pr.data.index import VPRIndex
-from bev2pr.data.reading import DatasetError, FrontCameraSamples
+from bev2pr.data.reading import FrontCameraSamples
 from bev2pr.data.transforms import ResizeCrop, to_tensor
+from bev2pr.geometry import bev_from_camera
 from bev2pr.utils.io import write_bytes_atomic
 
 NegativeSampler = Callable[[int, np.ndarray, int, np.random.Generator], np.ndarray]
@@ -98,35 +99,23 @@ def _read_whole_jpeg(path: Path) -> np.ndarray | None:
     return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
 
 
-def align(samples: FrontCameraSamples, index: VPRIndex) -> np.ndarray:
-    """``(N_index,)`` sample row of each index row (by token); raises if the index is of another dataroot."""
-    row = {t: i for i, t in enumerate(samples.token)}
-    missing = [t for t in index.tokens if t not in row]
-    if missing:
-        raise DatasetError(f"{len(missing)} index samples are not in {samples.dataroot / samples.version} "
-                           f"(first: {missing[0]}); the index was built from another dataroot or version")
-    return np.array([row[t] for t in index.tokens], dtype=np.int64)
-
-
 class BEVPretrainDataset(Dataset):
-    """Stage I samples: image, intrinsics, post_rot/post_tran, camera → BEV transform, ground truth.
+    """Stage I samples: image, camera, image transform, camera → BEV transform, ground truth.
 
-    Item: ``image`` (3, H, W) float32 normalised; ``intrinsics`` (3, 3); ``post_rot`` (3, 3);
-    ``post_tran`` (3,); ``bev_from_camera`` (4, 4) camera frame → BEV frame; ``gt`` (3, 200, 200)
-    float32 in {0, 1}; ``id`` the index row.
+    ``images.samples`` row ``i`` is index row ``i``. Item: ``image`` (3, H, W) uint8; ``intrinsics``
+    (3, 3) of the original image; ``post_rot`` (3, 3), ``post_tran`` (3,) its resize + crop;
+    ``bev_from_camera`` (4, 4) camera frame → BEV frame; ``gt`` (3, H_bev, W_bev) uint8 in {0, 1}, all
+    three classes; ``id`` the index row; ``token`` the sample_data token.
     """
 
-    def __init__(self, index: VPRIndex, rows: np.ndarray, images: FrontCameraImages, gt: BEVGroundTruth,
-                 sample_of_row: np.ndarray) -> None:
-        self.index, self.rows, self.images, self.gt = index, np.asarray(rows), images, gt
-        self.sample_of_row = sample_of_row
+    def __init__(self, rows: np.ndarray, images: FrontCameraImages, gt: BEVGroundTruth) -> None:
+        self.rows, self.images, self.gt = np.asarray(rows), images, gt
 
     def __len__(self) -> int:
         return len(self.rows)
 
-    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
-        row = int(self.rows[k])
-        i = int(self.sample_of_row[row])
+    def __getitem__(self, k: int) -> dict:
+        i = int(self.rows[k])
         s = self.images.samples
         img, post_rot, post_tran = self.images.load(i)
         gt = self.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i])
@@ -136,8 +125,9 @@ class BEVPretrainDataset(Dataset):
             "post_rot": torch.from_numpy(post_rot).float(),
             "post_tran": torch.from_numpy(post_tran).float(),
             "bev_from_camera": torch.from_numpy(bev_from_camera(s.rotation[i], s.translation[i])).float(),
-            "gt": torch.from_numpy(gt).float(),
-            "id": torch.tensor(row),
+            "gt": torch.from_numpy(gt),
+            "id": torch.tensor(i),
+            "token": str(s.token[i]),
         }
 
 
@@ -171,7 +161,8 @@ class VPRTupleDataset(Dataset):
     Negatives are drawn from samples of the query's split that are neither its positives nor frames of
     its scene (the paper's rule); ``negative_min_dist_m > 0`` also keeps out samples whose image
     position is that close to the query's (MSLS-style, against near-duplicate "negatives"). Item:
-    ``images`` (1 + P + N, 3, H, W) in the order query, positives, negatives; ``ids`` (1 + P + N,).
+    ``images`` (1 + P + N, 3, H, W) uint8 in the order query, positives, negatives; ``ids`` (1 + P + N,)
+    index rows. ``images.samples`` row ``i`` is index row ``i``.
     Draws depend on ``(seed, epoch, item)`` only; index with ``(item, epoch)`` (see :class:`EpochSampler`)
     or with ``item`` and :meth:`set_epoch`.
 
@@ -181,11 +172,11 @@ class VPRTupleDataset(Dataset):
     every epoch, so a sampler set between epochs takes effect in the next one).
     """
 
-    def __init__(self, index: VPRIndex, images: FrontCameraImages, sample_of_row: np.ndarray, split: str = "train",
+    def __init__(self, index: VPRIndex, images: FrontCameraImages, split: str = "train",
                  n_positives: int = 1, n_negatives: int = 6, seed: int = 0, negative_min_dist_m: float = 0.0) -> None:
         if n_positives < 1 or n_negatives < 1:
             raise ValueError(f"need n_positives ≥ 1 and n_negatives ≥ 1, got {n_positives}, {n_negatives}")
-        self.index, self.images, self.sample_of_row = index, images, sample_of_row
+        self.index, self.images = index, images
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m = float(negative_min_dist_m)
         self.xy = np.stack([index["x"], index["y"]], axis=1)
@@ -202,6 +193,11 @@ class VPRTupleDataset(Dataset):
         self._pos = np.split(pos[:, 1], starts[1:]) if len(pos) else []
         if not len(self.queries):
             raise DatasetError(f"the {split} split has no queries (no sample with a positive in its split)")
+        if self.negative_min_dist_m > 0:
+            span = float(np.linalg.norm(np.ptp(self.xy[split_rows], axis=0)))
+            if self.negative_min_dist_m > span:
+                raise ValueError(f"negative_min_dist_m = {self.negative_min_dist_m:g} m exceeds the {span:.0f} m "
+                                 f"that the {split} split spans: no sample could be a negative")
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -228,27 +224,31 @@ class VPRTupleDataset(Dataset):
         p = rng.choice(pos, size=self.n_positives, replace=len(pos) < self.n_positives)
         cand = self.candidates(k)
         if not len(cand):
-            raise DatasetError(f"query {self.index.tokens[self.queries[k]]} has no negative candidate")
+            raise DatasetError(f"query {self.index.tokens[self.queries[k]]} has no negative candidate: no sample of "
+                               f"its split is neither a positive nor of its scene"
+                               + (f" and at least negative_min_dist_m = {self.negative_min_dist_m:g} m away"
+                                  if self.negative_min_dist_m > 0 else ""))
         n = np.asarray(self.negative_sampler(int(self.queries[k]), cand, self.n_negatives, rng))
         return np.concatenate([[self.queries[k]], p, n]).astype(np.int64)
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
         k, epoch = key if isinstance(key, tuple) else (key, None)
         rows = self.draw(k, epoch)
-        imgs = torch.stack([self.images.tensor(int(self.sample_of_row[r])) for r in rows])
+        imgs = torch.stack([self.images.tensor(int(r)) for r in rows])
         return {"images": imgs, "ids": torch.from_numpy(rows)}
 
 
 class EvalImages(Dataset):
-    """Images of some index rows for retrieval: item ``image`` (3, H, W) and ``id`` (the index row)."""
+    """Images of some index rows for retrieval: item ``image`` (3, H, W) uint8, ``id`` (the index row) and
+    ``token`` (the sample_data token)."""
 
-    def __init__(self, rows: np.ndarray, images: FrontCameraImages, sample_of_row: np.ndarray) -> None:
-        self.rows, self.images, self.sample_of_row = np.asarray(rows), images, sample_of_row
+    def __init__(self, rows: np.ndarray, images: FrontCameraImages) -> None:
+        self.rows, self.images = np.asarray(rows), images
 
     def __len__(self) -> int:
         return len(self.rows)
 
-    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+    def __getitem__(self, k: int) -> dict:
         row = int(self.rows[k])
-        return {"image": self.images.tensor(int(self.sample_of_row[row])), "id": torch.tensor(row)}
+        return {"image": self.images.tensor(row), "id": torch.tensor(row), "token": str(self.images.samples.token[row])}
 

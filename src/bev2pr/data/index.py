@@ -24,37 +24,23 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pyquaternion import Quaternion
 from scipy.spatial import cKDTree
 
-from bev2pr.data.geometry import camera_heading, image_position
-from bev2pr.data.reading import CONDITIONS, DatasetError, FrontCameraSamples
+from bev2pr.data.errors import DatasetError
+from bev2pr.data.reading import FrontCameraSamples
+from bev2pr.geometry import camera_heading, image_position
+from bev2pr.protocol import CONDITIONS, DIFFICULTIES, SPLITS, difficulties_from_pairs
 from bev2pr.utils.io import atomic_output_dir
 
-DIFFICULTIES = ("easy", "semi_hard", "hard")
-SPLITS = ("train", "test", "bev_only")
 INDEX_FILES = ("samples.csv", "positives.csv", "meta.json")
-SAMPLE_COLUMNS = ("sample_data_token", "scene_name", "location", "timestamp", "condition", "split", "difficulty",
-                  "x", "y", "heading_deg", "image", "width", "height", "cam_x", "cam_y")
-
-
-def pair_difficulty(query_condition: str, positive_condition: str) -> str:
-    """Table 1: same light and weather → easy; same light, other weather → semi_hard; other light → hard."""
-    for c in (query_condition, positive_condition):
-        if c not in CONDITIONS:
-            raise ValueError(f"unknown condition {c!r}; valid: {', '.join(CONDITIONS)}")
-    q_night, p_night = query_condition.startswith("night"), positive_condition.startswith("night")
-    if q_night != p_night:
-        return "hard"
-    return "easy" if query_condition.endswith("rain") == positive_condition.endswith("rain") else "semi_hard"
-
-
-def query_difficulty(query_condition: str, positive_conditions: Sequence[str]) -> str:
-    """Easy > Semi-Hard > Hard precedence over a query's positives; ``none`` without positives."""
-    kinds = {pair_difficulty(query_condition, c) for c in positive_conditions}
-    for d in DIFFICULTIES:
-        if d in kinds:
-            return d
-    return "none"
+SAMPLE_COLUMNS = ("sample_data_token", "sample_token", "scene_name", "location", "timestamp", "condition", "split",
+                  "difficulty", "x", "y", "heading_deg", "image", "width", "height",
+                  # The camera, exactly (so that the datasets need no devkit): centre, camera → global
+                  # rotation as a quaternion (w, x, y, z), pinhole intrinsics.
+                  "cam_x", "cam_y", "cam_z", "qw", "qx", "qy", "qz", "fx", "fy", "cx", "cy", "skew")
+EXACT_COLUMNS = ("cam_x", "cam_y", "cam_z", "qw", "qx", "qy", "qz", "fx", "fy", "cx", "cy", "skew")
+INDEX_FORMAT = 2  # bumped when the files change; an index of another format is rebuilt
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -135,23 +121,6 @@ def _split_score(split_of_scene, scene_ids, cond, pairs) -> tuple:
     return (score[0], score[1] + score[3], score[2], int(keep.sum()))
 
 
-def difficulties_from_pairs(n: int, cond: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """``(n,)`` query difficulty of every sample from its positive pairs (either order; Table 1 + precedence)."""
-    out = np.full(n, "none", dtype="<U9")
-    if len(pairs) == 0:
-        return out
-    night = np.char.startswith(cond.astype(str), "night")
-    rain = np.char.endswith(cond.astype(str), "rain")
-    q = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    p = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    code = np.where(night[q] != night[p], 2, np.where(rain[q] == rain[p], 0, 1))
-    best = np.full(n, 3)
-    np.minimum.at(best, q, code)
-    has = best < 3
-    out[has] = np.array(DIFFICULTIES)[best[has]]
-    return out
-
-
 def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.ndarray, cond: np.ndarray,
                  pairs: np.ndarray, test_fraction: float, seed: int, candidates: int = 64) -> np.ndarray:
     """Split of each scene (``train`` / ``test`` / ``bev_only``), deterministic for ``seed``.
@@ -205,6 +174,25 @@ class VPRIndex:
             raise ValueError(f"unknown split(s) {bad}; valid: {', '.join(SPLITS)}")
         return np.nonzero(np.isin(self.columns["split"], splits))[0]
 
+    def samples(self, dataroot: str | os.PathLike) -> FrontCameraSamples:
+        """The index's samples as :class:`FrontCameraSamples` of ``dataroot``, without the devkit.
+
+        Row ``i`` of the result is row ``i`` of the index; ``tables_sha256`` is the index's.
+        """
+        c = self.columns
+        n = len(self)
+        K = np.zeros((n, 3, 3))
+        K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 0, 1], K[:, 2, 2] = (
+            c["fx"], c["fy"], c["cx"], c["cy"], c["skew"], 1.0)
+        q = np.stack([c["qw"], c["qx"], c["qy"], c["qz"]], axis=1)
+        return FrontCameraSamples(
+            dataroot=Path(dataroot), version=str(self.meta.get("version", "")), token=c["sample_data_token"],
+            sample_token=c["sample_token"], scene=c["scene_name"], location=c["location"],
+            timestamp=c["timestamp"], condition=c["condition"], image=c["image"], width=c["width"],
+            height=c["height"], intrinsics=K, rotation=rotation_matrices(q),
+            translation=np.stack([c["cam_x"], c["cam_y"], c["cam_z"]], axis=1),
+            tables_sha256=str(self.meta.get("tables_sha256", "")))
+
     def positives_of(self, row: int) -> np.ndarray:
         p = self.positives
         return p[p[:, 0] == row, 1]
@@ -226,8 +214,9 @@ class VPRIndex:
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(SAMPLE_COLUMNS)
         cols = [self.columns[c] for c in SAMPLE_COLUMNS]
+        exact = [c in EXACT_COLUMNS for c in SAMPLE_COLUMNS]
         for row in zip(*cols):
-            w.writerow([_fmt(v) for v in row])
+            w.writerow([_fmt(v, e) for v, e in zip(row, exact)])
         samples_csv = buf.getvalue()
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
@@ -310,14 +299,25 @@ class VPRIndex:
         return "\n".join(lines)
 
 
-def _fmt(v) -> str:
+def _fmt(v, exact: bool = False) -> str:
     if isinstance(v, (float, np.floating)):
-        return f"{float(v):.4f}"
+        return repr(float(v)) if exact else f"{float(v):.4f}"
     return str(v)
 
 
+def rotation_matrices(q: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` rotation matrices of ``(N, 4)`` quaternions ``(w, x, y, z)`` (normalised first)."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=1)
+
+
 INT_COLUMNS = ("timestamp", "width", "height")
-FLOAT_COLUMNS = ("x", "y", "heading_deg", "cam_x", "cam_y")
+FLOAT_COLUMNS = ("x", "y", "heading_deg", *EXACT_COLUMNS)
 ALLOWED_VALUES = {"condition": CONDITIONS, "split": SPLITS, "difficulty": (*DIFFICULTIES, "none")}
 
 
@@ -329,6 +329,9 @@ def _load_meta(path: Path, rebuild: str) -> dict:
         raise DatasetError(f"{path} is not valid JSON ({err}); was it cut short? {rebuild}") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
         raise DatasetError(f"{path} must be a JSON object with a 'config' object (the index settings); {rebuild}")
+    if meta.get("format") != INDEX_FORMAT:
+        raise DatasetError(f"{path} is of index format {meta.get('format', 1)}, this bev2pr reads format "
+                           f"{INDEX_FORMAT}; {rebuild}")
     fields = {f.name for f in dataclasses.fields(IndexConfig)}
     raw = meta["config"]
     if set(raw) != fields:
@@ -439,14 +442,19 @@ def build_index(samples: FrontCameraSamples, config: IndexConfig = IndexConfig()
         raise DatasetError(
             f"no sample of {samples.dataroot / samples.version} has a positive (another scene's sample within "
             f"{config.dist_m} m and {config.angle_deg}°): place recognition needs revisits of the same places")
+    K = samples.intrinsics
+    quats = np.array([Quaternion(matrix=R, rtol=1e-6, atol=1e-6).elements for R in samples.rotation])
     columns = {
-        "sample_data_token": samples.token, "scene_name": samples.scene, "location": samples.location,
-        "timestamp": samples.timestamp, "condition": samples.condition, "split": res["split"],
-        "difficulty": res["difficulty"], "x": res["x"], "y": res["y"], "heading_deg": np.rad2deg(heading),
-        "image": samples.image, "width": samples.width, "height": samples.height,
-        "cam_x": samples.translation[:, 0], "cam_y": samples.translation[:, 1],
+        "sample_data_token": samples.token, "sample_token": samples.sample_token, "scene_name": samples.scene,
+        "location": samples.location, "timestamp": samples.timestamp, "condition": samples.condition,
+        "split": res["split"], "difficulty": res["difficulty"], "x": res["x"], "y": res["y"],
+        "heading_deg": np.rad2deg(heading), "image": samples.image, "width": samples.width, "height": samples.height,
+        "cam_x": samples.translation[:, 0], "cam_y": samples.translation[:, 1], "cam_z": samples.translation[:, 2],
+        "qw": quats[:, 0], "qx": quats[:, 1], "qy": quats[:, 2], "qz": quats[:, 3],
+        "fx": K[:, 0, 0], "fy": K[:, 1, 1], "cx": K[:, 0, 2], "cy": K[:, 1, 2], "skew": K[:, 0, 1],
     }
     meta = {
+        "format": INDEX_FORMAT,
         "config": asdict(config),
         "dataroot": str(samples.dataroot), "version": samples.version,
         "tables_sha256": samples.tables_sha256,

@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,40 +16,15 @@ import numpy as np
 from pyquaternion import Quaternion
 
 from bev2pr.data.errors import DatasetError
-from bev2pr.data.tables import INT, STR, TABLES, TableReader, load_nuscenes, load_table, vector
+from bev2pr.data.tables import INT, STR, TableReader, load_nuscenes, load_table, vector
+from bev2pr.protocol import NUSCENES_TABLES, condition_from_description, names_condition
+from bev2pr.utils.warn import warn
 
-CONDITIONS = ("day", "night", "day_rain", "night_rain")
 CHANNEL = "CAM_FRONT"
 HASHED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log")
 
-# The words that set a scene's condition (case-insensitive, whole words). nuScenes names night and rain
-# in the description and leaves day and dry unsaid, so a description without any of them reads as Day.
-_NIGHT = re.compile(r"\b(?:night|night-?time)\b")
-_DAY = re.compile(r"\b(?:day|daytime|daylight)\b")
-_RAIN = re.compile(r"\brain(?:y|ing|fall)?\b")
-_NO_RAIN = re.compile(r"\b(?:no|not|without)\s+rain(?:y|ing|fall)?\b")
-
-
 class ConditionWarning(UserWarning):
     """Scene descriptions that name no condition and are read as Day (dry)."""
-
-
-def condition_from_description(description: str) -> str:
-    """``day`` / ``night`` / ``day_rain`` / ``night_rain`` from a scene description.
-
-    *Night* (or *nighttime*) makes it night, *rain* (*rainy*, *raining*, *rainfall*) makes it rain
-    unless negated (*no rain*, *not raining*, *without rain*), all case-insensitive whole words;
-    anything else is day and dry, as nuScenes leaves them unsaid.
-    """
-    d = description.lower()
-    rain = _RAIN.search(_NO_RAIN.sub(" ", d)) is not None
-    return ("night" if _NIGHT.search(d) else "day") + ("_rain" if rain else "")
-
-
-def names_condition(description: str) -> bool:
-    """Whether the description holds any condition word (night, day, rain and their variants)."""
-    d = description.lower()
-    return bool(_NIGHT.search(d) or _DAY.search(d) or _RAIN.search(d))
 
 
 def report_implicit_conditions(scenes: list[tuple[str, str]], where: str, strict: bool = False) -> None:
@@ -62,13 +36,15 @@ def report_implicit_conditions(scenes: list[tuple[str, str]], where: str, strict
     text = (f"{len(silent)} of {len(scenes)} scenes in {where} name no condition in their description and are "
             f"read as Day (nuScenes leaves day and dry unsaid): {names}")
     if strict:
-        raise DatasetError(text + "; without strict conditions (--strict-conditions) they are accepted")
-    warnings.warn(text + "; --strict-conditions (strict_conditions=True) makes this an error",
-                  ConditionWarning, stacklevel=3)
+        raise DatasetError(text + "; without --strict-conditions (strict_conditions=True) they are read as Day")
+    warn(text + "; --strict-conditions (strict_conditions=True) makes this an error", ConditionWarning)
 
 
 def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
     """Raise one :class:`DatasetError` naming the missing path unless ``dataroot/version`` holds all 13 tables."""
+    if not isinstance(version, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", version) or version in (".", ".."):
+        raise DatasetError(f"version {version!r} is not a table folder name: nuScenes keeps its tables in "
+                           f"<dataroot>/<version>/, e.g. v1.0-trainval or v1.0-mini")
     root = Path(dataroot)
     if root.exists() and not root.is_dir():
         raise DatasetError(f"nuScenes dataroot {root} is a file; expected a folder holding '{version}/' (the tables), "
@@ -81,10 +57,10 @@ def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
         found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
         raise DatasetError(f"version folder {tdir} does not exist; nuScenes keeps its tables in "
                            f"<dataroot>/<version>/ (found versions: {', '.join(found) or 'none'})")
-    missing = [t for t in TABLES if not (tdir / f"{t}.json").is_file()]
+    missing = [t for t in NUSCENES_TABLES if not (tdir / f"{t}.json").is_file()]
     if missing:
         raise DatasetError(f"{tdir} lacks the table(s) {', '.join(f'{m}.json' for m in missing)}; a nuScenes "
-                           f"version folder holds all 13: {', '.join(TABLES)}")
+                           f"version folder holds all 13: {', '.join(NUSCENES_TABLES)}")
     reader = TableReader(tdir, lambda t, tok: None)
     for rec in load_table(tdir / "map.json"):
         png = root / reader.field("map", rec, "filename", STR)
@@ -143,11 +119,14 @@ def tables_hash(dataroot: Path, version: str) -> str:
     return h.hexdigest()
 
 
-def _matrix_3x3(v) -> bool:
-    return isinstance(v, list) and len(v) == 3 and all(vector(3)[0](r) for r in v) and v[0][0] > 0 and v[1][1] > 0
+def _pinhole(v) -> bool:
+    return (isinstance(v, list) and len(v) == 3 and all(vector(3)[0](r) for r in v) and v[0][0] > 0 and v[1][1] > 0
+            and v[1][0] == 0 and list(v[2]) == [0, 0, 1])
 
 
-INTRINSICS = (_matrix_3x3, "a 3x3 matrix of numbers with positive focal lengths")
+INTRINSICS = (_pinhole, "a 3x3 pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+RELATIVE_PATH = (lambda v: isinstance(v, str) and bool(v) and not os.path.isabs(v) and ".." not in Path(v).parts,
+                 "a path relative to the dataroot, inside it (e.g. samples/CAM_FRONT/….jpg)")
 POSITIVE_INT = (lambda v: INT[0](v) and v > 0, "a positive integer")
 QUATERNION = (lambda v: vector(4)[0](v) and sum(x * x for x in v) > 1e-12, "a non-zero quaternion [w, x, y, z]")
 
@@ -177,10 +156,7 @@ def read_front_camera(dataroot: str | os.PathLike, version: str, nusc=None,
         name = tab.field("scene", scene, "name", STR)
         log = tab.follow("scene", scene, "log_token", "log")
         location = tab.field("log", log, "location", STR)
-        description = scene.get("description", "")
-        if not isinstance(description, str):
-            raise DatasetError(f"{tab.where('scene', scene)}: field 'description' is {description!r:.60}, "
-                               f"expected a string")
+        description = tab.field("scene", scene, "description", STR)
         described.append((name, description))
         cond = condition_from_description(description)
         sample = tab.follow("scene", scene, "first_sample_token", "sample")
@@ -206,7 +182,7 @@ def read_front_camera(dataroot: str | os.PathLike, version: str, nusc=None,
                 rows["location"].append(location)
                 rows["timestamp"].append(int(tab.field("sample_data", sd, "timestamp", INT)))
                 rows["condition"].append(cond)
-                rows["image"].append(tab.field("sample_data", sd, "filename", STR))
+                rows["image"].append(tab.field("sample_data", sd, "filename", RELATIVE_PATH))
                 rows["width"].append(int(tab.field("sample_data", sd, "width", POSITIVE_INT)))
                 rows["height"].append(int(tab.field("sample_data", sd, "height", POSITIVE_INT)))
                 rows["K"].append(np.asarray(tab.field("calibrated_sensor", cs, "camera_intrinsic", INTRINSICS),

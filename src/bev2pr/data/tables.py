@@ -14,9 +14,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 from bev2pr.data.errors import DatasetError
+from bev2pr.protocol import NUSCENES_TABLES
 
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
-          "scene", "sample", "sample_data", "sample_annotation", "map")
+TABLES = NUSCENES_TABLES
 
 # Fields that the devkit's loader or bev2pr's reader use, per table: name → (check, what is expected).
 # References are "->table" (a token of that table) or "->table?" (that, or "" for none).

@@ -1,9 +1,9 @@
-"""Image transform of DESIGN.md "Images": resize (keep aspect), crop the sky rows, normalise.
+"""Image transform of DESIGN.md "Images": resize (keep aspect) and crop the sky rows.
 
-The resize + crop is carried as ``post_rot`` (3×3) and ``post_tran`` (3,) acting on pixel coordinates
-with depth, Lift-Splat style: ``(u', v', d) = post_rot · (u, v, d) + post_tran``, where ``(u, v)`` are
-pixel coordinates of the original image (pixel centres at integers) and ``d`` the depth, unchanged.
-Lifting undoes it and then uses the true intrinsics.
+The resize + crop is carried as ``post_rot`` (3×3) and ``post_tran`` (3,), in the convention of
+:mod:`bev2pr.geometry` (:func:`~bev2pr.geometry.apply_post`, :func:`~bev2pr.geometry.undo_post`), so
+that lifting uses the true intrinsics. Images leave the data layer as ``uint8``: the model normalises
+them with its backbone's own statistics (:mod:`bev2pr.backbone`).
 """
 from __future__ import annotations
 
@@ -13,9 +13,6 @@ import cv2
 import numpy as np
 import torch
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
 
 @dataclass(frozen=True)
 class ResizeCrop:
@@ -24,13 +21,18 @@ class ResizeCrop:
     With a wide image (nuScenes 1600×900 → 704×396) the crop keeps the bottom ``H`` rows, less
     ``crop_bottom`` rows above the bottom edge: the dropped rows are sky. A taller-than-wide result
     is centred horizontally.
+
+    Args:
+        size: network input ``(width, height)`` in pixels (paper: 704 × 256).
+        crop_bottom: rows dropped at the bottom of the resized image (the bonnet, say); the crop keeps
+            the ``height`` rows above them.
     """
 
     size: tuple[int, int] = (704, 256)
     crop_bottom: int = 0
 
     def __post_init__(self) -> None:
-        size = tuple(self.size)
+        size = tuple(self.size) if isinstance(self.size, (tuple, list)) else ()
         if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0
                                      for v in size):
             raise ValueError(f"image size must be (width, height) in positive pixels, e.g. (704, 256); got "
@@ -71,11 +73,6 @@ class ResizeCrop:
         return np.ascontiguousarray(out), post_rot, post_tran
 
 
-def to_tensor(image: np.ndarray, normalize: bool = True) -> torch.Tensor:
-    """``(H, W, 3)`` uint8 RGB → ``(3, H, W)`` float32, ImageNet-normalised when ``normalize``."""
-    t = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
-    if normalize:
-        mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-        std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
-        t = (t - mean) / std
-    return t
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """``(H, W, 3)`` uint8 RGB → ``(3, H, W)`` uint8 tensor (4× smaller to collate and move than float)."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()

@@ -10,8 +10,7 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
-SUBSETS = ("easy", "semi_hard", "hard")
-CONDITIONS = ("day", "night", "day_rain", "night_rain")
+from bev2pr.protocol import CONDITIONS, DIFFICULTIES, difficulties_from_pairs
 
 
 @dataclass
@@ -40,7 +39,7 @@ class RetrievalGroundTruth:
             v = getattr(self, name)
             if v is not None and len(v) != n:
                 raise ValueError(f"RetrievalGroundTruth.{name} has {len(v)} entries but scene has {n}: one per sample")
-        for name, valid in (("difficulty", (*SUBSETS, "none")), ("condition", CONDITIONS)):
+        for name, valid in (("difficulty", (*DIFFICULTIES, "none")), ("condition", CONDITIONS)):
             v = getattr(self, name)
             if v is not None:
                 bad = sorted(set(np.asarray(v).astype(str)) - set(valid))
@@ -53,6 +52,13 @@ class RetrievalGroundTruth:
                              f"{pos.shape}")
         if pos.size and (pos.min() < 0 or pos.max() >= n):
             raise ValueError(f"RetrievalGroundTruth.positives name sample ids outside [0, {n})")
+        if pos.size:
+            same = np.asarray(self.scene)[pos[:, 0]] == np.asarray(self.scene)[pos[:, 1]]
+            if same.any():
+                q, p = pos[np.argmax(same)]
+                raise ValueError(f"RetrievalGroundTruth.positives pair samples of one scene (e.g. {q} and {p}): "
+                                 f"frames of the query's own scene are excluded from its ranking, so such a "
+                                 f"positive could never be found")
 
     @classmethod
     def from_index(cls, index) -> RetrievalGroundTruth:
@@ -67,14 +73,12 @@ class RetrievalGroundTruth:
 
 
 def _search(db: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
-    """Indices ``(Q, k)`` into ``db`` of the nearest neighbours (L2), -1 where ``db`` has fewer."""
+    """Indices ``(Q, min(k, len(db)))`` into ``db`` of the nearest neighbours (L2), nearest first."""
     import faiss
 
     index = faiss.IndexFlatL2(db.shape[1])
     index.add(np.ascontiguousarray(db, dtype=np.float32))
     _, nn = index.search(np.ascontiguousarray(queries, dtype=np.float32), min(k, len(db)))
-    if nn.shape[1] < k:
-        nn = np.pad(nn, ((0, 0), (0, k - nn.shape[1])), constant_values=-1)
     return nn
 
 
@@ -101,7 +105,10 @@ class RecallAtK(Metric):
 
     def __init__(self, ground_truth: RetrievalGroundTruth, k: Sequence[int] = (1, 5, 10), **kwargs) -> None:
         super().__init__(**kwargs)
-        if not hasattr(ground_truth, "scene"):
+        if not isinstance(ground_truth, RetrievalGroundTruth):
+            if not all(hasattr(ground_truth, a) for a in ("positives", "scene_ids", "__getitem__")):
+                raise TypeError(f"RecallAtK needs a RetrievalGroundTruth or a VPRIndex, got "
+                                f"{type(ground_truth).__name__}")
             ground_truth = RetrievalGroundTruth.from_index(ground_truth)
         self.gt = ground_truth
         ks = (k,) if isinstance(k, (int, np.integer)) else tuple(k)
@@ -170,7 +177,8 @@ class RecallAtK(Metric):
 
     def _recall(self, desc: np.ndarray, ids: np.ndarray) -> dict[str, float]:
         gt = self.gt
-        kmax = self.k[-1]
+        # A ranking never holds more than the evaluated samples: recall@k for a larger k is recall@(all).
+        kmax = min(self.k[-1], len(ids))
         hits_all: list[np.ndarray] = []
         diff_all: list[np.ndarray] = []
         evaluated = np.zeros(len(gt), bool)
@@ -180,8 +188,6 @@ class RecallAtK(Metric):
         has_pos = np.zeros(len(gt), bool)
         has_pos[pos[:, 0]] = True
         if gt.condition is not None:
-            from bev2pr.data.index import difficulties_from_pairs
-
             difficulty = difficulties_from_pairs(len(gt), np.asarray(gt.condition).astype(str), pos)
         else:
             difficulty = gt.difficulty
@@ -201,21 +207,23 @@ class RecallAtK(Metric):
             order = np.argsort(~keep, axis=1, kind="stable")[:, :kmax]
             ranked = np.take_along_axis(cand, order, axis=1)
             valid = np.take_along_axis(keep, order, axis=1)
-            hit = valid & self._is_pos(np.repeat(q_ids[:, None], kmax, axis=1), np.maximum(ranked, 0))
+            hit = valid & self._is_pos(np.repeat(q_ids[:, None], ranked.shape[1], axis=1), np.maximum(ranked, 0))
             hits_all.append(hit)
             diff_all.append(difficulty[q_ids])
         if not hits_all:
             raise ValueError("no evaluated sample has a positive among the evaluated samples of its split: "
                              "recall is undefined (evaluate a split that has queries)")
-        hits = np.concatenate(hits_all)
+        width = max(h.shape[1] for h in hits_all)
+        hits = np.concatenate([np.pad(h, ((0, 0), (0, width - h.shape[1]))) for h in hits_all])
         diff = np.concatenate(diff_all)
         found = np.cumsum(hits, axis=1) > 0  # success at rank ≤ j
+        col = {k: min(k, width) - 1 for k in self.k}
         out: dict[str, float] = {"queries": float(len(hits))}
         for k in self.k:
-            out[f"recall@{k}"] = 100.0 * float(found[:, k - 1].mean())
-        for sub in SUBSETS:
+            out[f"recall@{k}"] = 100.0 * float(found[:, col[k]].mean())
+        for sub in DIFFICULTIES:
             m = diff == sub
             out[f"{sub}/queries"] = float(m.sum())
             for k in self.k:
-                out[f"{sub}/recall@{k}"] = 100.0 * float(found[m, k - 1].mean()) if m.any() else float("nan")
+                out[f"{sub}/recall@{k}"] = 100.0 * float(found[m, col[k]].mean()) if m.any() else float("nan")
         return out

@@ -6,11 +6,10 @@ pipeline runs end to end, not how bev2pr performs on nuScenes.
 from bev2pr.synth.drive import condition_counts, plan_scenes
 from bev2pr.synth.generate import WorldConfig, generate_world, render_preview
 from bev2pr.synth.nuscenes_format import LOCATIONS, scaled_intrinsics
-from bev2pr.synth.render import CONDITIONS, Camera, Renderer
+from bev2pr.synth.render import Camera, Renderer
 from bev2pr.synth.world import Town, build_town
 
 __all__ = [
-    "CONDITIONS",
     "LOCATIONS",
     "Camera",
     "Renderer",

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bev2pr.synth.render import CONDITIONS
+from bev2pr.protocol import CONDITIONS
 from bev2pr.synth.world import LANE_WIDTH, Town, densify
 
 KEYFRAME_DT_US = 500_000  # 2 Hz

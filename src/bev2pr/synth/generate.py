@@ -1,10 +1,12 @@
 """``generate_world``: the whole synthetic dataroot, written atomically, and ``render_preview``."""
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import os
 import re
 import signal
+import sys
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -13,11 +15,11 @@ import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
+from bev2pr.protocol import CONDITIONS, NUSCENES_TABLES
 from bev2pr.synth.drive import KEYFRAME_DT_US, ScenePlan, plan_scenes
 from bev2pr.synth.nuscenes_format import (
     CAM_MOUNT,
     LOCATIONS,
-    TABLES,
     TokenFactory,
     camera_mount_rotation,
     map_expansion,
@@ -27,9 +29,9 @@ from bev2pr.synth.nuscenes_format import (
     write_json,
     yaw_rotation,
 )
-from bev2pr.synth.render import CONDITIONS, Camera, Renderer
+from bev2pr.synth.render import Camera, Renderer
 from bev2pr.synth.world import Town, build_town
-from bev2pr.utils.io import atomic_output_dir, write_image_atomic
+from bev2pr.utils.io import atomic_output_dir, check_writable_parent, write_image_atomic
 
 SCENES_PER_LOG = 4
 JPEG_QUALITY = 90
@@ -113,10 +115,16 @@ def _render_job(job: tuple) -> None:
 
 
 def _worker_init() -> None:
-    # The parent handles Ctrl-C and SIGTERM (and then terminates the pool); workers just stop.
+    # The parent handles Ctrl-C and SIGTERM (and then terminates the pool); workers just stop, and die
+    # with the parent should it be killed outright (Linux), instead of writing into a removed folder.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
 
 
 def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), overwrite: bool = False,
@@ -158,7 +166,7 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
     tok = TokenFactory(cfg.seed)
     W, H = cfg.image_size
     K = scaled_intrinsics(W, H)
-    tables: dict[str, list[dict]] = {name: [] for name in TABLES}
+    tables: dict[str, list[dict]] = {name: [] for name in NUSCENES_TABLES}
     sensor_token = tok("sensor", "CAM_FRONT")
     tables["sensor"].append({"token": sensor_token, "channel": "CAM_FRONT", "modality": "camera"})
     tz = timezone(timedelta(hours=8 if drive_left else -4))
@@ -174,7 +182,8 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
             logs.append((c, group[k:k + SCENES_PER_LOG]))
     for log_idx, (cond, group) in enumerate(logs):
         hour = {"day": 10, "day_rain": 14, "night": 21, "night_rain": 22}[cond]
-        start = datetime(2018, 7, 2 + log_idx, hour, int(rng.integers(0, 50)), int(rng.integers(0, 60)), tzinfo=tz)
+        start = datetime(2018, 7, 2, hour, int(rng.integers(0, 50)), int(rng.integers(0, 60)), tzinfo=tz) \
+            + timedelta(days=log_idx)
         logfile = f"n{15 if drive_left else 8:03d}-{start.strftime('%Y-%m-%d-%H-%M-%S%z')}"
         log_token = tok("log", log_idx)
         tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "n015" if drive_left else "n008",
@@ -226,7 +235,7 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
     (root / "maps" / "expansion").mkdir(parents=True)
     cv2.imwrite(str(root / "maps" / f"{map_token}.png"), map_png(town))
     write_json(root / "maps" / "expansion" / f"{cfg.location}.json", map_expansion(town, tok))
-    for name in TABLES:
+    for name in NUSCENES_TABLES:
         write_json(root / cfg.version / f"{name}.json", tables[name])
 
     # Render.
@@ -260,10 +269,14 @@ def check_preview_path(out_png: str | os.PathLike, overwrite: bool = False) -> P
     out_png = Path(out_png)
     if out_png.suffix.lower() != ".png":
         raise ValueError(f"--preview {out_png} must name a .png file")
+    if out_png.is_symlink():
+        raise FileExistsError(f"--preview {out_png} is a symbolic link (to {os.readlink(out_png)}); name the file "
+                              f"itself")
     if out_png.is_dir():
         raise FileExistsError(f"--preview {out_png} is a folder; name a .png file")
     if out_png.exists() and not overwrite:
         raise FileExistsError(f"--preview {out_png} already exists; pass --overwrite to replace it")
+    check_writable_parent(out_png, f"--preview {out_png}")
     return out_png
 
 

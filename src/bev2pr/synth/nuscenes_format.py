@@ -13,8 +13,6 @@ from bev2pr.synth.world import Town, drivable_union
 from bev2pr.utils.io import write_text_atomic
 
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
-          "scene", "sample", "sample_data", "sample_annotation", "map")
 
 # nuScenes CAM_FRONT (1600x900) intrinsics and mount, from the public v1.0 calibration.
 NUSCENES_CAM_FRONT_K = np.array([[1266.417203046554, 0.0, 816.2670197447984],

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from bev2pr.protocol import CONDITIONS
 from bev2pr.synth.world import (
     DASH,
     GAP,
@@ -23,7 +24,6 @@ from bev2pr.synth.world import (
     drivable_union,
 )
 
-CONDITIONS = ("day", "night", "day_rain", "night_rain")
 GROUND_RES = 0.05  # m per texel of the finest ground level
 LEVELS = 5  # ground mip levels: 0.05, 0.1, 0.2, 0.4, 0.8 m
 LAMP_RES = 0.5  # m per texel of the street-lamp light map

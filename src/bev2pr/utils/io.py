@@ -18,6 +18,7 @@ Output folders (``bev2pr synth --out``, ``bev2pr index --out``, …) follow one 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import re
@@ -26,13 +27,14 @@ import shutil
 import signal
 import socket
 import threading
-import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from bev2pr.utils.warn import warn
 
 #: Written last into every output folder: ``{"command", "entries", "bev2pr"}``.
 OUTPUT_MARKER = ".bev2pr-output.json"
@@ -86,9 +88,11 @@ def check_output_dir(out: str | os.PathLike, command: str, overwrite: bool = Fal
         raise OutputExistsError(f"{what} is the current directory or one of its parents; bev2pr never replaces "
                                 f"it: give a new folder, e.g. {flag} {given / 'out'}")
     if not path.exists():
+        check_writable_parent(path, what)
         return path
     if not path.is_dir():
         raise OutputExistsError(f"{what} exists and is a file, not a folder; give a new or empty folder")
+    check_writable_parent(path, what)
     if os.path.ismount(path):
         raise OutputExistsError(f"{what} is a mount point, which cannot be replaced by a rename; give a folder "
                                 f"inside it, e.g. {flag} {given / 'out'}")
@@ -111,6 +115,19 @@ def check_output_dir(out: str | os.PathLike, command: str, overwrite: bool = Fal
         raise OutputExistsError(f"{what} already holds an output of `bev2pr {command}`; pass --overwrite to "
                                 f"replace it")
     return path
+
+
+def check_writable_parent(path: Path, what: str) -> None:
+    """Raise ``OSError`` (naming ``what``) unless the nearest existing ancestor of ``path`` is a folder
+    where new entries can be made; a file on the way is an :class:`OutputExistsError`."""
+    parent = Path(path).absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputExistsError(f"{what}: {parent} is a file, so no folder can be made below it")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(errno.EACCES, f"cannot write {what}: its folder {parent} does not let bev2pr create "
+                                            f"entries (Permission denied)")
 
 
 def _partial_re(name: str, kind: str) -> re.Pattern:
@@ -139,12 +156,10 @@ def clean_leftovers(out: Path) -> list[Path]:
                 continue
             if kind == "old" and not out.exists() and (p / "old" / OUTPUT_MARKER).is_file():
                 os.replace(p / "old", out)  # killed between the two renames of a swap: put the old one back
-                warnings.warn(f"restored {out} from {p}, left by an interrupted run (process {m.group(1)})",
-                              RuntimeWarning, stacklevel=3)
+                warn(f"restored {out} from {p}, left by an interrupted run (process {m.group(1)})", RuntimeWarning)
             shutil.rmtree(p, ignore_errors=True)
             removed.append(p)
-            warnings.warn(f"removed {p}, left by an interrupted run (process {m.group(1)})", RuntimeWarning,
-                          stacklevel=3)
+            warn(f"removed {p}, left by an interrupted run (process {m.group(1)})", RuntimeWarning)
     return removed
 
 
@@ -161,13 +176,21 @@ def _new_sibling(out: Path, kind: str, command: str) -> Path:
     return path
 
 
+class Terminated(SystemExit):
+    """Raised in the main thread by SIGTERM or SIGHUP inside :func:`terminate_as_exit`; exit code 128 + signal."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(128 + signum)
+        self.signal_name = signal.Signals(signum).name
+
+
 def _raise_terminated(signum, frame):  # noqa: ARG001 - signal handler signature
-    raise SystemExit(128 + signum)
+    raise Terminated(signum)
 
 
 @contextmanager
 def terminate_as_exit() -> Iterator[None]:
-    """While inside, SIGTERM and SIGHUP raise ``SystemExit(128 + signal)`` so that cleanup code runs.
+    """While inside, SIGTERM and SIGHUP raise :class:`Terminated` (exit code 128 + signal) so that cleanup runs.
 
     Main thread only, and only for signals that still have their default action: a handler of the
     caller's is left alone.
@@ -208,7 +231,11 @@ def atomic_output_dir(out: str | os.PathLike, command: str, overwrite: bool = Fa
     Raises :class:`OutputExistsError` before any work when ``out`` may not be written.
     """
     out = check_output_dir(out, command, overwrite, flag)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise type(err)(err.errno, f"cannot write {flag} {out}: cannot create its folder {out.parent} "
+                                   f"({err.strerror})") from None
     clean_leftovers(out)
     with terminate_as_exit():
         tmp = _new_sibling(out, "partial", command)
@@ -275,12 +302,12 @@ def write_bytes_atomic(path: Path, data: bytes, strict: bool = False) -> bool:
             tmp.write_bytes(data)
             os.replace(tmp, path)
     except OSError as err:
-        if strict:
-            raise
+        if strict:  # name the file asked for, not its temporary sibling
+            raise type(err)(err.errno, f"cannot write {path}: {err.strerror}") from None
         if path.parent not in _UNWRITABLE:
             _UNWRITABLE.add(path.parent)
-            warnings.warn(f"could not write the cache file {path}: {err.strerror or err}; continuing without "
-                          f"caching in {path.parent}", RuntimeWarning, stacklevel=3)
+            warn(f"could not write the cache file {path}: {err.strerror or err}; continuing without "
+                          f"caching in {path.parent}", RuntimeWarning)
         return False
     return True
 

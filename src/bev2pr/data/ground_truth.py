@@ -1,5 +1,7 @@
 """BEV ground truth: a 3-class raster per sample from NuScenesMap geometry, in the DESIGN.md layout.
 
+Part of ``data/``: it reads the dataset's maps through the devkit; models never import it.
+
 Classes (channel order): 0 lane divider (``lane_divider`` + ``road_divider``), 1 pedestrian crossing
 (``ped_crossing``), 2 lane boundary (contours of ``road_segment`` ∪ ``lane``).
 
@@ -29,10 +31,10 @@ from shapely.geometry import Polygon, box
 from shapely.ops import unary_union
 from shapely.strtree import STRtree
 
-from bev2pr.data.geometry import BEVGrid, camera_heading
+from bev2pr.data.errors import DatasetError
+from bev2pr.geometry import BEVGrid, camera_heading
 from bev2pr.utils.io import write_image_atomic
 
-CLASSES = ("lane_divider", "ped_crossing", "lane_boundary")
 LINE_LAYERS = {0: ("lane_divider", "road_divider")}
 POLYGON_LAYERS = {1: ("ped_crossing",), 2: ("road_segment", "lane")}
 
@@ -89,31 +91,39 @@ RASTER_VERSION = 2
 
 @dataclass(frozen=True)
 class RasterConfig:
-    """How ground truth is drawn: the BEV grid and the width of line classes (m)."""
+    """How the BEV ground truth is drawn; the map is centred on the image position (the index's ``ahead_m``).
 
-    grid: BEVGrid = BEVGrid()
+    Args:
+        line_width_m: width of the line classes (lane divider, lane boundary), m.
+        size_m: side of the square BEV map, m (50 m: 25 m either side of the image position).
+        resolution: cell size, m (0.25 m: a 200 × 200 map).
+    """
+
     line_width_m: float = 0.5
+    size_m: float = 50.0
+    resolution: float = 0.25
 
     def __post_init__(self) -> None:
-        g = self.grid
-        for name, v in (("line_width_m", self.line_width_m), ("grid.resolution", g.resolution),
-                        ("grid.y_half", g.y_half)):
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        if not (np.isfinite(g.x_min) and np.isfinite(g.x_max) and g.x_max > g.x_min):
-            raise ValueError(f"grid.x_max must be finite and > grid.x_min, got x_min={g.x_min!r}, x_max={g.x_max!r}")
+        for name in ("line_width_m", "size_m", "resolution"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+                raise ValueError(f"RasterConfig.{name} must be a finite number > 0, got {v!r}")
 
-    def key(self) -> str:
-        """Short hash of everything that changes the drawing: grid, line width, rasteriser version."""
-        g = self.grid
-        text = f"{g.x_min},{g.x_max},{g.y_half},{g.resolution},{self.line_width_m},v{RASTER_VERSION}"
-        return hashlib.sha1(text.encode()).hexdigest()[:10]
+    def grid(self, ahead_m: float = 25.0) -> BEVGrid:
+        """The BEV grid of a map centred ``ahead_m`` ahead of the camera."""
+        return BEVGrid.ahead(ahead_m, self.size_m, self.resolution)
 
 
-def rasterize_bev(geometry: MapGeometry, rotation: np.ndarray, translation: np.ndarray,
-                  config: RasterConfig = RasterConfig()) -> np.ndarray:
-    """``(3, H, W)`` uint8 {0, 1} ground truth for a camera pose (camera → global ``rotation``, ``translation``)."""
-    grid = config.grid
+def raster_key(grid: BEVGrid, line_width_m: float) -> str:
+    """Short hash of everything that changes the drawing: grid, line width, :data:`RASTER_VERSION`."""
+    text = f"{grid.x_min},{grid.x_max},{grid.y_half},{grid.resolution},{line_width_m},v{RASTER_VERSION}"
+    return hashlib.sha1(text.encode()).hexdigest()[:10]
+
+
+def rasterize_bev(geometry: MapGeometry, rotation: np.ndarray, translation: np.ndarray, grid: BEVGrid = BEVGrid(),
+                  line_width_m: float = 0.5) -> np.ndarray:
+    """``(3, H, W)`` uint8 {0, 1} ground truth for a camera pose (camera → global ``rotation``, ``translation``),
+    in the BEV frame of ``grid``; classes in :data:`bev2pr.geometry.CLASSES` order."""
     H, W = grid.shape
     psi = float(camera_heading(rotation))
     c, s = np.cos(psi), np.sin(psi)
@@ -147,7 +157,7 @@ def rasterize_bev(geometry: MapGeometry, rotation: np.ndarray, translation: np.n
         """Lines as bands of ``line_width_m`` (flat ends), clipped to the raster."""
         if lines.is_empty:
             return []
-        return _polygons(lines.buffer(config.line_width_m / 2, cap_style="flat").intersection(local_patch))
+        return _polygons(lines.buffer(line_width_m / 2, cap_style="flat").intersection(local_patch))
 
     clip = local_patch.buffer(margin, join_style="mitre")
     dividers = [_to_local(g, cx, cy, deg).intersection(clip) for layer in LINE_LAYERS[0]
@@ -183,12 +193,8 @@ def load_map_geometry(dataroot: Path, location: str) -> MapGeometry:
     """
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-    from bev2pr.data.errors import DatasetError
-
     path = map_expansion_path(dataroot, location)
-    if not path.is_file():
-        raise DatasetError(f"map expansion {path} is missing; nuScenes keeps it at "
-                           f"<dataroot>/maps/expansion/<location>.json (map expansion v1.3)")
+    _check_map_file(path)
     try:
         return MapGeometry(NuScenesMap(str(dataroot), location))
     except Exception as err:  # noqa: BLE001 - the devkit raises anything from KeyError to bare Exception
@@ -198,8 +204,17 @@ def load_map_geometry(dataroot: Path, location: str) -> MapGeometry:
         raise DatasetError(f"nuscenes-devkit could not load the map {path}: {type(err).__name__}: {err}") from err
 
 
+def _check_map_file(path: Path) -> None:
+    if path.is_dir():
+        raise DatasetError(f"map expansion {path} is a folder; nuScenes keeps the map of a location in the file "
+                           f"<dataroot>/maps/expansion/<location>.json (map expansion v1.3)")
+    if not path.is_file():
+        raise DatasetError(f"map expansion {path} is missing; nuScenes keeps it at "
+                           f"<dataroot>/maps/expansion/<location>.json (map expansion v1.3)")
+
+
 def _map_problem(path: Path) -> str | None:
-    """What is wrong with a map expansion file, read directly (only called after the devkit failed)."""
+    """What is wrong with a map expansion file, read directly: the structure nuscenes-devkit and bev2pr need."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except ValueError as err:
@@ -229,13 +244,16 @@ def _dangling_map_token(data: dict) -> str | None:
         for layer in ("ped_crossing", "road_segment", "lane"):
             refs += [(layer, r, "polygon_token", "polygon") for r in data[layer]]
         for layer, rec, key, target in refs:
+            if not isinstance(rec, dict) or key not in rec:
+                who = rec.get("token") if isinstance(rec, dict) else repr(rec)[:40]
+                return f"holds a {layer} record {who} without the field '{key}'"
             tokens = rec[key] if isinstance(rec[key], list) else [rec[key]]
             for tok in tokens:
                 if tok not in have[target]:
                     return (f"holds a {layer} record {rec.get('token')} whose field '{key}' names {target} "
                             f"{tok!r}, which the file lacks")
     except (KeyError, TypeError) as err:
-        return f"a record lacks the field {err}" if isinstance(err, KeyError) else f"a malformed record ({err})"
+        return f"has a malformed node, line or polygon record ({type(err).__name__}: {err})"
     return None
 
 
@@ -254,37 +272,49 @@ class BEVGroundTruth:
     Args:
         dataroot: the nuScenes dataroot (its ``maps/expansion`` is read through ``NuScenesMap``).
         cache_dir: where rasters are cached (``None``: no cache).
-        config: grid and line width.
+        grid: the BEV grid (see :meth:`RasterConfig.grid`).
+        line_width_m: width of the line classes, m.
     """
 
     def __init__(self, dataroot: str | os.PathLike, cache_dir: str | os.PathLike | None = None,
-                 config: RasterConfig = RasterConfig()) -> None:
+                 grid: BEVGrid = BEVGrid(), line_width_m: float = 0.5) -> None:
         self.dataroot = Path(dataroot)
-        self.config = config
-        self.cache_dir = Path(cache_dir) / f"bev_gt_{config.key()}" if cache_dir is not None else None
+        self.grid, self.line_width_m = grid, float(line_width_m)
+        key = raster_key(grid, self.line_width_m)
+        self.cache_dir = Path(cache_dir) / f"bev_gt_{key}" if cache_dir is not None else None
         self._maps: dict[str, MapGeometry] = {}
         self._map_keys: dict[str, str] = {}
 
     def map_key(self, location: str) -> str:
         """``<location>-<sha256[:12]>`` of the location's map expansion file (checked to exist)."""
         if location not in self._map_keys:
-            from bev2pr.data.errors import DatasetError
-
             path = map_expansion_path(self.dataroot, location)
-            if not path.is_file():
-                raise DatasetError(f"map expansion {path} is missing; nuScenes keeps it at "
-                                   f"<dataroot>/maps/expansion/<location>.json (map expansion v1.3)")
+            _check_map_file(path)
             self._map_keys[location] = f"{location}-{file_sha256(path)[:12]}"
         return self._map_keys[location]
 
     def prepare(self, locations) -> None:
-        """Check and hash the map files of ``locations`` now (before worker processes copy this object)."""
+        """Check and hash the map files of ``locations`` now, in this process (before DataLoader workers
+        copy this object): a missing or broken map fails here with one :class:`DatasetError`."""
         for loc in sorted(set(locations)):
             self.map_key(loc)
+            problem = _map_problem(map_expansion_path(self.dataroot, loc))
+            if problem:
+                raise DatasetError(f"{map_expansion_path(self.dataroot, loc)} {problem}")
 
     def geometry(self, location: str) -> MapGeometry:
+        """The map geometry of ``location``; from then on its cache entries are filed under the hash of
+        the very bytes it was built from, so an edit after :meth:`prepare` never files a raster of the
+        edited map under the hash of the old one."""
         if location not in self._maps:
-            self._maps[location] = load_map_geometry(self.dataroot, location)
+            path = map_expansion_path(self.dataroot, location)
+            before = file_sha256(path) if path.is_file() else None
+            geometry = load_map_geometry(self.dataroot, location)
+            after = file_sha256(path)
+            if before != after:
+                raise DatasetError(f"{path} changed while bev2pr was reading it; run again once it is complete")
+            self._maps[location] = geometry
+            self._map_keys[location] = f"{location}-{after[:12]}"
         return self._maps[location]
 
     def cache_path(self, token: str, location: str) -> Path | None:
@@ -297,9 +327,10 @@ class BEVGroundTruth:
         path = self.cache_path(token, location)
         if path is not None and path.is_file():
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if img is not None and img.shape[:2] == self.config.grid.shape:
+            if img is not None and img.shape[:2] == self.grid.shape:
                 return (img[..., ::-1].transpose(2, 0, 1) > 127).astype(np.uint8)
-        bev = rasterize_bev(self.geometry(location), rotation, translation, self.config)
+        bev = rasterize_bev(self.geometry(location), rotation, translation, self.grid, self.line_width_m)
+        path = self.cache_path(token, location)  # under the hash of the map the raster was drawn from
         if path is not None:
             write_image_atomic(path, (bev.transpose(1, 2, 0)[..., ::-1] * 255).astype(np.uint8))
         return bev

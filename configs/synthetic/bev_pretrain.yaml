@@ -1,0 +1,25 @@
+# Stage I on the default synthetic town, sized for a CPU (2 cores, about 20 minutes).
+#   bev2pr synth --out data/synth && bev2pr index --dataroot data/synth --out data/synth-index
+#   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml
+# Numbers measured on this town say the pipeline works, not how bev2pr does on real roads.
+seed_everything: 0
+trainer:
+  max_time: "00:00:20:00"
+  max_epochs: 100
+  precision: 32-true
+  log_every_n_steps: 10
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args: {save_dir: runs, name: bev_synthetic}
+model:
+  weights: none
+  lr: 1.0e-3
+  weight_decay: 1.0e-7
+data:
+  dataroot: data/synth
+  index_dir: data/synth-index
+  transform: {size: [352, 128]}
+  batch_size: 4
+  num_workers: 2
+  pin_memory: false
+  cache_dir: data/cache

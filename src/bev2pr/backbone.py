@@ -1,0 +1,112 @@
+"""The EfficientNet-B0 trunk of both stages, split where DESIGN.md says (timm ``efficientnet_b0``).
+
+``efficientnet_b0`` has 16 MBConv blocks in 7 stages of 1, 2, 2, 3, 3, 4, 1. Counting blocks from 1:
+
+==============  ===============================  =======================================
+part            timm modules                     output at a 256 × 704 input
+==============  ===============================  =======================================
+``bottom``      ``conv_stem, bn1, blocks[0:5]``  block 11: ``(B, 112, 16, 44)``, stride 16
+``top``         ``blocks[5:]``                   block 16: ``(B, 320, 8, 22)``, stride 32
+``head``        ``conv_head, bn2``               ``(B, 1280, 8, 22)``
+==============  ===============================  =======================================
+
+Stage II shares ``bottom`` between its two streams and copies ``top`` (and optionally ``head``) into
+the visual stream. Weights: ``"none"`` (random init), a local file of timm ``efficientnet_b0``
+ImageNet weights (``.pth``, ``.bin`` or ``.safetensors``), or ``"imagenet"`` (downloaded through timm;
+refused at once, in one line, when the hub cannot be reached). Images come in as ``uint8`` (or float
+in ``[0, 255]``) and are normalised with the mean and std of the model's own pretrained config.
+"""
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+MODEL_NAME = "efficientnet_b0"
+SPLIT_STAGE = 5  # blocks[0:5] = blocks 1–11 | blocks[5:] = blocks 12–16
+BOTTOM_CHANNELS, TOP_CHANNELS, HEAD_CHANNELS = 112, 320, 1280
+BOTTOM_STRIDE, TOP_STRIDE = 16, 32
+HUB = ("huggingface.co", 443)
+
+
+class WeightsError(ValueError):
+    """Backbone weights that cannot be had: the message says what was asked and what would work."""
+
+
+def _hub_reachable(timeout: float = 3.0) -> bool:
+    if os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on"):
+        return False
+    try:
+        socket.create_connection(HUB, timeout=timeout).close()
+    except OSError:
+        return False
+    return True
+
+
+def create_timm_model(weights: str = "none") -> nn.Module:
+    """timm ``efficientnet_b0`` with ``weights`` = ``"none"``, ``"imagenet"`` or a path to a weights file.
+
+    Raises:
+        WeightsError: an unknown name, a missing or unreadable file, or ``"imagenet"`` without a hub.
+    """
+    import timm
+
+    if not isinstance(weights, (str, os.PathLike)):
+        raise WeightsError(f"weights must be 'none', 'imagenet' or a path to a file, got {weights!r}")
+    text = str(weights)
+    if text == "none":
+        return timm.create_model(MODEL_NAME, pretrained=False)
+    if text == "imagenet":
+        if not _hub_reachable():
+            raise WeightsError(f"weights='imagenet' needs {HUB[0]}, which cannot be reached from here (offline, or "
+                               f"HF_HUB_OFFLINE is set); download timm/{MODEL_NAME}.ra_in1k once where there is a "
+                               f"network and pass weights=PATH to the file, or use weights='none'")
+        return timm.create_model(MODEL_NAME, pretrained=True)
+    path = Path(text).expanduser()
+    if not path.is_file():
+        raise WeightsError(f"weights {text!r} is neither 'none', 'imagenet' nor an existing file"
+                           + (f" ({path} is a folder)" if path.is_dir() else ""))
+    try:
+        return timm.create_model(MODEL_NAME, pretrained=True, pretrained_cfg_overlay={"file": str(path)})
+    except Exception as err:  # noqa: BLE001 - torch.load and load_state_dict raise many kinds
+        raise WeightsError(f"could not load {MODEL_NAME} weights from {path}: {type(err).__name__}: "
+                           f"{str(err).splitlines()[0][:300]}; it must be a timm {MODEL_NAME} state dict") from None
+
+
+class EfficientNetTrunk(nn.Module):
+    """timm ``efficientnet_b0`` without its classifier, in the three parts of the module doc.
+
+    Args:
+        weights: ``"none"``, ``"imagenet"`` or a path to a timm ``efficientnet_b0`` weights file.
+        with_head: keep ``conv_head`` / ``bn2`` (1280 channels).
+
+    ``normalize`` maps ``(B, 3, H, W)`` images in ``[0, 255]`` (uint8 or float) to the model's input.
+    """
+
+    def __init__(self, weights: str = "none", with_head: bool = True) -> None:
+        super().__init__()
+        model = create_timm_model(weights)
+        cfg = model.pretrained_cfg
+        self.register_buffer("mean", torch.tensor(cfg["mean"]).view(1, 3, 1, 1) * 255.0, persistent=False)
+        self.register_buffer("std", torch.tensor(cfg["std"]).view(1, 3, 1, 1) * 255.0, persistent=False)
+        self.bottom = nn.Sequential(model.conv_stem, model.bn1, *model.blocks[:SPLIT_STAGE])
+        self.top = nn.Sequential(*model.blocks[SPLIT_STAGE:])
+        self.head = nn.Sequential(model.conv_head, model.bn2) if with_head else None
+
+    def normalize(self, images: Tensor) -> Tensor:
+        """``(B, 3, H, W)`` in ``[0, 255]`` → normalised float (the dtype of the trunk's weights)."""
+        dtype = self.bottom[0].weight.dtype
+        return (images.to(dtype) - self.mean.to(dtype)) / self.std.to(dtype)
+
+    def forward(self, images: Tensor) -> dict[str, Tensor]:
+        """``(B, 3, H, W)`` images in ``[0, 255]`` → ``block11`` (B, 112, H/16, W/16), ``block16``
+        (B, 320, H/32, W/32) and, with the head, ``head`` (B, 1280, H/32, W/32)."""
+        f11 = self.bottom(self.normalize(images))
+        f16 = self.top(f11)
+        out = {"block11": f11, "block16": f16}
+        if self.head is not None:
+            out["head"] = self.head(f16)
+        return out

@@ -1,0 +1,113 @@
+"""Lift: the camera frustum of a feature map, in the BEV frame; Splat: :class:`VoxelPooling` into the grid.
+
+Frames (DESIGN.md): a feature cell ``(i, j)`` of stride ``s`` covers network-input pixels whose centre is
+``(u', v') = ((j + ½)·s − ½, (i + ½)·s − ½)``; the network input is the original image after the resize
+and crop ``post_rot`` / ``post_tran`` (:func:`bev2pr.geometry.undo_post` takes it back), the true
+intrinsics ``K`` then give the camera-frame point ``d · K⁻¹ (u, v, 1)`` at depth ``d`` (along the optical
+axis), and ``bev_from_camera`` carries it into the BEV frame (x forward, y left, z up, origin at the
+camera's ground point).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from bev2pr.geometry import BEVGrid, undo_post
+
+
+@dataclass(frozen=True)
+class DepthBins:
+    """Equally spaced depths of the frustum, metres along the optical axis: ``start, start + step, … < stop``.
+
+    Args:
+        start: nearest depth, m.
+        stop: end of the range (exclusive), m.
+        step: spacing, m.
+    """
+
+    start: float = 4.0
+    stop: float = 45.0
+    step: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (0 < self.start < self.stop and self.step > 0):
+            raise ValueError(f"DepthBins need 0 < start < stop and step > 0, got {self}")
+
+    def values(self, device=None, dtype=torch.float32) -> Tensor:
+        return torch.arange(self.start, self.stop - 1e-9, self.step, device=device, dtype=dtype)
+
+    def __len__(self) -> int:
+        return len(self.values())
+
+
+def frustum(height: int, width: int, stride: int, depths: Tensor) -> Tensor:
+    """``(D, h, w, 3)`` network-input pixel coordinates and depth ``(u', v', d)`` of every frustum point."""
+    dt, dev = depths.dtype, depths.device
+    v = (torch.arange(height, device=dev, dtype=dt) + 0.5) * stride - 0.5
+    u = (torch.arange(width, device=dev, dtype=dt) + 0.5) * stride - 0.5
+    d, vv, uu = torch.meshgrid(depths, v, u, indexing="ij")
+    return torch.stack([uu, vv, d], dim=-1)
+
+
+def lift(points_uvd: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
+         bev_from_camera: Tensor) -> Tensor:
+    """BEV-frame ``(B, D, h, w, 3)`` positions of the frustum ``points_uvd`` ``(D, h, w, 3)`` of each camera.
+
+    Args:
+        intrinsics: ``(B, 3, 3)`` of the original image.
+        post_rot, post_tran: ``(B, 3, 3)``, ``(B, 3)`` resize + crop (original → network input).
+        bev_from_camera: ``(B, 4, 4)`` camera frame → BEV frame.
+    """
+    B = intrinsics.shape[0]
+    f32 = torch.float32  # geometry in float32 whatever the autocast
+    uvd = points_uvd.to(f32)[None]
+    uvd = undo_post(post_rot.to(f32)[:, None, None, None], post_tran.to(f32)[:, None, None, None], uvd)
+    pix = torch.cat([uvd[..., :2] * uvd[..., 2:3], uvd[..., 2:3]], dim=-1)  # (u·d, v·d, d)
+    cam = (torch.linalg.inv(intrinsics.to(f32))[:, None, None, None] @ pix[..., None])[..., 0]
+    T = bev_from_camera.to(f32).view(B, 1, 1, 1, 4, 4)
+    return (T[..., :3, :3] @ cam[..., None])[..., 0] + T[..., :3, 3]
+
+
+class VoxelPooling(nn.Module):
+    """The splat: sum the features of points into the BEV cells they fall in (all heights of a cell together).
+
+    A point at BEV-frame ``(x, y, z)`` lands in row ``⌊(x_max − x) / res⌋`` and column
+    ``⌊(y_half − y) / res⌋`` of ``grid`` — the raster's half-open cells: row ``r`` holds
+    ``x_max − (r+1)·res < x ≤ x_max − r·res`` — and points outside the grid or outside ``z_range`` are
+    dropped (``floor``, not truncation: a point just past an edge is out, not in the edge cell). Implemented as one
+    ``index_add_`` over the kept points, whose gradient (a gather) is exact.
+
+    Args:
+        grid: the cells to pool into.
+        z_range: ``(z_min, z_max)`` heights kept, metres (``z_min ≤ z < z_max``).
+    """
+
+    def __init__(self, grid: BEVGrid, z_range: tuple[float, float] = (-10.0, 10.0)) -> None:
+        super().__init__()
+        self.grid, self.z_range = grid, (float(z_range[0]), float(z_range[1]))
+
+    def cells(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """For ``(B, N, 3)`` points: flat cell index ``b·H·W + row·W + col`` of the kept points, and the
+        ``(B·N,)`` mask of which points are kept."""
+        B, N, _ = points.shape
+        H, W = self.grid.shape
+        res = self.grid.resolution
+        p = points.reshape(B * N, 3)
+        row = torch.floor((self.grid.x_max - p[:, 0]) / res)
+        col = torch.floor((self.grid.y_half - p[:, 1]) / res)
+        keep = (row >= 0) & (row < H) & (col >= 0) & (col < W) & (p[:, 2] >= self.z_range[0]) & \
+               (p[:, 2] < self.z_range[1])
+        batch = torch.arange(B, device=points.device).repeat_interleave(N)
+        flat = (batch * (H * W) + row.long() * W + col.long())[keep]
+        return flat, keep
+
+    def forward(self, points: Tensor, features: Tensor) -> Tensor:
+        """``(B, N, 3)`` BEV-frame points and their ``(B, N, C)`` features → ``(B, C, H, W)`` BEV map."""
+        B, N, C = features.shape
+        H, W = self.grid.shape
+        flat, keep = self.cells(points)
+        out = features.new_zeros(B * H * W, C)
+        out.index_add_(0, flat, features.reshape(B * N, C)[keep])
+        return out.view(B, H, W, C).permute(0, 3, 1, 2).contiguous()

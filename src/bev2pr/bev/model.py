@@ -1,0 +1,200 @@
+"""``CameraToBEV``: the Stage I model (paper §III-B), Lift-Splat style, from one front image.
+
+::
+
+    image ─ EfficientNet-B0 ─ block 11 (stride 16) ─┬─ concat ─ DepthContextHead ─ depth (D bins) ⊗ context (C)
+                            └ block 16 (stride 32) ─ up×2 ┘                 │
+                  frustum (intrinsics, post_rot/post_tran, bev_from_camera) ─ lift ─ VoxelPooling (splat)
+                                                                             │
+                                     BEVEncoder (U-Net over the coarse grid) ─ BEVHead ─ (n_classes, H, W) logits
+
+The splat runs on a grid ``splat_factor`` times coarser than the ground truth (0.5 m by default):
+one front camera fills only a few thousand of the 40,000 fine cells, and the coarse grid both fills
+better and makes the encoder — the most expensive part of the model at full resolution — four times
+cheaper; a sub-pixel head restores the 0.25 m output.
+
+The ground prior (``ground_prior=True``): every BEV class lies on the road, so the depth logits get a
+learnable multiple of ``−½ (z / 0.5 m)²`` of each frustum point's height ``z`` above the ground plane of
+the BEV frame, for the rays that meet the ground within the depth range. The depth distribution then
+starts where a flat road would put it, and the network learns the rest; it changes no layer.
+
+Stage II taps :meth:`CameraToBEV.bev_features`: the encoder's bottleneck at 1/8 of the coarse grid's
+resolution, see its docstring.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from bev2pr.backbone import BOTTOM_CHANNELS, BOTTOM_STRIDE, TOP_CHANNELS, EfficientNetTrunk
+from bev2pr.bev.lift import DepthBins, VoxelPooling, frustum, lift
+from bev2pr.geometry import CLASSES, BEVGrid, check_classes
+
+GROUND_SIGMA_M = 0.5
+
+
+def conv_bn_relu(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+class DepthContextHead(nn.Module):
+    """``concat(up×2(block 16), block 11)`` → a depth distribution over ``depth_bins`` and ``context`` channels.
+
+    Output: ``(B, D + C, H/16, W/16)`` logits of the depth bins followed by the context features.
+    """
+
+    def __init__(self, depth_bins: int, context: int, mid: int = 128) -> None:
+        super().__init__()
+        self.depth_bins, self.context = depth_bins, context
+        self.reduce = conv_bn_relu(BOTTOM_CHANNELS + TOP_CHANNELS, mid, k=1)
+        self.mix = conv_bn_relu(mid, mid)
+        self.out = nn.Conv2d(mid, depth_bins + context, 1)
+
+    def forward(self, block11: Tensor, block16: Tensor) -> Tensor:
+        up = F.interpolate(block16, size=block11.shape[-2:], mode="bilinear", align_corners=False)
+        return self.out(self.mix(self.reduce(torch.cat([up, block11], dim=1))))
+
+
+class BEVEncoder(nn.Module):
+    """A small U-Net over the splatted grid: three stride-2 stages down, three up with skips.
+
+    Input ``(B, C_in, h, w)``; output ``(B, channels[0], h, w)``. ``bottleneck`` — the deepest stage,
+    ``(B, channels[2], h/8, w/8)`` — is what Stage II's structural stream reads.
+
+    Args:
+        in_channels: channels of the splatted features.
+        channels: widths at 1, 1/2 and 1/4 of the input resolution; the bottleneck (1/8) keeps the last.
+    """
+
+    def __init__(self, in_channels: int, channels: Sequence[int] = (32, 64, 128)) -> None:
+        super().__init__()
+        c0, c1, c2 = channels
+        self.stem = conv_bn_relu(in_channels, c0)
+        self.down1 = nn.Sequential(conv_bn_relu(c0, c1, stride=2), conv_bn_relu(c1, c1))
+        self.down2 = nn.Sequential(conv_bn_relu(c1, c2, stride=2), conv_bn_relu(c2, c2))
+        self.down3 = nn.Sequential(conv_bn_relu(c2, c2, stride=2), conv_bn_relu(c2, c2))
+        self.up2 = conv_bn_relu(2 * c2, c2)
+        self.up1 = conv_bn_relu(c2 + c1, c1)
+        self.up0 = conv_bn_relu(c1 + c0, c0)
+        self.out_channels, self.bottleneck_channels = c0, c2
+
+    @staticmethod
+    def _up(x: Tensor, skip: Tensor) -> Tensor:
+        return torch.cat([F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False), skip], 1)
+
+    def encode(self, x: Tensor) -> list[Tensor]:
+        s0 = self.stem(x)
+        s1 = self.down1(s0)
+        s2 = self.down2(s1)
+        return [s0, s1, s2, self.down3(s2)]
+
+    def forward(self, x: Tensor) -> Tensor:
+        s0, s1, s2, s3 = self.encode(x)
+        return self.up0(self._up(self.up1(self._up(self.up2(self._up(s3, s2)), s1)), s0))
+
+
+class BEVHead(nn.Module):
+    """Per-class logits at ``factor`` times the encoder's resolution (sub-pixel convolution)."""
+
+    def __init__(self, in_channels: int, n_classes: int, factor: int) -> None:
+        super().__init__()
+        self.factor = factor
+        self.conv = nn.Conv2d(in_channels, n_classes * factor * factor, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.pixel_shuffle(self.conv(x), self.factor) if self.factor > 1 else self.conv(x)
+
+
+class CameraToBEV(nn.Module):
+    """Stage I: one front image and its camera → BEV logits of the map classes (module doc).
+
+    Args:
+        grid: the output grid (the ground truth's; :meth:`bev2pr.data.RasterConfig.grid`).
+        classes: the classes predicted, a subset of :data:`bev2pr.geometry.CLASSES` (channel order kept).
+        weights: trunk weights, ``"none"``, ``"imagenet"`` or a file (:mod:`bev2pr.backbone`).
+        depth: the depth bins of the frustum.
+        context_channels: feature channels lifted per frustum point.
+        splat_factor: the splat grid is this many times coarser than ``grid``.
+        encoder_channels: widths of the BEV encoder (:class:`BEVEncoder`).
+        z_range: heights kept by the splat, m.
+        ground_prior: add the ground prior to the depth logits (module doc).
+
+    ``forward(image, intrinsics, post_rot, post_tran, bev_from_camera)``: ``image`` ``(B, 3, H, W)`` in
+    ``[0, 255]`` (uint8), ``intrinsics`` ``(B, 3, 3)`` of the original image, ``post_rot`` ``(B, 3, 3)``
+    and ``post_tran`` ``(B, 3)`` its resize + crop, ``bev_from_camera`` ``(B, 4, 4)``; returns logits
+    ``(B, len(classes), *grid.shape)`` in the BEV frame (row 0 far, column 0 left).
+    """
+
+    def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
+                 depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
+                 encoder_channels: Sequence[int] = (32, 64, 128), z_range: tuple[float, float] = (-10.0, 10.0),
+                 ground_prior: bool = True) -> None:
+        super().__init__()
+        self.grid, self.classes = grid, check_classes(classes)
+        H, W = grid.shape
+        if splat_factor < 1 or H % splat_factor or W % splat_factor:
+            raise ValueError(f"splat_factor must be a positive divisor of the grid shape {grid.shape}, "
+                             f"got {splat_factor}")
+        self.depth = depth
+        self.register_buffer("depths", depth.values(), persistent=False)
+        self.trunk = EfficientNetTrunk(weights, with_head=False)
+        self.image_head = DepthContextHead(len(self.depths), context_channels)
+        self.splat_grid = grid.coarsen(splat_factor)
+        self.splat = VoxelPooling(self.splat_grid, z_range)
+        self.encoder = BEVEncoder(context_channels, encoder_channels)
+        self.head = BEVHead(self.encoder.out_channels, len(self.classes), splat_factor)
+        self.ground_prior = ground_prior
+        self.prior_scale = nn.Parameter(torch.ones(())) if ground_prior else None
+
+    # --- the parts, for Stage II and for benchmarks ---------------------------------------------------
+    def lift_points(self, feat_hw: tuple[int, int], intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
+                    bev_from_camera: Tensor) -> Tensor:
+        """``(B, D, h, w, 3)`` BEV-frame positions of the frustum of a stride-16 feature map of size ``feat_hw``."""
+        uvd = frustum(*feat_hw, BOTTOM_STRIDE, self.depths.float())
+        return lift(uvd, intrinsics, post_rot, post_tran, bev_from_camera)
+
+    def depth_prior(self, points: Tensor) -> Tensor:
+        """``(B, D, h, w)`` ground-prior logits of the frustum points (zero for rays that miss the ground)."""
+        z = points[..., 2]
+        meets = (z.amin(dim=1, keepdim=True) < 0) & (z.amax(dim=1, keepdim=True) > 0)
+        return torch.where(meets, -0.5 * (z / GROUND_SIGMA_M) ** 2, torch.zeros_like(z)).clamp(min=-30.0)
+
+    def splat_features(self, block11: Tensor, block16: Tensor, intrinsics: Tensor, post_rot: Tensor,
+                       post_tran: Tensor, bev_from_camera: Tensor) -> Tensor:
+        """Trunk features → the splatted BEV map ``(B, C, h_s, w_s)`` on the coarse grid."""
+        B = block11.shape[0]
+        D = len(self.depths)
+        out = self.image_head(block11, block16).float()  # the splat sums in float32 under any autocast
+        logits, context = out[:, :D], out[:, D:]
+        points = self.lift_points(block11.shape[-2:], intrinsics, post_rot, post_tran, bev_from_camera)
+        if self.ground_prior:
+            logits = logits + self.prior_scale * self.depth_prior(points)
+        prob = logits.softmax(dim=1)  # (B, D, h, w)
+        feats = prob.unsqueeze(-1) * context.permute(0, 2, 3, 1).unsqueeze(1)  # (B, D, h, w, C)
+        return self.splat(points.reshape(B, -1, 3), feats.reshape(B, -1, feats.shape[-1]))
+
+    def bev_features(self, block11: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
+                     bev_from_camera: Tensor) -> Tensor:
+        """The BEV features Stage II's structural stream consumes: ``(B, encoder_channels[2], h_s/8, w_s/8)``.
+
+        From the shared block-11 features, this runs the rest of the frozen Stage I model up to the
+        encoder's bottleneck (13 × 13 cells of 4 m for the default 50 m grid): Stage I's own blocks
+        12–16, the depth and context head, lift, splat and the encoder's three stride-2 stages. The
+        bottleneck is the most semantic BEV map (every cell sees about 40 m of road) and the cheapest
+        to refine; the encoder's up path and the head, which only sharpen the map for drawing it,
+        are left out, which keeps the structural stream's cost well below one trunk.
+        """
+        block16 = self.trunk.top(block11)
+        bev = self.splat_features(block11, block16, intrinsics, post_rot, post_tran, bev_from_camera)
+        return self.encoder.encode(bev)[-1]
+
+    def forward(self, image: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
+                bev_from_camera: Tensor) -> Tensor:
+        feats = self.trunk(image)
+        bev = self.splat_features(feats["block11"], feats["block16"], intrinsics, post_rot, post_tran,
+                                  bev_from_camera)
+        return self.head(self.encoder(bev))

@@ -1,0 +1,175 @@
+"""``BEVPretrainModule``: Stage I training (paper §III-F, after Lift-Splat-Shoot and HDMapNet).
+
+Loss: binary cross-entropy per class and cell with ``pos_weight`` (2.13, HDMapNet's value for thin map
+classes). Optimiser: Adam, lr 1e-3, weight decay 1e-7 (paper); gradient norm clipped at
+``grad_clip_norm`` unless the Trainer sets its own. Validation and test: intersection over union of
+each class over every cell of the split, thresholded at ``iou_threshold``, logged per class
+(``val/iou/<class>``) and as the mean (``val/miou``); a few validation samples are drawn as pictures
+(prediction beside ground truth top-down, and the prediction projected on the image), logged to the
+active logger when it takes images (TensorBoard) and written as PNG under ``<log dir>/pictures/``.
+``predict_step`` returns the sample tokens and the BEV probabilities.
+
+The module receives tensors from its DataModule (:class:`bev2pr.data.BEVPretrainDataModule` batches:
+``image``, ``intrinsics``, ``post_rot``, ``post_tran``, ``bev_from_camera``, ``gt`` with all three
+classes, ``token``) and never a devkit object.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torchmetrics.classification import MultilabelJaccardIndex
+
+from bev2pr.bev.lift import DepthBins
+from bev2pr.bev.model import CameraToBEV
+from bev2pr.bev.visualize import draw_bev, draw_bev_on_image
+from bev2pr.geometry import CLASSES, BEVGrid
+from bev2pr.utils.config import as_config, init_args, plain
+from bev2pr.utils.io import write_image_atomic
+
+CAMERA_KEYS = ("intrinsics", "post_rot", "post_tran", "bev_from_camera")
+
+
+class BEVPretrainModule(L.LightningModule):
+    """Stage I: trains :class:`~bev2pr.bev.model.CameraToBEV` on BEV ground truth.
+
+    Args:
+        grid: the BEV grid of the ground truth (the CLI links it to the DataModule's ``bev_grid``).
+        classes: the classes to learn, any subset of lane_divider, ped_crossing, lane_boundary (Table 5).
+        weights: trunk weights: ``none``, ``imagenet`` or a path to a timm efficientnet_b0 file.
+        depth: the depth bins of the frustum, m.
+        context_channels: feature channels lifted per frustum point.
+        splat_factor: the splat grid is this many times coarser than ``grid``.
+        encoder_channels: widths of the BEV encoder at 1, 1/2 and 1/4 of the splat grid.
+        z_range: heights the splat keeps, m.
+        ground_prior: start the depth distribution where a flat road would put it.
+        pos_weight: weight of the positive cells in the BCE loss.
+        lr: Adam learning rate.
+        weight_decay: Adam weight decay.
+        grad_clip_norm: clip the gradient norm to this (``None``: no clipping), unless the Trainer clips.
+        iou_threshold: probability above which a cell counts as the class, for IoU and pictures.
+        pictures: validation samples drawn per validation run (0: none).
+    """
+
+    def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
+                 depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
+                 encoder_channels: Sequence[int] = (32, 64, 128), z_range: tuple[float, float] = (-10.0, 10.0),
+                 ground_prior: bool = True, pos_weight: float = 2.13, lr: float = 1e-3, weight_decay: float = 1e-7,
+                 grad_clip_norm: float | None = 5.0, iou_threshold: float = 0.5, pictures: int = 4) -> None:
+        super().__init__()
+        grid, depth = as_config(BEVGrid, grid, "grid"), as_config(DepthBins, depth, "depth")
+        args = locals()
+        self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
+        self.model = CameraToBEV(grid, classes, weights, depth, context_channels, splat_factor,
+                                 tuple(encoder_channels), tuple(z_range), ground_prior)
+        self.classes = self.model.classes
+        self.register_buffer("channels", torch.tensor([CLASSES.index(c) for c in self.classes]), persistent=False)
+        self.register_buffer("pos_weight", torch.full((len(self.classes), 1, 1), float(pos_weight)),
+                             persistent=False)
+        self.val_iou = MultilabelJaccardIndex(len(self.classes), threshold=iou_threshold, average="none")
+        self.test_iou = MultilabelJaccardIndex(len(self.classes), threshold=iou_threshold, average="none")
+
+    # --- the model -------------------------------------------------------------------------------------
+    def forward(self, batch: dict) -> Tensor:
+        """BEV logits ``(B, len(classes), H, W)`` of a batch."""
+        return self.model(batch["image"], *(batch[k] for k in CAMERA_KEYS))
+
+    def targets(self, batch: dict) -> Tensor:
+        """The ground truth of the module's classes, float ``(B, len(classes), H, W)``."""
+        gt = batch["gt"].index_select(1, self.channels).float()
+        if gt.shape[-2:] != self.model.grid.shape:
+            raise ValueError(f"ground truth is {tuple(gt.shape[-2:])} cells but the model's grid is "
+                             f"{self.model.grid.shape}: build the module with the DataModule's bev_grid")
+        return gt
+
+    def loss(self, logits: Tensor, gt: Tensor) -> Tensor:
+        return F.binary_cross_entropy_with_logits(logits.float(), gt, pos_weight=self.pos_weight)
+
+    # --- steps -----------------------------------------------------------------------------------------
+    def on_fit_start(self) -> None:
+        dm = getattr(self.trainer, "datamodule", None)
+        grid = getattr(dm, "bev_grid", None)
+        if grid is not None and grid != self.model.grid:
+            raise ValueError(f"the DataModule's bev_grid {grid} differs from the model's grid {self.model.grid}; "
+                             f"build BEVPretrainModule(grid=datamodule.bev_grid, ...)")
+
+    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        loss = self.loss(self(batch), self.targets(batch))
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["image"]))
+        return loss
+
+    def _eval_step(self, batch: dict, metric: MultilabelJaccardIndex, prefix: str) -> Tensor:
+        logits = self(batch)
+        gt = self.targets(batch)
+        loss = self.loss(logits, gt)
+        self.log(f"{prefix}/loss", loss, prog_bar=True, sync_dist=True, batch_size=len(batch["image"]))
+        metric.update(logits.float().sigmoid(), gt.int())
+        return logits
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        logits = self._eval_step(batch, self.val_iou, "val")
+        if batch_idx == 0 and self.hparams.pictures > 0 and not self.trainer.sanity_checking:
+            self.log_pictures(batch, logits.float().sigmoid()[: self.hparams.pictures])
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, self.test_iou, "test")
+
+    def _log_iou(self, metric: MultilabelJaccardIndex, prefix: str) -> None:
+        iou = metric.compute()
+        for name, v in zip(self.classes, iou):
+            self.log(f"{prefix}/iou/{name}", v)
+        self.log(f"{prefix}/miou", iou.mean(), prog_bar=True)
+        metric.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_iou(self.val_iou, "val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_iou(self.test_iou, "test")
+
+    def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
+        """``{"token": [str], "probabilities": (B, len(classes), H, W) float}``, in the BEV frame."""
+        return {"token": list(batch["token"]), "probabilities": self(batch).float().sigmoid()}
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
+        if gradient_clip_val is None and self.hparams.grad_clip_norm is not None:
+            gradient_clip_val, gradient_clip_algorithm = self.hparams.grad_clip_norm, "norm"
+        self.clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)
+
+    # --- pictures --------------------------------------------------------------------------------------
+    def pictures(self, batch: dict, probs: Tensor) -> list[np.ndarray]:
+        """One RGB picture per sample: the prediction on the image, then ground truth | prediction top-down."""
+        out = []
+        gt = self.targets(batch)
+        for k in range(len(probs)):
+            image = batch["image"][k].permute(1, 2, 0).cpu().numpy().astype(np.uint8)
+            p = probs[k].cpu().numpy()
+            cam_from_bev = torch.linalg.inv(batch["bev_from_camera"][k].double()).cpu().numpy()
+            overlay = draw_bev_on_image(image, p, batch["intrinsics"][k].double().cpu().numpy(), cam_from_bev,
+                                        self.model.grid, batch["post_rot"][k].double().cpu().numpy(),
+                                        batch["post_tran"][k].double().cpu().numpy(), self.classes,
+                                        threshold=self.hparams.iou_threshold)
+            top = draw_bev(gt[k].cpu().numpy(), p, threshold=self.hparams.iou_threshold, classes=self.classes)
+            h = int(round(overlay.shape[0] * top.shape[1] / overlay.shape[1]))
+            out.append(np.vstack([cv2.resize(overlay, (top.shape[1], h), interpolation=cv2.INTER_AREA), top]))
+        return out
+
+    def log_pictures(self, batch: dict, probs: Tensor) -> None:
+        if self.trainer is None or not self.trainer.is_global_zero:
+            return
+        pics = self.pictures(batch, probs)
+        experiment = getattr(self.logger, "experiment", None) if self.logger is not None else None
+        for k, pic in enumerate(pics):
+            if hasattr(experiment, "add_image"):
+                experiment.add_image(f"val/picture_{k}", pic, self.global_step, dataformats="HWC")
+            folder = Path(self.trainer.log_dir or self.trainer.default_root_dir) / "pictures"
+            write_image_atomic(folder / f"epoch{self.current_epoch:03d}_sample{k}.png", pic[..., ::-1].copy())

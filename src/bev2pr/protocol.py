@@ -1,0 +1,87 @@
+"""The VPR-NuScenes protocol's vocabulary: conditions, Table 1 difficulty, splits, the nuScenes tables.
+
+The bottom of the house, shared by the dataset reader, the index, the metric and the synthetic world;
+it imports numpy only.
+
+* Conditions: Day, Night, Day&Rain, Night&Rain (:data:`CONDITIONS`), read from a scene's
+  description (:func:`condition_from_description`).
+* Pair difficulty, paper Table 1: same light and weather → Easy; same light, other weather →
+  Semi-Hard; other light → Hard. A query is Easy if any positive is Easy, else Semi-Hard if any is
+  Semi-Hard, else Hard (:data:`DIFFICULTIES` in that precedence; ``none`` without positives).
+* Splits: ``train``, ``test`` (scene-disjoint) and ``bev_only`` (isolated scenes, Stage I only).
+"""
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+
+import numpy as np
+
+CONDITIONS = ("day", "night", "day_rain", "night_rain")
+DIFFICULTIES = ("easy", "semi_hard", "hard")
+SPLITS = ("train", "test", "bev_only")
+#: The 13 tables of a nuScenes version folder, all of which nuscenes-devkit needs.
+NUSCENES_TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
+                   "log", "scene", "sample", "sample_data", "sample_annotation", "map")
+
+# The words that set a scene's condition (case-insensitive, whole words). nuScenes names night and rain
+# in the description and leaves day and dry unsaid, so a description without any of them reads as Day.
+_NIGHT = re.compile(r"\b(?:night|night-?time)\b")
+_DAY = re.compile(r"\b(?:day|daytime|daylight)\b")
+_RAIN = re.compile(r"\brain(?:y|ing|fall)?\b")
+_NO_RAIN = re.compile(r"\b(?:no|not|without)\s+rain(?:y|ing|fall)?\b")
+
+
+def condition_from_description(description: str) -> str:
+    """``day`` / ``night`` / ``day_rain`` / ``night_rain`` from a scene description.
+
+    *Night* (or *nighttime*) makes it night, *rain* (*rainy*, *raining*, *rainfall*) makes it rain
+    unless negated (*no rain*, *not raining*, *without rain*), all case-insensitive whole words;
+    anything else is day and dry, as nuScenes leaves them unsaid.
+    """
+    d = description.lower()
+    rain = _RAIN.search(_NO_RAIN.sub(" ", d)) is not None
+    return ("night" if _NIGHT.search(d) else "day") + ("_rain" if rain else "")
+
+
+def names_condition(description: str) -> bool:
+    """Whether the description holds any condition word (night, day, rain and their variants)."""
+    d = description.lower()
+    return bool(_NIGHT.search(d) or _DAY.search(d) or _RAIN.search(d))
+
+
+def pair_difficulty(query_condition: str, positive_condition: str) -> str:
+    """Table 1: same light and weather → easy; same light, other weather → semi_hard; other light → hard."""
+    for c in (query_condition, positive_condition):
+        if c not in CONDITIONS:
+            raise ValueError(f"unknown condition {c!r}; valid: {', '.join(CONDITIONS)}")
+    q_night, p_night = query_condition.startswith("night"), positive_condition.startswith("night")
+    if q_night != p_night:
+        return "hard"
+    return "easy" if query_condition.endswith("rain") == positive_condition.endswith("rain") else "semi_hard"
+
+
+def query_difficulty(query_condition: str, positive_conditions: Sequence[str]) -> str:
+    """Easy > Semi-Hard > Hard precedence over a query's positives; ``none`` without positives."""
+    kinds = {pair_difficulty(query_condition, c) for c in positive_conditions}
+    for d in DIFFICULTIES:
+        if d in kinds:
+            return d
+    return "none"
+
+
+def difficulties_from_pairs(n: int, cond: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """``(n,)`` query difficulty of every sample from its positive pairs (either order; Table 1 + precedence)."""
+    out = np.full(n, "none", dtype="<U9")
+    if len(pairs) == 0:
+        return out
+    night = np.char.startswith(cond.astype(str), "night")
+    rain = np.char.endswith(cond.astype(str), "rain")
+    q = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    p = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    code = np.where(night[q] != night[p], 2, np.where(rain[q] == rain[p], 0, 1))
+    best = np.full(n, 3)
+    np.minimum.at(best, q, code)
+    has = best < 3
+    out[has] = np.array(DIFFICULTIES)[best[has]]
+    return out

@@ -1,0 +1,320 @@
+"""Stage I: the splat against a per-point reference, lifting geometry, training, checkpoints, CLI, layout."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bev2pr.backbone import EfficientNetTrunk, WeightsError
+from bev2pr.bev import BEVPretrainModule, CameraToBEV, DepthBins, VoxelPooling, frustum, lift
+from bev2pr.cli import main as cli_main
+from bev2pr.data import BEVPretrainDataModule, IndexConfig, ResizeCrop
+from bev2pr.geometry import BEVGrid, apply_post, bev_from_camera, camera_from_bev
+from bev2pr.synth.nuscenes_format import camera_mount_rotation, scaled_intrinsics
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL_GRID = BEVGrid(x_max=4.0, x_min=-2.0, y_half=2.0, resolution=0.5)  # 12 × 8 cells
+TINY_MODEL = dict(context_channels=8, encoder_channels=(8, 8, 16), depth=DepthBins(4.0, 45.0, 4.0))
+
+
+# --- VoxelPooling against a naive per-point loop ---------------------------------------------------------
+
+def naive_splat(points: np.ndarray, feats: np.ndarray, grid: BEVGrid, z_range) -> np.ndarray:
+    """Per-point, per-cell reference: cell ``(r, c)`` holds ``x_max − (r+1)·res < x ≤ x_max − r·res`` and
+    ``y_half − (c+1)·res < y ≤ y_half − c·res`` (row and column ``r, c`` of the raster's own half-open cells)."""
+    B, N, C = feats.shape
+    H, W = grid.shape
+    res = grid.resolution
+    out = np.zeros((B, C, H, W))
+    for b in range(B):
+        for n in range(N):
+            x, y, z = points[b, n]
+            if not (z_range[0] <= z < z_range[1]):
+                continue
+            for r in range(H):
+                for c in range(W):
+                    if grid.x_max - (r + 1) * res < x <= grid.x_max - r * res and \
+                            grid.y_half - (c + 1) * res < y <= grid.y_half - c * res:
+                        out[b, :, r, c] += feats[b, n]
+    return out
+
+
+EDGES_X = [SMALL_GRID.x_min, SMALL_GRID.x_max, SMALL_GRID.x_min - 1e-4, SMALL_GRID.x_max - 1e-4, 0.0, 1.5, -0.25]
+EDGES_Y = [-SMALL_GRID.y_half, SMALL_GRID.y_half, -SMALL_GRID.y_half - 1e-4, SMALL_GRID.y_half - 1e-4, 0.0, 0.5]
+# Exact edges, points a hair inside/outside them, and a fine lattice (values whose arithmetic is exact, so
+# that the reference's interval test and floor() agree on what "on the edge" means).
+coord = st.one_of(st.sampled_from(EDGES_X + EDGES_Y), st.integers(-192, 320).map(lambda k: k / 64))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(coord, coord, st.sampled_from([-1.0, -0.5, 0.0, 0.49, 0.5, 2.0])), min_size=1, max_size=40),
+       st.integers(0, 2 ** 31 - 1))
+def test_voxel_pooling_matches_naive_reference(pts, seed):
+    rng = np.random.default_rng(seed)
+    B = 2
+    points = np.array([pts, pts[::-1]], dtype=np.float32)
+    feats = rng.normal(size=(B, len(pts), 3)).astype(np.float32)
+    z_range = (-0.5, 0.5)
+    pool = VoxelPooling(SMALL_GRID, z_range)
+    f = torch.tensor(feats, dtype=torch.float64, requires_grad=True)
+    out = pool(torch.tensor(points, dtype=torch.float64), f)
+    ref = naive_splat(points.astype(np.float64), feats.astype(np.float64), SMALL_GRID, z_range)
+    assert np.allclose(out.detach().numpy(), ref, atol=1e-12)
+    # Gradients: d out[b, c, r, q] / d feat[b, n, c] = 1 when point n is in cell (r, q).
+    w = torch.tensor(rng.normal(size=out.shape))
+    (out * w).sum().backward()
+    grad_ref = np.zeros_like(feats, dtype=np.float64)
+    for b in range(B):
+        for n in range(len(pts)):
+            one = np.zeros_like(feats, dtype=np.float64)
+            one[b, n] = 1.0
+            cell = naive_splat(points.astype(np.float64), one, SMALL_GRID, z_range)
+            grad_ref[b, n] = (cell * w.numpy()).sum(axis=(0, 2, 3))
+    assert np.allclose(f.grad.numpy(), grad_ref, atol=1e-12)
+
+
+def test_points_just_below_a_lower_bound_are_dropped():
+    """``.long()`` truncates -0.3 to 0: floor must send it out of the grid instead."""
+    g = SMALL_GRID
+    eps = 0.15 * g.resolution
+    pts = torch.tensor([[[g.x_max + eps, 0.1, 0.0], [0.1, g.y_half + eps, 0.0], [g.x_max - eps, 0.1, 0.0]]])
+    out = VoxelPooling(g)(pts, torch.ones(1, 3, 1))
+    assert out.sum() == 1.0 and out[0, 0, 0].sum() == 1.0
+
+
+# --- geometry ------------------------------------------------------------------------------------------
+
+def test_lift_puts_a_ground_point_in_its_bev_cell():
+    """A ground point seen by a pitched camera, through the real resize/crop, lifts back to its BEV cell."""
+    W0, H0 = 800, 450
+    K = scaled_intrinsics(W0, H0)
+    R = camera_mount_rotation(pitch_down_deg=1.5)  # camera → ego, ego = global here
+    t = np.array([10.0, -3.0, 1.5])
+    T_cb = camera_from_bev(R, t)
+    grid = BEVGrid()
+    for x, y in [(20.3, 3.1), (7.9, -2.2), (41.0, 10.4)]:
+        X = T_cb @ np.array([x, y, 0.0, 1.0])
+        d = X[2]
+        u, v = (K @ X[:3])[:2] / d
+        post_rot, post_tran = ResizeCrop((352, 128)).matrices(W0, H0)
+        uvd_net = apply_post(post_rot, post_tran, np.array([u, v, d]))
+        pts = lift(torch.tensor(uvd_net, dtype=torch.float64).view(1, 1, 1, 3),
+                   torch.tensor(K)[None], torch.tensor(post_rot)[None], torch.tensor(post_tran)[None],
+                   torch.tensor(bev_from_camera(R, t))[None])
+        assert np.allclose(pts.view(3).numpy(), [x, y, 0.0], atol=1e-4)  # lifting runs in float32
+        bev = VoxelPooling(grid)(pts.view(1, 1, 3), torch.ones(1, 1, 1, dtype=torch.float64))
+        r, c = np.argwhere(bev[0, 0].numpy() > 0)[0]
+        assert (r, c) == (int((grid.x_max - x) // grid.resolution), int((grid.y_half - y) // grid.resolution))
+
+
+def test_frustum_pixel_centres():
+    f = frustum(2, 3, 16, torch.tensor([4.0, 5.0]))
+    assert f.shape == (2, 2, 3, 3)
+    assert torch.equal(f[0, 1, 2], torch.tensor([2.5 * 16 - 0.5, 1.5 * 16 - 0.5, 4.0]))
+
+
+# --- the model -----------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def bev_dm(tiny_root, tmp_path_factory):
+    dm = BEVPretrainDataModule(str(tiny_root), index_dir=str(tmp_path_factory.mktemp("bev") / "index"),
+                               transform=ResizeCrop((176, 64)), batch_size=2, num_workers=0, pin_memory=False)
+    dm.setup("fit")
+    return dm
+
+
+def _batch(dm, n=2):
+    return torch.utils.data.default_collate([dm.train_set[k] for k in range(n)])
+
+
+def _timm_name(name: str) -> str:
+    """Our trunk's parameter name → timm efficientnet_b0's."""
+    part, k, rest = name.split(".", 2)
+    if part == "bottom":
+        return {"0": "conv_stem", "1": "bn1"}.get(k, f"blocks.{int(k) - 2}") + f".{rest}"
+    if part == "top":
+        return f"blocks.{int(k) + 5}.{rest}"
+    return {"0": "conv_head", "1": "bn2"}[k] + f".{rest}"
+
+
+def test_trunk_split_matches_timm():
+    """bottom → block 11 and top → block 16 equal timm's own stride-16 / stride-32 features, and the
+    head equals timm's forward_features, for the same weights."""
+    import timm
+
+    torch.manual_seed(0)
+    trunk = EfficientNetTrunk().eval()
+    state = {_timm_name(k): v for k, v in trunk.state_dict().items()}
+    full = timm.create_model("efficientnet_b0", pretrained=False).eval()
+    full.load_state_dict(state, strict=False)
+    feats = timm.create_model("efficientnet_b0", pretrained=False, features_only=True, out_indices=(3, 4)).eval()
+    feats.load_state_dict({k: v for k, v in state.items() if not k.startswith(("conv_head", "bn2"))})
+    x = torch.randint(0, 256, (2, 3, 64, 176), dtype=torch.uint8)
+    mean = torch.tensor(full.pretrained_cfg["mean"]).view(1, 3, 1, 1)
+    std = torch.tensor(full.pretrained_cfg["std"]).view(1, 3, 1, 1)
+    ref_in = (x / 255.0 - mean) / std
+    with torch.no_grad():
+        out = trunk(x)
+        f11, f16 = feats(ref_in)
+        head = full.forward_features(ref_in)
+    assert out["block11"].shape[1] == 112 and out["block16"].shape[1] == 320
+    assert torch.allclose(out["block11"], f11, atol=1e-5)
+    assert torch.allclose(out["block16"], f16, atol=1e-5)
+    assert torch.allclose(out["head"], head, atol=1e-5)
+
+
+def test_weights_errors(tmp_path, monkeypatch):
+    with pytest.raises(WeightsError, match="neither 'none', 'imagenet' nor an existing file"):
+        EfficientNetTrunk(weights="resnet")
+    with pytest.raises(WeightsError, match="neither .* nor an existing file"):
+        EfficientNetTrunk(weights=str(tmp_path / "missing.pth"))
+    bad = tmp_path / "bad.pth"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(WeightsError, match=r"could not load efficientnet_b0 weights from .*bad\.pth"):
+        EfficientNetTrunk(weights=str(bad))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(WeightsError, match="weights='imagenet' needs huggingface.co, which cannot be reached"):
+        EfficientNetTrunk(weights="imagenet")
+    import timm
+
+    good = tmp_path / "b0.pth"
+    src = EfficientNetTrunk()
+    ref = timm.create_model("efficientnet_b0", pretrained=False)
+    torch.save(ref.state_dict(), good)
+    loaded = EfficientNetTrunk(weights=str(good))
+    assert torch.equal(loaded.bottom[0].weight, ref.conv_stem.weight)
+    assert not torch.equal(src.bottom[0].weight, ref.conv_stem.weight)
+
+
+def test_forward_shapes_and_bev_features(bev_dm):
+    model = CameraToBEV(bev_dm.bev_grid, **TINY_MODEL).eval()
+    batch = _batch(bev_dm)
+    cams = [batch[k] for k in ("intrinsics", "post_rot", "post_tran", "bev_from_camera")]
+    with torch.no_grad():
+        logits = model(batch["image"], *cams)
+        f11 = model.trunk(batch["image"])["block11"]
+        feats = model.bev_features(f11, *cams)
+    assert logits.shape == (2, 3, 200, 200) and torch.isfinite(logits).all()
+    assert feats.shape == (2, 16, 13, 13)
+
+
+def test_bf16_autocast_on_cpu(bev_dm):
+    model = CameraToBEV(bev_dm.bev_grid, **TINY_MODEL)
+    batch = _batch(bev_dm)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        logits = model(batch["image"], batch["intrinsics"], batch["post_rot"], batch["post_tran"],
+                       batch["bev_from_camera"])
+        logits.float().mean().backward()
+    assert torch.isfinite(logits.float()).all()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_tiny_model_overfits_two_samples(bev_dm):
+    torch.manual_seed(0)
+    module = BEVPretrainModule(bev_dm.bev_grid, **TINY_MODEL, lr=1e-2)
+    batch = _batch(bev_dm)
+    opt = module.configure_optimizers()
+    losses = []
+    for _ in range(40):
+        opt.zero_grad()
+        loss = module.loss(module(batch), module.targets(batch))
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] <= 0.5 * losses[0], losses[::5]
+
+
+def test_class_subset(bev_dm):
+    module = BEVPretrainModule(bev_dm.bev_grid, classes=["lane_boundary", "lane_divider"], **TINY_MODEL)
+    assert module.classes == ("lane_divider", "lane_boundary")  # channel order of CLASSES
+    batch = _batch(bev_dm)
+    gt = module.targets(batch)
+    assert torch.equal(gt, batch["gt"][:, [0, 2]].float())
+    assert module(batch).shape[1] == 2
+    pics = module.pictures(batch, module(batch).sigmoid().detach())
+    assert len(pics) == 2 and pics[0].ndim == 3
+    with pytest.raises(ValueError, match="classes must be a non-empty subset"):
+        BEVPretrainModule(bev_dm.bev_grid, classes=["crosswalk"], **TINY_MODEL)
+
+
+def test_checkpoint_round_trip(bev_dm, tmp_path):
+    import lightning as L
+
+    module = BEVPretrainModule(bev_dm.bev_grid, **TINY_MODEL, pictures=0)
+    trainer = L.Trainer(max_steps=2, limit_val_batches=1, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
+    trainer.fit(module, datamodule=bev_dm)
+    ckpt = tmp_path / "m.ckpt"
+    trainer.save_checkpoint(ckpt)
+    back = BEVPretrainModule.load_from_checkpoint(ckpt, weights_only=False)
+    batch = _batch(bev_dm)
+    module.eval()
+    back.eval()
+    with torch.no_grad():
+        assert torch.equal(module(batch), back(batch))
+    assert back.model.grid == bev_dm.bev_grid and back.hparams.context_channels == 8
+
+
+def test_grid_mismatch_is_refused(bev_dm):
+    module = BEVPretrainModule(BEVGrid(resolution=0.5), **TINY_MODEL)
+    with pytest.raises(ValueError, match=r"ground truth is \(200, 200\) cells but the model's grid is \(100, 100\)"):
+        module.targets(_batch(bev_dm))
+
+
+def test_cli_fit_validate_predict(tiny_root, bev_dm, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    common = ["--config", str(ROOT / "configs/synthetic/bev_pretrain.yaml"), f"--data.dataroot={tiny_root}",
+              f"--data.index_dir={bev_dm.index_dir}", "--data.transform.size=[176, 64]", "--data.num_workers=0",
+              "--data.batch_size=2", "--data.cache_dir=null", "--model.context_channels=8",
+              "--model.encoder_channels=[8, 8, 16]", "--model.pictures=2"]
+    short = ["--trainer.limit_train_batches=2", "--trainer.limit_val_batches=2", "--trainer.num_sanity_val_steps=0",
+             "--trainer.max_time=null"]
+    cli_main(["bev", "fit", *common, *short, "--trainer.max_epochs=1", "--trainer.enable_model_summary=false"])
+    run = tmp_path / "runs" / "bev_synthetic" / "version_0"
+    assert (run / "config.yaml").is_file() and (run / "checkpoints" / "last.ckpt").is_file()
+    assert list((run / "pictures").glob("*.png")) and list(run.glob("events.out.tfevents.*"))
+    # Resuming continues in the same folder.
+    cli_main(["bev", "fit", *common, *short, "--trainer.max_epochs=2",
+              f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}"])
+    assert not (tmp_path / "runs" / "bev_synthetic" / "version_1").exists()
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)["epoch"] == 1
+    cli_main(["bev", "predict", *common, f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}",
+              "--trainer.limit_predict_batches=2", f"--prediction_writer.output_dir={tmp_path / 'pred'}"])
+    pngs = list((tmp_path / "pred").glob("*.png"))
+    assert len(pngs) == 4 and (tmp_path / "pred" / "tokens.csv").read_text().startswith("token\n")
+
+
+def test_every_config_parses(capsys):
+    for cfg in sorted((ROOT / "configs").rglob("bev*.yaml")) + sorted((ROOT / "configs" / "bev").glob("*.yaml")):
+        with pytest.raises(SystemExit) as err:
+            cli_main(["bev", "fit", "--config", str(cfg), "--print_config"])
+        assert err.value.code in (0, None), cfg
+        assert "model:" in capsys.readouterr().out
+
+
+def test_layout_rule():
+    """Arrows point down: the shared vocabulary, the metric and the models import no dataset code."""
+    code = ("import sys\n"
+            "import bev2pr.geometry, bev2pr.protocol, bev2pr.eval, bev2pr.bev\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('nuscenes',) or m.startswith('bev2pr.data'))\n"
+            "print(bad)\n"
+            "import bev2pr.geometry as g; assert 'torch' not in sys.modules or True\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+    code = ("import sys\nimport bev2pr.geometry, bev2pr.protocol, bev2pr.eval\n"
+            "print(sorted(m for m in ('timm', 'nuscenes', 'bev2pr.data', 'lightning', 'bev2pr.bev') "
+            "if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+    code = "import sys\nimport bev2pr.geometry, bev2pr.protocol\nprint('torch' in sys.modules)\n"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_index_config_reaches_the_grid(tiny_root):
+    dm = BEVPretrainDataModule(str(tiny_root), index=IndexConfig(ahead_m=20.0), num_workers=0)
+    assert dm.bev_grid == BEVGrid(x_max=45.0, x_min=-5.0, y_half=25.0, resolution=0.25)
