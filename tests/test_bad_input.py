@@ -692,11 +692,12 @@ def test_datamodule_arguments(kwargs, message, tiny_root):
 @pytest.mark.parametrize("kwargs,message", [
     ({"transform": ResizeCrop((176, 64), crop_bottom=1000)}, r"crop_bottom=1000 does not fit"),
     ({"negative_min_dist_m": 1e6}, r"negative_min_dist_m = 1e\+06 m exceeds the \d+ m that the train split spans"),
+    ({"val_fraction": 0.15}, r"val_fraction = 0.15 carves no validation scene: no condition has two connected "),
 ])
 def test_datamodule_settings_fail_at_setup(kwargs, message, tiny_root, tmp_path):
     from bev2pr.data import VPRDataModule
 
-    dm = VPRDataModule(str(tiny_root), num_workers=0, **kwargs)
+    dm = VPRDataModule(str(tiny_root), num_workers=0, **{"val_fraction": 0.0, **kwargs})
     with pytest.raises(ValueError, match=message):
         dm.setup("fit")
 
@@ -912,3 +913,58 @@ def test_descriptions_without_condition_are_reported(tables, tmp_path, capsys):
                    "--strict-conditions"], capsys)
     assert "8 of 8 scenes" in msg and "name no condition" in msg
     assert not (tmp_path / "idx").exists()
+
+
+# --- Stage II ----------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def stage1_file(tmp_path_factory) -> Path:
+    from bev2pr.bev import BEVPretrainModule, DepthBins
+    from bev2pr.geometry import BEVGrid
+
+    module = BEVPretrainModule(BEVGrid(), context_channels=8, encoder_channels=(8, 8, 16), depth=DepthBins(4, 45, 4),
+                               pictures=0)
+    path = tmp_path_factory.mktemp("s1") / "stage1.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    return path
+
+
+def test_stage1_checkpoint_errors(tmp_path):
+    from bev2pr.vpr import BEV2PRModule, CheckpointError
+
+    with pytest.raises(CheckpointError, match=r"none.ckpt does not exist; train one with `bev2pr bev fit`"):
+        BEV2PRModule(str(tmp_path / "none.ckpt"))
+    torch.save({"state_dict": {"net.aggregator.w": torch.zeros(1)}}, tmp_path / "s2.ckpt")
+    with pytest.raises(CheckpointError, match=r"s2.ckpt is a Stage II \(bev2pr vpr\) checkpoint; stage1_checkpoint "
+                                              r"needs a checkpoint of `bev2pr bev fit`"):
+        BEV2PRModule(str(tmp_path / "s2.ckpt"))
+    torch.save(torch.zeros(3), tmp_path / "tensor.ckpt")
+    with pytest.raises(CheckpointError, match=r"tensor.ckpt is not a Lightning checkpoint \(no state_dict\)"):
+        BEV2PRModule(str(tmp_path / "tensor.ckpt"))
+    (tmp_path / "text.ckpt").write_text("not a checkpoint")
+    with pytest.raises(CheckpointError, match=r"text.ckpt is not a readable torch checkpoint"):
+        BEV2PRModule(str(tmp_path / "text.ckpt"))
+    with pytest.raises(CheckpointError, match="needs stage1_checkpoint .*; for a single-stream baseline set both"):
+        BEV2PRModule(None)
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"miner": "Hardest"}, r"miner 'Hardest' is not a pytorch-metric-learning miner; valid: tuple, .*BatchHardMiner"),
+    ({"bev_tap": "neck"}, r"bev_tap must be one of splat, bottleneck, got 'neck'"),
+    ({"structural_dim": 640}, r"structural_dim must lie in \(0, descriptor_dim=640\), got 640"),
+    ({"cache_dtype": "int8"}, r"cache_dtype must be float16 or float32, got 'int8'"),
+    ({"reducer": "sum"}, r"reducer must be 'mean' or 'nonzero', got 'sum'"),
+    ({"aggregator": "vlad"}, r"vlad"),
+])
+def test_stage2_options_checked(stage1_file, kwargs, message):
+    from bev2pr.vpr import BEV2PRModule
+
+    with pytest.raises((ValueError, KeyError), match=message):
+        BEV2PRModule(str(stage1_file), **kwargs)
+
+
+def test_predict_split_checked(tiny_root):
+    from bev2pr.data import VPRDataModule
+
+    with pytest.raises(ValueError, match=r"predict_split must be one of train, val, test, bev_only, all, got 'dev'"):
+        VPRDataModule(str(tiny_root), predict_split="dev")

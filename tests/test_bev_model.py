@@ -299,7 +299,7 @@ def test_every_config_parses(capsys):
 def test_layout_rule():
     """Arrows point down: the shared vocabulary, the metric and the models import no dataset code."""
     code = ("import sys\n"
-            "import bev2pr.geometry, bev2pr.protocol, bev2pr.eval, bev2pr.bev\n"
+            "import bev2pr.geometry, bev2pr.protocol, bev2pr.eval, bev2pr.bev, bev2pr.vpr\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('nuscenes',) or m.startswith('bev2pr.data'))\n"
             "print(bad)\n"
             "import bev2pr.geometry as g; assert 'torch' not in sys.modules or True\n")

@@ -49,7 +49,8 @@ def test_lifting_round_trip():
 @pytest.fixture(scope="module")
 def vpr_dm(tiny_root, tmp_path_factory):
     dm = VPRDataModule(str(tiny_root), index_dir=str(tmp_path_factory.mktemp("idx") / "index"),
-                       transform=ResizeCrop((176, 64)), batch_size=2, num_workers=0, pin_memory=False, n_negatives=3)
+                       transform=ResizeCrop((176, 64)), batch_size=2, num_workers=0, pin_memory=False, n_negatives=3,
+                       val_fraction=0.0)  # one training scene per condition: nothing to carve
     dm.setup("fit")
     return dm
 
@@ -68,7 +69,8 @@ def test_vpr_tuples(vpr_dm):
         rows = ds.draw(k)
         q, p, negs = rows[0], rows[1], rows[2:]
         assert (q, p) in pos
-        assert idx["split"][q] == "train" and all(idx["split"][n] == "train" for n in negs)
+        assert dm.splits[q] == "train" and all(dm.splits[n] == "train" for n in negs)
+        assert dm.splits[p] == "train"  # positives in the carved validation scenes are not trained on
         for n in negs:
             assert (q, n) not in pos and scenes[n] != scenes[q]
     # Deterministic per (seed, epoch, item); another epoch draws others.
@@ -102,7 +104,7 @@ def test_eval_loader_and_metric(vpr_dm):
     dm = vpr_dm
     metric = RecallAtK(RetrievalGroundTruth.from_index(dm.index))
     n = 0
-    for batch in dm.val_dataloader():
+    for batch in dm.test_dataloader():
         assert batch["image"].shape[1:] == (3, 64, 176)
         # A descriptor that knows the place: the image position (perfect retrieval up to ties).
         xy = torch.from_numpy(np.stack([dm.index["x"], dm.index["y"]], 1)[batch["id"].numpy()]).float()
@@ -111,6 +113,26 @@ def test_eval_loader_and_metric(vpr_dm):
     assert n == len(dm.index.rows("test"))
     out = metric.compute()
     assert out["recall@1"] > 90.0
+
+
+def test_validation_split_is_carved_from_train(default_poses_root, tmp_path):
+    from bev2pr.data.index import carve_validation
+
+    dm = VPRDataModule(str(default_poses_root), index_dir=str(tmp_path / "index"), transform=ResizeCrop((96, 48)),
+                       num_workers=0, val_fraction=0.15)
+    dm.setup("fit")
+    splits = dm.splits
+    idx = dm.index
+    assert set(np.unique(splits)) <= {"train", "val", "test", "bev_only"} and (splits == "val").any()
+    assert (splits[idx["split"] == "test"] == "test").all()  # test untouched: the paper's protocol
+    assert set(idx["scene_name"][splits == "val"]).isdisjoint(idx["scene_name"][splits == "train"])
+    assert np.array_equal(carve_validation(idx, dm.val_fraction, 0), splits)  # deterministic
+    assert set(dm.val_set.rows.tolist()) == set(np.nonzero(splits == "val")[0].tolist())
+    gt = RetrievalGroundTruth.from_index(idx, split=splits)
+    pos = idx.positives
+    val_q = {q for q, p in pos.tolist() if splits[q] == "val" and splits[p] == "val"}
+    assert val_q, "the validation split must hold queries"
+    assert len(gt) == len(idx)
 
 
 def test_index_settings_checked(vpr_dm, tiny_root):

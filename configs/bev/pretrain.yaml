@@ -10,7 +10,7 @@ trainer:
     init_args: {save_dir: runs, name: bev_pretrain}
 model:
   classes: [lane_divider, ped_crossing, lane_boundary]
-  weights: none              # or a local timm efficientnet_b0 ImageNet file
+  weights: imagenet          # the paper: ImageNet; offline, a local timm efficientnet_b0 file
   lr: 1.0e-3
   weight_decay: 1.0e-7
   pos_weight: 2.13

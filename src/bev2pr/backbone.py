@@ -76,6 +76,15 @@ def create_timm_model(weights: str = "none") -> nn.Module:
                            f"{str(err).splitlines()[0][:300]}; it must be a timm {MODEL_NAME} state dict") from None
 
 
+def normalize_images(images: Tensor, mean: Tensor, std: Tensor, weight: Tensor) -> Tensor:
+    """``(B, 3, H, W)`` images in ``[0, 255]`` → ``(images − mean) / std`` in the dtype and memory format
+    (channels-last after ``.to(memory_format=torch.channels_last)``) of the first convolution's ``weight``."""
+    x = (images.to(weight.dtype) - mean.to(weight.dtype)) / std.to(weight.dtype)
+    if weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous():
+        x = x.contiguous(memory_format=torch.channels_last)
+    return x
+
+
 class EfficientNetTrunk(nn.Module):
     """timm ``efficientnet_b0`` without its classifier, in the three parts of the module doc.
 
@@ -97,9 +106,8 @@ class EfficientNetTrunk(nn.Module):
         self.head = nn.Sequential(model.conv_head, model.bn2) if with_head else None
 
     def normalize(self, images: Tensor) -> Tensor:
-        """``(B, 3, H, W)`` in ``[0, 255]`` → normalised float (the dtype of the trunk's weights)."""
-        dtype = self.bottom[0].weight.dtype
-        return (images.to(dtype) - self.mean.to(dtype)) / self.std.to(dtype)
+        """``(B, 3, H, W)`` in ``[0, 255]`` → the trunk's input (see :func:`normalize_images`)."""
+        return normalize_images(images, self.mean, self.std, self.bottom[0].weight)
 
     def forward(self, images: Tensor) -> dict[str, Tensor]:
         """``(B, 3, H, W)`` images in ``[0, 255]`` → ``block11`` (B, 112, H/16, W/16), ``block16``

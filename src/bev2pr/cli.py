@@ -176,7 +176,8 @@ def _run_index(args: argparse.Namespace) -> int:
     return 0
 
 
-LIGHTNING_COMMANDS = {"bev": "Stage I, the camera-to-BEV model: bev2pr bev {fit,validate,test,predict} --config …"}
+LIGHTNING_COMMANDS = {"bev": "Stage I, the camera-to-BEV model: bev2pr bev {fit,validate,test,predict} --config …",
+                      "vpr": "Stage II, the two-stream VPR network: bev2pr vpr {fit,validate,test,predict} --config …"}
 
 
 def _format_warning(message, category, filename, lineno, line=None) -> str:
@@ -207,9 +208,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(argv: list[str]) -> int:
     if argv and argv[0] in LIGHTNING_COMMANDS:
-        from bev2pr.lightning_cli import run_bev
+        from bev2pr.lightning_cli import run
 
-        run_bev(argv[1:])
+        run(argv[0], argv[1:])
         return 0
     parser = argparse.ArgumentParser(prog="bev2pr", description="BEV-enhanced visual place recognition (BEV²PR).")
     parser.add_argument("--version", action="version", version=f"bev2pr {__version__}")

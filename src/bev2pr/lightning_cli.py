@@ -1,14 +1,16 @@
-"""``bev2pr bev {fit,validate,test,predict}``: the LightningCLI over bev2pr's modules and DataModules.
+"""``bev2pr bev|vpr {fit,validate,test,predict}``: the LightningCLI over bev2pr's modules and DataModules.
 
 The CLI only wires YAML to classes: every option is a constructor argument of the LightningModule, the
 DataModule or the Trainer (``bev2pr bev fit --help``, ``--print_config``). A run writes everything under
-one run folder, ``<save_dir>/<name>/version_<n>/`` of its TensorBoard logger (default ``runs/bev/``):
+one run folder, ``<save_dir>/<name>/version_<n>/`` of its TensorBoard logger (default ``runs/<config file
+name>/``, or ``runs/bev/`` / ``runs/vpr/`` without a config):
 ``config.yaml``, ``hparams.yaml``, the event log, ``checkpoints/`` (the best by ``val/miou`` and
 ``last.ckpt``), ``pictures/`` and, for ``predict``, ``predictions/``. ``fit --ckpt_path
 <run>/checkpoints/last.ckpt`` resumes the run in its own folder.
 """
 from __future__ import annotations
 
+import io
 import re
 import warnings
 from collections.abc import Sequence
@@ -21,7 +23,7 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from bev2pr.geometry import CLASSES
 from bev2pr.utils.config import init_args
-from bev2pr.utils.io import write_image_atomic, write_text_atomic
+from bev2pr.utils.io import write_bytes_atomic, write_image_atomic, write_text_atomic
 
 
 class BEVPredictionWriter(BasePredictionWriter):
@@ -58,6 +60,29 @@ class BEVPredictionWriter(BasePredictionWriter):
         self._tokens = []
 
 
+class DescriptorWriter(BasePredictionWriter):
+    """Writes the predicted place descriptors as ``descriptors.npy`` (N, D) float32 and ``tokens.csv``
+    (row ``i`` = descriptor ``i``), each atomically, into the run folder's ``predictions/``.
+
+    Args:
+        output_dir: where to write (default: the run folder's ``predictions/``).
+    """
+
+    def __init__(self, output_dir: str | None = None) -> None:
+        super().__init__(write_interval="epoch")
+        self.output_dir = output_dir
+
+    def write_on_epoch_end(self, trainer, pl_module, predictions, batch_indices) -> None:
+        folder = Path(self.output_dir) if self.output_dir else Path(trainer.log_dir or ".") / "predictions"
+        batches = predictions[0] if predictions and isinstance(predictions[0], list) else predictions
+        desc = np.concatenate([b["descriptor"].cpu().numpy() for b in batches]).astype(np.float32)
+        tokens = [t for b in batches for t in b["token"]]
+        buf = io.BytesIO()
+        np.save(buf, desc)
+        write_bytes_atomic(folder / "descriptors.npy", buf.getvalue(), strict=True)
+        write_text_atomic(folder / "tokens.csv", "token\n" + "\n".join(tokens) + "\n")
+
+
 class BEV2PRCLI(LightningCLI):
     """LightningCLI with bev2pr's defaults: the model's BEV grid comes from the DataModule, checkpoints
     keep the best by :attr:`monitor` and the last, and a resumed fit continues in its checkpoint's folder."""
@@ -72,9 +97,15 @@ class BEV2PRCLI(LightningCLI):
         # Always-on callbacks, configurable as --checkpoint.* (a config's trainer.callbacks adds to them).
         parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
         metric = self.monitor.replace("/", "_")
-        parser.set_defaults({"checkpoint.monitor": self.monitor, "checkpoint.mode": "max", "checkpoint.save_last": True,
-                             "checkpoint.auto_insert_metric_name": False, "checkpoint.enable_version_counter": False,
+        parser.set_defaults({"checkpoint.monitor": self.monitor, "checkpoint.mode": "max",
+                             "checkpoint.save_last": False, "checkpoint.auto_insert_metric_name": False,
+                             "checkpoint.enable_version_counter": False,
                              "checkpoint.filename": f"epoch{{epoch:03d}}-{metric}{{{self.monitor}:.4f}}"})
+        # last.ckpt after every validation, improved or not (ModelCheckpoint's save_last only follows a new
+        # best); after the best-checkpoint callback, so that it holds that callback's state for a resume.
+        parser.add_lightning_class_args(ModelCheckpoint, "last_checkpoint")
+        parser.set_defaults({"last_checkpoint.monitor": None, "last_checkpoint.save_top_k": 1,
+                             "last_checkpoint.filename": "last", "last_checkpoint.enable_version_counter": False})
         if hasattr(self.model_class, "predict_step"):
             parser.add_lightning_class_args(self.prediction_writer, "prediction_writer")
 
@@ -111,7 +142,10 @@ class BEV2PRCLI(LightningCLI):
         run = Path(ckpt).parent.parent  # <save_dir>/<name>/<version>/checkpoints/<file>.ckpt
         if Path(ckpt).parent.name == "checkpoints" and re.fullmatch(r"version_\d+", run.name):
             args = logger.init_args
-            args.save_dir, args.name, args.version = str(run.parent.parent), run.parent.name, run.name
+            if (Path(args.save_dir) / args.name).resolve() != run.parent.resolve():
+                args.save_dir, args.name = str(run.parent.parent), run.parent.name
+            # else keep save_dir as written: the checkpoint callbacks compare their folder by its spelling
+            args.version = run.name
 
 
 class BEVCLI(BEV2PRCLI):
@@ -119,14 +153,30 @@ class BEVCLI(BEV2PRCLI):
     prediction_writer = BEVPredictionWriter
 
 
-def run_bev(argv: Sequence[str]) -> None:
-    """``bev2pr bev …``: Stage I through the LightningCLI."""
-    from bev2pr.bev.module import BEVPretrainModule
-    from bev2pr.data.datamodules import BEVPretrainDataModule
+class VPRCLI(BEV2PRCLI):
+    monitor = "val/recall@1"
+    prediction_writer = DescriptorWriter
 
+
+def run(stage: str, argv: Sequence[str]) -> None:
+    """``bev2pr bev …`` (Stage I) or ``bev2pr vpr …`` (Stage II) through the LightningCLI."""
+    if stage == "bev":
+        from bev2pr.bev.module import BEVPretrainModule as model
+        from bev2pr.data.datamodules import BEVPretrainDataModule as data
+
+        cli = BEVCLI
+    else:
+        from bev2pr.data.datamodules import VPRDataModule as data
+        from bev2pr.vpr.module import BEV2PRModule as model
+
+        cli = VPRCLI
+    argv = list(argv)
+    configs = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--config"]
+    configs += [a.split("=", 1)[1] for a in argv if a.startswith("--config=")]
+    name = Path(configs[-1]).stem if configs else stage  # runs/<config name>/ unless the config names one
     logger = {"class_path": "lightning.pytorch.loggers.TensorBoardLogger", "init_args": {"save_dir": "runs",
-                                                                                      "name": "bev"}}
+                                                                                      "name": name}}
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")  # we pass ours on purpose
-        BEVCLI(BEVPretrainModule, BEVPretrainDataModule, args=list(argv), trainer_defaults={"logger": logger},
-               save_config_kwargs={"overwrite": True}, parser_kwargs={"prog": "bev2pr bev"})
+        cli(model, data, args=argv, trainer_defaults={"logger": logger}, save_config_kwargs={"overwrite": True},
+            parser_kwargs={"prog": f"bev2pr {stage}"})

@@ -9,8 +9,14 @@ from bev2pr.aggregators.registry import register_aggregator
 
 
 def gem_pool(x: torch.Tensor, p: torch.Tensor | float, eps: float = 1e-6) -> torch.Tensor:
-    """``(mean_{h,w} clamp(x, eps)^p)^(1/p)``: ``(B, C, H, W) → (B, C)``."""
-    return x.clamp(min=eps).pow(p).mean(dim=(2, 3)).pow(1.0 / p)
+    """``(mean_{h,w} clamp(x, eps)^p)^(1/p)``: ``(B, C, H, W) → (B, C)``.
+
+    A tensor ``p`` goes through ``exp(p · log x)``: ``pow`` with a tensor exponent is about 3× slower on CPU
+    (forward and backward; ``benchmarks/vpr.py`` measures GeM against SPoC).
+    """
+    x = x.clamp(min=eps)
+    powered = x.pow(p) if not isinstance(p, torch.Tensor) else torch.exp(torch.log(x) * p)
+    return powered.mean(dim=(2, 3)).pow(1.0 / p)
 
 
 @register_aggregator("gem")

@@ -60,10 +60,12 @@ class DepthContextHead(nn.Module):
 
 
 class BEVEncoder(nn.Module):
-    """A small U-Net over the splatted grid: three stride-2 stages down, three up with skips.
+    """A small U-Net over the splatted grid: three stride-2 stages down, three up with additive skips.
 
-    Input ``(B, C_in, h, w)``; output ``(B, channels[0], h, w)``. ``bottleneck`` — the deepest stage,
-    ``(B, channels[2], h/8, w/8)`` — is what Stage II's structural stream reads.
+    Input ``(B, C_in, h, w)``; output ``(B, channels[0], h, w)``. The deepest stage, ``(B, channels[2],
+    h/8, w/8)`` (:meth:`encode`'s last), is what Stage II's structural stream reads. Skips are added
+    (after a 1×1 projection of the coarser map), not concatenated: at 100 × 100 cells a concatenation
+    would double the cost of the widest convolutions.
 
     Args:
         in_channels: channels of the splatted features.
@@ -73,20 +75,21 @@ class BEVEncoder(nn.Module):
     def __init__(self, in_channels: int, channels: Sequence[int] = (32, 64, 128)) -> None:
         super().__init__()
         c0, c1, c2 = channels
-        self.stem = conv_bn_relu(in_channels, c0)
+        self.stem = nn.Sequential(conv_bn_relu(in_channels, c0, k=1), conv_bn_relu(c0, c0))
         self.down1 = nn.Sequential(conv_bn_relu(c0, c1, stride=2), conv_bn_relu(c1, c1))
         self.down2 = nn.Sequential(conv_bn_relu(c1, c2, stride=2), conv_bn_relu(c2, c2))
         self.down3 = nn.Sequential(conv_bn_relu(c2, c2, stride=2), conv_bn_relu(c2, c2))
-        self.up2 = conv_bn_relu(2 * c2, c2)
-        self.up1 = conv_bn_relu(c2 + c1, c1)
-        self.up0 = conv_bn_relu(c1 + c0, c0)
+        self.lat2, self.up2 = conv_bn_relu(c2, c2, k=1), conv_bn_relu(c2, c2)
+        self.lat1, self.up1 = conv_bn_relu(c2, c1, k=1), conv_bn_relu(c1, c1)
+        self.lat0, self.up0 = conv_bn_relu(c1, c0, k=1), conv_bn_relu(c0, c0)
         self.out_channels, self.bottleneck_channels = c0, c2
 
     @staticmethod
-    def _up(x: Tensor, skip: Tensor) -> Tensor:
-        return torch.cat([F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False), skip], 1)
+    def _up(x: Tensor, lateral: nn.Module, skip: Tensor) -> Tensor:
+        return F.interpolate(lateral(x), size=skip.shape[-2:], mode="bilinear", align_corners=False) + skip
 
     def encode(self, x: Tensor) -> list[Tensor]:
+        """The down path: ``[s0, s1, s2, s3]`` at 1, 1/2, 1/4 and 1/8 of the input resolution."""
         s0 = self.stem(x)
         s1 = self.down1(s0)
         s2 = self.down2(s1)
@@ -94,7 +97,9 @@ class BEVEncoder(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         s0, s1, s2, s3 = self.encode(x)
-        return self.up0(self._up(self.up1(self._up(self.up2(self._up(s3, s2)), s1)), s0))
+        u2 = self.up2(self._up(s3, self.lat2, s2))
+        u1 = self.up1(self._up(u2, self.lat1, s1))
+        return self.up0(self._up(u1, self.lat0, s0))
 
 
 class BEVHead(nn.Module):
@@ -122,6 +127,9 @@ class CameraToBEV(nn.Module):
         encoder_channels: widths of the BEV encoder (:class:`BEVEncoder`).
         z_range: heights kept by the splat, m.
         ground_prior: add the ground prior to the depth logits (module doc).
+        frustum_upsample: lift a frustum this many times denser than the stride-16 features (the depth
+            and context maps bilinearly upsampled): one front camera at a small input leaves most BEV
+            cells without a point, and a denser frustum fills them at little cost.
 
     ``forward(image, intrinsics, post_rot, post_tran, bev_from_camera)``: ``image`` ``(B, 3, H, W)`` in
     ``[0, 255]`` (uint8), ``intrinsics`` ``(B, 3, 3)`` of the original image, ``post_rot`` ``(B, 3, 3)``
@@ -132,8 +140,12 @@ class CameraToBEV(nn.Module):
     def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
                  depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
                  encoder_channels: Sequence[int] = (32, 64, 128), z_range: tuple[float, float] = (-10.0, 10.0),
-                 ground_prior: bool = True) -> None:
+                 ground_prior: bool = True, frustum_upsample: int = 2) -> None:
         super().__init__()
+        if frustum_upsample not in (1, 2, 4, 8, 16):
+            raise ValueError(f"frustum_upsample must be one of 1, 2, 4, 8, 16 (a divisor of the feature stride "
+                             f"16), got {frustum_upsample!r}")
+        self.frustum_upsample = frustum_upsample
         self.grid, self.classes = grid, check_classes(classes)
         H, W = grid.shape
         if splat_factor < 1 or H % splat_factor or W % splat_factor:
@@ -153,8 +165,9 @@ class CameraToBEV(nn.Module):
     # --- the parts, for Stage II and for benchmarks ---------------------------------------------------
     def lift_points(self, feat_hw: tuple[int, int], intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
                     bev_from_camera: Tensor) -> Tensor:
-        """``(B, D, h, w, 3)`` BEV-frame positions of the frustum of a stride-16 feature map of size ``feat_hw``."""
-        uvd = frustum(*feat_hw, BOTTOM_STRIDE, self.depths.float())
+        """``(B, D, h, w, 3)`` BEV-frame positions of the frustum of a feature map of size ``feat_hw`` at
+        stride ``16 / frustum_upsample``."""
+        uvd = frustum(*feat_hw, BOTTOM_STRIDE // self.frustum_upsample, self.depths.float())
         return lift(uvd, intrinsics, post_rot, post_tran, bev_from_camera)
 
     def depth_prior(self, points: Tensor) -> Tensor:
@@ -169,28 +182,36 @@ class CameraToBEV(nn.Module):
         B = block11.shape[0]
         D = len(self.depths)
         out = self.image_head(block11, block16).float()  # the splat sums in float32 under any autocast
+        if self.frustum_upsample > 1:
+            out = F.interpolate(out, scale_factor=self.frustum_upsample, mode="bilinear", align_corners=False)
         logits, context = out[:, :D], out[:, D:]
-        points = self.lift_points(block11.shape[-2:], intrinsics, post_rot, post_tran, bev_from_camera)
+        points = self.lift_points(out.shape[-2:], intrinsics, post_rot, post_tran, bev_from_camera)
         if self.ground_prior:
             logits = logits + self.prior_scale * self.depth_prior(points)
         prob = logits.softmax(dim=1)  # (B, D, h, w)
         feats = prob.unsqueeze(-1) * context.permute(0, 2, 3, 1).unsqueeze(1)  # (B, D, h, w, C)
         return self.splat(points.reshape(B, -1, 3), feats.reshape(B, -1, feats.shape[-1]))
 
-    def bev_features(self, block11: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
-                     bev_from_camera: Tensor) -> Tensor:
-        """The BEV features Stage II's structural stream consumes: ``(B, encoder_channels[2], h_s/8, w_s/8)``.
+    BEV_TAPS = ("splat", "bottleneck")
 
-        From the shared block-11 features, this runs the rest of the frozen Stage I model up to the
-        encoder's bottleneck (13 × 13 cells of 4 m for the default 50 m grid): Stage I's own blocks
-        12–16, the depth and context head, lift, splat and the encoder's three stride-2 stages. The
-        bottleneck is the most semantic BEV map (every cell sees about 40 m of road) and the cheapest
-        to refine; the encoder's up path and the head, which only sharpen the map for drawing it,
-        are left out, which keeps the structural stream's cost well below one trunk.
+    def bev_features(self, block11: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
+                     bev_from_camera: Tensor, tap: str = "bottleneck") -> Tensor:
+        """The BEV features Stage II's structural stream consumes, from the shared block-11 features.
+
+        Runs the rest of the frozen Stage I model — its own blocks 12–16, the depth and context head,
+        lift and splat — and, for ``tap="bottleneck"`` (the default), the encoder's three stride-2
+        stages: ``(B, encoder_channels[2], h_s/8, w_s/8)``, 13 × 13 cells of 4 m on the default 50 m
+        grid. The bottleneck is the most semantic BEV map (each cell sees about 40 m of road, trained
+        to predict the map classes) and small, so that refining it costs little; the encoder's up path
+        and the head, which only sharpen the map for drawing, are left out. ``tap="splat"`` returns the
+        splatted features ``(B, context_channels, h_s, w_s)`` instead (cheaper still, but raw).
+        ``benchmarks/bev.py`` measures both against one trunk.
         """
+        if tap not in self.BEV_TAPS:
+            raise ValueError(f"tap must be one of {', '.join(self.BEV_TAPS)}, got {tap!r}")
         block16 = self.trunk.top(block11)
         bev = self.splat_features(block11, block16, intrinsics, post_rot, post_tran, bev_from_camera)
-        return self.encoder.encode(bev)[-1]
+        return bev if tap == "splat" else self.encoder.encode(bev)[-1]
 
     def forward(self, image: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
                 bev_from_camera: Tensor) -> Tensor:

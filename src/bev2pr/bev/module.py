@@ -49,25 +49,31 @@ class BEVPretrainModule(L.LightningModule):
         encoder_channels: widths of the BEV encoder at 1, 1/2 and 1/4 of the splat grid.
         z_range: heights the splat keeps, m.
         ground_prior: start the depth distribution where a flat road would put it.
+        frustum_upsample: lift a frustum this many times denser than the stride-16 features.
         pos_weight: weight of the positive cells in the BCE loss.
         lr: Adam learning rate.
         weight_decay: Adam weight decay.
         grad_clip_norm: clip the gradient norm to this (``None``: no clipping), unless the Trainer clips.
         iou_threshold: probability above which a cell counts as the class, for IoU and pictures.
         pictures: validation samples drawn per validation run (0: none).
+        channels_last: keep the convolutions' tensors channels-last (NHWC): about 25% faster training on
+            CPUs together with coarser depth bins; the results are the same up to float rounding.
     """
 
     def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
                  depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
                  encoder_channels: Sequence[int] = (32, 64, 128), z_range: tuple[float, float] = (-10.0, 10.0),
-                 ground_prior: bool = True, pos_weight: float = 2.13, lr: float = 1e-3, weight_decay: float = 1e-7,
-                 grad_clip_norm: float | None = 5.0, iou_threshold: float = 0.5, pictures: int = 4) -> None:
+                 ground_prior: bool = True, frustum_upsample: int = 2, pos_weight: float = 2.13, lr: float = 1e-3,
+                 weight_decay: float = 1e-7, grad_clip_norm: float | None = 5.0, iou_threshold: float = 0.5,
+                 pictures: int = 4, channels_last: bool = False) -> None:
         super().__init__()
         grid, depth = as_config(BEVGrid, grid, "grid"), as_config(DepthBins, depth, "depth")
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
         self.model = CameraToBEV(grid, classes, weights, depth, context_channels, splat_factor,
-                                 tuple(encoder_channels), tuple(z_range), ground_prior)
+                                 tuple(encoder_channels), tuple(z_range), ground_prior, frustum_upsample)
+        if channels_last:
+            self.model.to(memory_format=torch.channels_last)
         self.classes = self.model.classes
         self.register_buffer("channels", torch.tensor([CLASSES.index(c) for c in self.classes]), persistent=False)
         self.register_buffer("pos_weight", torch.full((len(self.classes), 1, 1), float(pos_weight)),

@@ -7,16 +7,26 @@ Without ``index_dir`` the index is built in memory in ``setup`` (on every rank).
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 from torch.utils.data import DataLoader
 
-from bev2pr.data.datasets import BEVPretrainDataset, EpochSampler, EvalImages, FrontCameraImages, VPRTupleDataset
+from bev2pr.data.datasets import (
+    IMAGE_CACHE_VERSION,
+    BEVPretrainDataset,
+    EpochSampler,
+    EvalImages,
+    FrontCameraImages,
+    VPRTupleDataset,
+)
 from bev2pr.data.errors import DatasetError
 from bev2pr.data.ground_truth import BEVGroundTruth, RasterConfig
-from bev2pr.data.index import IndexConfig, VPRIndex, build_index
+from bev2pr.data.index import IndexConfig, VPRIndex, build_index, carve_validation
 from bev2pr.data.reading import FrontCameraSamples, check_dataroot, read_front_camera, tables_hash
 from bev2pr.data.transforms import ResizeCrop
 from bev2pr.geometry import BEVGrid
@@ -78,6 +88,20 @@ class _NuScenesData(L.LightningDataModule):
         for w, h in sorted(set(zip(self.samples.width.tolist(), self.samples.height.tolist()))):
             self.transform.params(w, h)  # a crop that does not fit fails here, not in a worker
         self.images = FrontCameraImages(self.samples, self.transform, self.cache_dir)
+
+    def content_key(self) -> str:
+        """A sha256 of what a model sees of every sample: the index's tables and settings, the image
+        transform, and each image file's size and modification time (to key caches of model outputs)."""
+        h = hashlib.sha256(json.dumps({"tables": self.index.meta.get("tables_sha256"),
+                                       "index": plain(self.index_config), "transform": plain(self.transform),
+                                       "images": IMAGE_CACHE_VERSION}, sort_keys=True).encode())
+        for i in range(len(self.samples)):
+            try:
+                st = self.samples.image_path(i).stat()
+                h.update(f"{self.samples.image[i]}:{st.st_size}:{st.st_mtime_ns};".encode())
+            except OSError:
+                h.update(f"{self.samples.image[i]}:missing;".encode())
+        return h.hexdigest()
 
     def _loader(self, ds, shuffle: bool, batch_size: int | None = None, sampler=None,
                 persistent: bool = True) -> DataLoader:
@@ -148,15 +172,19 @@ class BEVPretrainDataModule(_NuScenesData):
 
 
 class VPRDataModule(_NuScenesData):
-    """Stage II data: tuples of the train split and the test split for recall@k.
+    """Stage II data: tuples of the train split; a validation split carved from it; the test split.
 
-    Training batches: ``images`` (B, 1 + P + N, 3, H, W) uint8 (query, positives, negatives) and
-    ``ids``; tuples are drawn anew each epoch (:class:`~bev2pr.data.datasets.EpochSampler`) and the
+    Training batches: ``images`` (B, 1 + P + N, 3, H, W) uint8 (query, positives, negatives), their
+    cameras (``intrinsics``, ``post_rot``, ``post_tran``, ``bev_from_camera``, each (B, 1 + P + N, …))
+    and ``ids``; tuples are drawn anew each epoch (:class:`~bev2pr.data.datasets.EpochSampler`) and the
     training loader starts fresh workers every epoch, so a negative sampler installed between epochs
-    (hard-negative mining) is used from the next epoch on. Validation/test batches: ``image``
-    (B, 3, H, W) uint8, ``id`` (index rows) and ``token`` of every test sample; a LightningModule
-    builds its ``RecallAtK`` from :attr:`index`. VPR-NuScenes has no validation split: validation *is*
-    the test split, as in the paper's protocol; do not select checkpoints on it when reporting.
+    (hard-negative mining) is used from the next epoch on. Validation and test batches: ``image``
+    (B, 3, H, W) uint8, the cameras, ``id`` (index rows) and ``token``, of the ``val`` and ``test``
+    samples. VPR-NuScenes has no validation split, so :attr:`splits` moves whole training scenes to
+    ``val`` (``val_fraction``, condition-stratified, deterministic): checkpoints are selected without
+    looking at test, and test stays the paper's protocol. A LightningModule builds its ``RecallAtK``
+    from :attr:`index` and :attr:`splits`. With ``load_images=False`` batches hold no images (for a
+    model that reads cached features).
 
     Args:
         dataroot: nuScenes dataroot, real or from ``bev2pr synth``.
@@ -175,13 +203,20 @@ class VPRDataModule(_NuScenesData):
         seed: seed of the tuple draws (with the epoch and the item).
         negative_min_dist_m: also keep samples closer than this to the query out of its negatives
             (0: the paper's rule).
+        val_fraction: share of each condition's training scenes moved to the validation split (0: none;
+            then validation runs on the test split).
+        load_images: put the images in the batches (``False`` when the model reads cached features).
+        predict_split: the samples ``predict`` describes: ``train``, ``val``, ``test``, ``bev_only`` or ``all``.
     """
+
+    PREDICT_SPLITS = ("train", "val", "test", "bev_only", "all")
 
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(), batch_size: int = 8,
                  num_workers: int = 4, pin_memory: bool = True, cache_dir: str | None = None,
                  strict_conditions: bool = False, n_positives: int = 1, n_negatives: int = 6,
-                 eval_batch_size: int | None = None, seed: int = 0, negative_min_dist_m: float = 0.0) -> None:
+                 eval_batch_size: int | None = None, seed: int = 0, negative_min_dist_m: float = 0.0,
+                 val_fraction: float = 0.15, load_images: bool = True, predict_split: str = "test") -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
                          cache_dir, strict_conditions)
         _check_int("n_positives", n_positives, 1)
@@ -190,17 +225,36 @@ class VPRDataModule(_NuScenesData):
             _check_int("eval_batch_size", eval_batch_size, 1)
         if not (math.isfinite(negative_min_dist_m) and negative_min_dist_m >= 0):
             raise ValueError(f"negative_min_dist_m must be a finite number ≥ 0, got {negative_min_dist_m!r}")
+        if not (math.isfinite(val_fraction) and 0 <= val_fraction < 1):
+            raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
+        if predict_split not in self.PREDICT_SPLITS:
+            raise ValueError(f"predict_split must be one of {', '.join(self.PREDICT_SPLITS)}, got {predict_split!r}")
+        self.predict_split = predict_split
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m = negative_min_dist_m
         self.eval_batch_size = eval_batch_size
+        self.val_fraction, self.load_images = val_fraction, load_images
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
 
     def setup(self, stage: str | None = None) -> None:
         super().setup(stage)
-        self.train_set = VPRTupleDataset(self.index, self.images, "train", self.n_positives, self.n_negatives,
-                                         self.seed, self.negative_min_dist_m)
-        self.eval_set = EvalImages(self.index.rows("test"), self.images)
+        self.splits = carve_validation(self.index, self.val_fraction, self.index_config.seed)
+        train_rows = np.nonzero(self.splits == "train")[0]
+        self.train_set = VPRTupleDataset(self.index, self.images, train_rows, self.n_positives, self.n_negatives,
+                                         self.seed, self.negative_min_dist_m, self.load_images, split_name="train")
+        self.val_set = EvalImages(self.rows("val" if self.val_fraction > 0 else "test"), self.images,
+                                  self.load_images)
+        self.test_set = EvalImages(self.rows("test"), self.images, self.load_images)
+
+    def rows(self, split: str) -> np.ndarray:
+        """Index rows of ``train``, ``val``, ``test`` or ``bev_only`` (after carving the validation split)."""
+        return np.nonzero(self.splits == split)[0]
+
+    def image_loader(self, rows: np.ndarray, batch_size: int | None = None) -> DataLoader:
+        """Images and cameras of any index rows (e.g. to precompute a model's frozen features)."""
+        return self._loader(EvalImages(rows, self.images), shuffle=False,
+                            batch_size=batch_size or self.eval_batch_size)
 
     def train_dataloader(self) -> DataLoader:
         trainer = self.trainer
@@ -209,10 +263,15 @@ class VPRDataModule(_NuScenesData):
         return self._loader(self.train_set, shuffle=True, sampler=sampler, persistent=False)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.eval_set, shuffle=False, batch_size=self.eval_batch_size)
+        return self._loader(self.val_set, shuffle=False, batch_size=self.eval_batch_size)
 
     def test_dataloader(self) -> DataLoader:
-        return self.val_dataloader()
+        return self._loader(self.test_set, shuffle=False, batch_size=self.eval_batch_size)
+
+    def predict_dataloader(self) -> DataLoader:
+        rows = np.arange(len(self.index)) if self.predict_split == "all" else self.rows(self.predict_split)
+        return self._loader(EvalImages(rows, self.images, self.load_images), shuffle=False,
+                            batch_size=self.eval_batch_size)
 
 
 __all__ = ["BEVPretrainDataModule", "VPRDataModule"]

@@ -87,6 +87,21 @@ class FrontCameraImages:
     def tensor(self, i: int) -> torch.Tensor:
         return to_tensor(self.load(i)[0])
 
+    def item(self, i: int, image: bool = True) -> dict[str, torch.Tensor]:
+        """Sample ``i`` for a model: ``image`` (3, H, W) uint8 (unless ``image=False``), ``intrinsics`` (3, 3)
+        of the original image, ``post_rot`` (3, 3) and ``post_tran`` (3,) of its resize + crop,
+        ``bev_from_camera`` (4, 4) camera frame → BEV frame."""
+        s = self.samples
+        if image:
+            img, post_rot, post_tran = self.load(i)
+        else:
+            post_rot, post_tran = self.transform.matrices(int(s.width[i]), int(s.height[i]))
+        out = {"image": to_tensor(img)} if image else {}
+        out.update(intrinsics=torch.from_numpy(s.intrinsics[i]).float(),
+                   post_rot=torch.from_numpy(post_rot).float(), post_tran=torch.from_numpy(post_tran).float(),
+                   bev_from_camera=torch.from_numpy(bev_from_camera(s.rotation[i], s.translation[i])).float())
+        return out
+
 
 def _read_whole_jpeg(path: Path) -> np.ndarray | None:
     """A cached JPEG as BGR, or None when it is unreadable or cut short (no end-of-image marker)."""
@@ -117,18 +132,8 @@ class BEVPretrainDataset(Dataset):
     def __getitem__(self, k: int) -> dict:
         i = int(self.rows[k])
         s = self.images.samples
-        img, post_rot, post_tran = self.images.load(i)
         gt = self.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i])
-        return {
-            "image": to_tensor(img),
-            "intrinsics": torch.from_numpy(s.intrinsics[i]).float(),
-            "post_rot": torch.from_numpy(post_rot).float(),
-            "post_tran": torch.from_numpy(post_tran).float(),
-            "bev_from_camera": torch.from_numpy(bev_from_camera(s.rotation[i], s.translation[i])).float(),
-            "gt": torch.from_numpy(gt),
-            "id": torch.tensor(i),
-            "token": str(s.token[i]),
-        }
+        return {**self.images.item(i), "gt": torch.from_numpy(gt), "id": torch.tensor(i), "token": str(s.token[i])}
 
 
 class EpochSampler(Sampler):
@@ -161,8 +166,12 @@ class VPRTupleDataset(Dataset):
     Negatives are drawn from samples of the query's split that are neither its positives nor frames of
     its scene (the paper's rule); ``negative_min_dist_m > 0`` also keeps out samples whose image
     position is that close to the query's (MSLS-style, against near-duplicate "negatives"). Item:
-    ``images`` (1 + P + N, 3, H, W) uint8 in the order query, positives, negatives; ``ids`` (1 + P + N,)
-    index rows. ``images.samples`` row ``i`` is index row ``i``.
+    ``images`` (1 + P + N, 3, H, W) uint8 in the order query, positives, negatives (left out with
+    ``load_images=False``, e.g. when a model reads cached features); ``ids`` (1 + P + N,) index rows;
+    the cameras ``intrinsics``, ``post_rot``, ``post_tran``, ``bev_from_camera`` (1 + P + N, …) as in
+    :meth:`FrontCameraImages.item`. ``images.samples`` row ``i`` is index row ``i``. ``rows`` are the
+    samples tuples are drawn from (default: the ``train`` split; ``split_name`` names them in errors);
+    positives leaving them are dropped.
     Draws depend on ``(seed, epoch, item)`` only; index with ``(item, epoch)`` (see :class:`EpochSampler`)
     or with ``item`` and :meth:`set_epoch`.
 
@@ -172,21 +181,23 @@ class VPRTupleDataset(Dataset):
     every epoch, so a sampler set between epochs takes effect in the next one).
     """
 
-    def __init__(self, index: VPRIndex, images: FrontCameraImages, split: str = "train",
-                 n_positives: int = 1, n_negatives: int = 6, seed: int = 0, negative_min_dist_m: float = 0.0) -> None:
+    def __init__(self, index: VPRIndex, images: FrontCameraImages, rows: np.ndarray | None = None,
+                 n_positives: int = 1, n_negatives: int = 6, seed: int = 0, negative_min_dist_m: float = 0.0,
+                 load_images: bool = True, split_name: str | None = None) -> None:
         if n_positives < 1 or n_negatives < 1:
             raise ValueError(f"need n_positives ≥ 1 and n_negatives ≥ 1, got {n_positives}, {n_negatives}")
-        self.index, self.images = index, images
+        self.index, self.images, self.load_images = index, images, load_images
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m = float(negative_min_dist_m)
         self.xy = np.stack([index["x"], index["y"]], axis=1)
         self.epoch = 0
         self.negative_sampler: NegativeSampler = random_negatives
-        split_rows = index.rows(split)
+        split_rows = index.rows("train") if rows is None else np.sort(np.asarray(rows, dtype=np.int64))
+        split = split_name or ("train" if rows is None else "given")
         self.split_rows = split_rows
         self.scene_ids = index.scene_ids()
         pos = index.positives
-        pos = pos[np.isin(pos[:, 0], split_rows)]
+        pos = pos[np.isin(pos[:, 0], split_rows) & np.isin(pos[:, 1], split_rows)]
         order = np.argsort(pos[:, 0], kind="stable")
         pos = pos[order]
         self.queries, starts = np.unique(pos[:, 0], return_index=True)
@@ -234,21 +245,25 @@ class VPRTupleDataset(Dataset):
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
         k, epoch = key if isinstance(key, tuple) else (key, None)
         rows = self.draw(k, epoch)
-        imgs = torch.stack([self.images.tensor(int(r)) for r in rows])
-        return {"images": imgs, "ids": torch.from_numpy(rows)}
+        items = [self.images.item(int(r), image=self.load_images) for r in rows]
+        out = {key: torch.stack([it[key] for it in items]) for key in items[0]}
+        if "image" in out:
+            out["images"] = out.pop("image")
+        return {**out, "ids": torch.from_numpy(rows)}
 
 
 class EvalImages(Dataset):
-    """Images of some index rows for retrieval: item ``image`` (3, H, W) uint8, ``id`` (the index row) and
-    ``token`` (the sample_data token)."""
+    """Images of some index rows for retrieval: :meth:`FrontCameraImages.item` (``image`` left out with
+    ``load_images=False``), ``id`` (the index row) and ``token`` (the sample_data token)."""
 
-    def __init__(self, rows: np.ndarray, images: FrontCameraImages) -> None:
-        self.rows, self.images = np.asarray(rows), images
+    def __init__(self, rows: np.ndarray, images: FrontCameraImages, load_images: bool = True) -> None:
+        self.rows, self.images, self.load_images = np.asarray(rows), images, load_images
 
     def __len__(self) -> int:
         return len(self.rows)
 
     def __getitem__(self, k: int) -> dict:
         row = int(self.rows[k])
-        return {"image": self.images.tensor(row), "id": torch.tensor(row), "token": str(self.images.samples.token[row])}
+        return {**self.images.item(row, image=self.load_images), "id": torch.tensor(row),
+                "token": str(self.images.samples.token[row])}
 

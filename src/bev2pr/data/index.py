@@ -147,6 +147,40 @@ def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.nd
     return best if best is not None else np.zeros(0, "<U8")
 
 
+def carve_validation(index: VPRIndex, fraction: float, seed: int = 0) -> np.ndarray:
+    """``(N,)`` split of every row with whole ``train`` scenes moved to ``val``, for checkpoint selection.
+
+    The same rule as the train/test split, applied inside ``train``: each condition's connected scenes go
+    to ``val`` in the proportion ``fraction`` (at least one per condition that has two), deterministic for
+    ``seed``. Test is untouched, so it stays the paper's protocol. ``fraction = 0`` changes nothing; a
+    ``fraction > 0`` that moves no scene (no condition has two) raises :class:`DatasetError`.
+    """
+    split = np.asarray(index["split"]).astype("<U8").copy()
+    if not 0 <= fraction < 1:
+        raise ValueError(f"val_fraction must lie in [0, 1), got {fraction!r}")
+    rows = index.rows("train")
+    if fraction == 0 or not len(rows):
+        return split
+    local = -np.ones(len(index), np.int64)
+    local[rows] = np.arange(len(rows))
+    pos = index.positives
+    pos = local[pos[(local[pos[:, 0]] >= 0) & (local[pos[:, 1]] >= 0)]]
+    pos = np.unique(np.sort(pos, axis=1), axis=0) if len(pos) else np.zeros((0, 2), np.int64)
+    _, sid = np.unique(index["scene_name"][rows], return_inverse=True)
+    cond = np.asarray(index["condition"][rows]).astype(str)
+    n_scenes = int(sid.max()) + 1
+    sim = scene_graph(pos, sid, n_scenes)
+    connected = (sim.sum(axis=1) > 0) | (sim.sum(axis=0) > 0)
+    _, first = np.unique(sid, return_index=True)
+    of_scene = split_scenes(cond[first], connected, sid, cond, pos, fraction, seed)
+    moved = of_scene[sid] == "test"
+    if not moved.any():
+        raise DatasetError(f"val_fraction = {fraction:g} carves no validation scene: no condition has two "
+                           "connected training scenes; use a larger world, or val_fraction = 0 to validate on test")
+    split[rows[moved]] = "val"
+    return split
+
+
 @dataclass
 class VPRIndex:
     """The index: one row per CAM_FRONT sample, positives within one split, and its configuration."""

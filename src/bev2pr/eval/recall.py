@@ -61,9 +61,13 @@ class RetrievalGroundTruth:
                                  f"positive could never be found")
 
     @classmethod
-    def from_index(cls, index) -> RetrievalGroundTruth:
-        """From a :class:`bev2pr.data.index.VPRIndex` (ids = its row numbers)."""
-        _, split = np.unique(index["split"], return_inverse=True)
+    def from_index(cls, index, split: np.ndarray | None = None) -> RetrievalGroundTruth:
+        """From a :class:`bev2pr.data.index.VPRIndex` (ids = its row numbers).
+
+        ``split``: ``(N,)`` split labels to use instead of the index's (e.g. with a validation split carved
+        from train); a query ranks only the samples of its own split.
+        """
+        _, split = np.unique(index["split"] if split is None else split, return_inverse=True)
         return cls(index.scene_ids(), split.astype(np.int64), np.asarray(index["difficulty"]).astype(str),
                    np.asarray(index.positives, dtype=np.int64).reshape(-1, 2),
                    np.asarray(index["condition"]).astype(str))

@@ -1,0 +1,189 @@
+"""Stage II cost: BEV2PRNet against the single-stream network and plain timm efficientnet_b0, in one run.
+
+    python benchmarks/vpr.py [--batch 4] [--size 704x256] [--device cpu|cuda] [--threads 2] [--tuples 2]
+
+Prints (1) descriptor extraction time of BEV²PR (Conv-AP, two streams), of the single-stream network (the
+same visual stream on the same bottom, no structural stream) and of timm ``efficientnet_b0.forward_features``
+on the same batch, with ratios (target: two-stream ≤ 2.0× single-stream, stretch 1.5×); (2) MACs, time and
+output size of every part; (3) peak memory of extraction and of a training step for both networks, each in
+a fresh process (CUDA: allocator peak; CPU: peak resident set above the resident set before the step);
+(4) a training step (tuples of 1 query + 1 positive + 6 negatives) two-stream against single-stream,
+from images and from cached frozen features; (5) GeM (learnable p) against SPoC and against ``pow``.
+Random weights: cost does not depend on them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(__file__))
+from bev import batch, proc_status_kib, timed  # noqa: E402
+
+from bev2pr.aggregators import PAPER_640, create_aggregator  # noqa: E402
+from bev2pr.bev import CameraToBEV  # noqa: E402
+from bev2pr.vpr import BEV2PRNet, MultiHeadTripletLoss, TupleMiner, tuple_labels  # noqa: E402
+
+TUPLE = 8  # query, positive, six negatives
+
+
+def macs(fn) -> float:
+    with FlopCounterMode(display=False) as fc:
+        fn()
+    return fc.get_total_flops() / 2
+
+
+def networks(device: str) -> dict[str, BEV2PRNet]:
+    torch.manual_seed(0)
+    stage1 = CameraToBEV()
+    two = BEV2PRNet(stage1, "convap", PAPER_640["convap"]).to(device).eval()
+    one = BEV2PRNet(stage1, "convap", PAPER_640["convap"], structural=False).to(device).eval()
+    return {"two-stream": two, "single-stream": one}
+
+
+def train_step(net: BEV2PRNet, b: dict, n_tuples: int, frozen: dict | None, opt) -> None:
+    loss_fn, miner = MultiHeadTripletLoss(), TupleMiner(TUPLE, 1)
+    net.train()
+    out = net.from_frozen(frozen) if frozen is not None else net(b["image"], *b["cams"])
+    labels = tuple_labels(n_tuples, TUPLE, 1, device=out.fused.device)
+    loss = loss_fn(list(out), labels, miner(out.fused, labels))["loss"]
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+
+
+def peak_memory_child(args) -> None:
+    torch.set_num_threads(args.threads)
+    w, h = (int(v) for v in args.size.split("x"))
+    net = networks(args.device)[args.net]
+    n = args.tuples * TUPLE if args.mode == "train" else args.batch
+    b = batch(n, w, h, args.device)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-5)
+    before = proc_status_kib("VmRSS")
+    if args.device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    if args.mode == "infer":
+        with torch.no_grad():
+            net.embed(b["image"], *b["cams"])
+    else:
+        train_step(net, b, args.tuples, None, opt)
+    peak = (torch.cuda.max_memory_allocated() / 2**20 if args.device == "cuda"
+            else (proc_status_kib("VmHWM") - before) / 1024)
+    print(json.dumps({"peak_mib": peak}))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=4, help="images per extraction batch")
+    ap.add_argument("--tuples", type=int, default=2, help="tuples (of 8 images) per training batch")
+    ap.add_argument("--size", default="704x256")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--mode", help=argparse.SUPPRESS)
+    ap.add_argument("--net", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.mode:
+        return peak_memory_child(args)
+    torch.set_num_threads(args.threads)
+    import timm
+
+    w, h = (int(v) for v in args.size.split("x"))
+    dev, B = args.device, args.batch
+    nets = networks(dev)
+    two, one = nets["two-stream"], nets["single-stream"]
+    plain = timm.create_model("efficientnet_b0", pretrained=False).to(dev).eval()
+    b = batch(B, w, h, dev)
+    x_float = two.stage1.trunk.normalize(b["image"])
+    where = f"{args.threads} threads" if dev == "cpu" else torch.cuda.get_device_name()
+    print(f"BEV2PRNet (Conv-AP, 640-d) at {w}x{h}, batch {B}, {dev}, {where}")
+    with torch.no_grad():
+        t_two = timed(lambda: two.embed(b["image"], *b["cams"]), dev)
+        t_one = timed(lambda: one.embed(b["image"], *b["cams"]), dev)
+        t_timm = timed(lambda: plain.forward_features(x_float), dev)
+    print(f"{'descriptor extraction':<34}{'ms/batch':>10}{'÷ single':>10}{'÷ timm':>8}")
+    for name, t in (("two-stream (BEV²PR)", t_two), ("single-stream", t_one), ("timm forward_features", t_timm)):
+        print(f"{name:<34}{1e3 * t:>10.1f}{t / t_one:>10.2f}{t / t_timm:>8.2f}")
+
+    # Per part: MACs per image, time per batch, output size per image.
+    with torch.no_grad():
+        fro = two.frozen(b["image"], *b["cams"])
+        f11, bev = fro["block11"], fro["bev"]
+        f16 = two.visual_top(f11)
+        ref = two.refinement(bev)
+        f_v, f_s = two.aggregator(f16), two.structural_pool(ref)
+        trunk = two.stage1.trunk
+        parts = {
+            "shared bottom (blocks 1-11)": (lambda: trunk.bottom(trunk.normalize(b["image"])), f11),
+            "visual top (blocks 12-16)": (lambda: two.visual_top(f11), f16),
+            "aggregator (Conv-AP)": (lambda: two.aggregator(f16), f_v),
+            "frozen Stage I to the tap": (lambda: two.stage1.bev_features(f11, *b["cams"]), bev),
+            "feature refinement": (lambda: two.refinement(bev), ref),
+            "GeM": (lambda: two.structural_pool(ref), f_s),
+            "fusion": (lambda: two.from_frozen(fro), None),
+        }
+        print(f"\n{'part':<34}{'GMAC/img':>10}{'ms/batch':>10}{'out KiB/img':>13}")
+        for name, (fn, out) in parts.items():
+            size = f"{out[0].numel() * 4 / 1024:>13.1f}" if out is not None else f"{'':>13}"
+            print(f"{name:<34}{macs(fn) / B / 1e9:>10.3f}{1e3 * timed(fn, dev, reps=3):>10.1f}{size}")
+        for name, net in nets.items():
+            print(f"{'whole ' + name:<34}{macs(lambda net=net: net.embed(b['image'], *b['cams'])) / B / 1e9:>10.3f}")
+        print(f"{'timm forward_features':<34}{macs(lambda: plain.forward_features(x_float)) / B / 1e9:>10.3f}")
+        print(f"(the feature cache holds block 11 and the tap: {(f11[0].numel() + bev[0].numel()) * 2 / 1024:.0f} KiB "
+              f"per image in float16)")
+
+    # Peak memory, each in a fresh process.
+    print(f"\n{'peak memory (MiB)':<34}{'extraction':>12}{'train step':>12}")
+    for name in nets:
+        peaks = []
+        for mode in ("infer", "train"):
+            out = subprocess.run([sys.executable, __file__, "--mode", mode, "--net", name, "--batch", str(B),
+                                  "--tuples", str(args.tuples), "--size", args.size, "--device", dev,
+                                  "--threads", str(args.threads)], capture_output=True, text=True)
+            peaks.append(json.loads(out.stdout.strip().splitlines()[-1])["peak_mib"] if out.returncode == 0
+                         else float("nan"))
+        print(f"{name:<34}{peaks[0]:>12.0f}{peaks[1]:>12.0f}")
+
+    # Training step: from images and from cached frozen features.
+    n = args.tuples * TUPLE
+    bt = batch(n, w, h, dev)
+    times = {}
+    for cached in (False, True):
+        for name, net in nets.items():
+            opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-5)
+            with torch.no_grad():
+                fro = {k: v.float() for k, v in net.frozen(bt["image"], *bt["cams"]).items()} if cached else None
+            step = lambda net=net, fro=fro, opt=opt: train_step(net, bt, args.tuples, fro, opt)  # noqa: E731
+            times[name, cached] = timed(step, dev, reps=2)
+    print(f"\n{f'training step, {args.tuples} tuples × {TUPLE} images':<40}{'ms':>10}{'÷ single from images':>22}")
+    for (name, cached), t in times.items():
+        label = f"{name}, {'cached features' if cached else 'images'}"
+        print(f"{label:<40}{1e3 * t:>10.1f}{t / times['single-stream', False]:>22.2f}")
+
+    # GeM (learnable p) against SPoC.
+    x = torch.rand(32, 320, 8, 22, device=dev, requires_grad=True)
+    print(f"\n{'aggregator, 32 × 320 × 8 × 22':<34}{'fwd+bwd ms':>12}{'÷ SPoC':>8}")
+    aggs = {"spoc": create_aggregator("spoc", 320, out_dim=640).to(dev),
+            "gem": create_aggregator("gem", 320, out_dim=640).to(dev)}
+
+    def pow_gem() -> torch.Tensor:  # the textbook form, for reference
+        g = aggs["gem"]
+        return g.proj(x.clamp(min=g.eps).pow(g.p).mean((2, 3)).pow(1.0 / g.p))
+
+    fns = {"SPoC": lambda: aggs["spoc"](x), "GeM (exp·log, ours)": lambda: aggs["gem"](x),
+           "GeM with pow(tensor p)": pow_gem}
+    t_spoc = None
+    for name, fn in fns.items():
+        t = timed(lambda fn=fn: fn().sum().backward(), dev, reps=10)
+        t_spoc = t if t_spoc is None else t_spoc
+        print(f"{name:<34}{1e3 * t:>12.2f}{t / t_spoc:>8.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,150 @@
+"""Stage II quality on the default synthetic town: Conv-AP without and with BEV, against a floor and a ceiling.
+
+    python benchmarks/vpr_quality.py --stage1 runs/bev_synthetic/version_0/checkpoints/last.ckpt
+        [--dataroot data/synth --index data/synth-index] [--minutes 4] [--seeds 0 1 2] [--lr 1e-4]
+
+Trains, for each seed, Conv-AP without BEV (the visual stream on the frozen Stage I bottom: Table 4 ②,
+since there are no ImageNet weights offline) and with BEV (BEV²PR), each for ``--minutes`` of CPU time from
+cached frozen features; selects the epoch by recall@1 on the validation scenes carved from train; reports
+R@1/5/10 on the test split, whole / easy / semi-hard / hard, and the mean over seeds. The same run computes
+two reference descriptors on the test split: a floor (the image as a normalised 32×18 grey thumbnail) and
+a ceiling for the structural stream (the ground-truth BEV raster, area-downsampled to 3×10×10, blurred,
+L2). These are the synthetic town's numbers: they say what the structural stream adds where appearance
+fails, not how bev2pr does on real roads.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import cv2  # noqa: E402
+import lightning as L  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from lightning.pytorch.callbacks import ModelCheckpoint  # noqa: E402
+
+from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule  # noqa: E402
+from bev2pr.eval import RecallAtK, RetrievalGroundTruth  # noqa: E402
+from bev2pr.vpr import BEV2PRModule  # noqa: E402
+
+COLUMNS = [("recall@1", "R@1"), ("recall@5", "R@5"), ("recall@10", "R@10"), ("easy/recall@1", "E@1"),
+           ("semi_hard/recall@1", "SH@1"), ("hard/recall@1", "H@1"), ("hard/recall@5", "H@5")]
+
+
+def recall_of(desc: np.ndarray, rows: np.ndarray, gt: RetrievalGroundTruth) -> dict[str, float]:
+    metric = RecallAtK(gt, k=(1, 5, 10))
+    metric.update(torch.from_numpy(desc).float(), torch.from_numpy(rows))
+    return {k: float(v) for k, v in metric.compute().items()}
+
+
+def l2(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def thumbnails(dm: VPRDataModule, rows: np.ndarray) -> np.ndarray:
+    """Normalised 32×18 grey thumbnails of the original images."""
+    out = []
+    for i in rows:
+        img = cv2.imread(str(dm.images.samples.image_path(int(i))), cv2.IMREAD_GRAYSCALE)
+        t = cv2.resize(img, (32, 18), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
+        out.append((t - t.mean()) / max(float(t.std()), 1e-6))
+    return l2(np.stack(out))
+
+
+def bev_rasters(bdm: BEVPretrainDataModule, rows: np.ndarray) -> np.ndarray:
+    """Ground-truth BEV rasters, area-downsampled to 3×10×10, blurred, L2."""
+    s = bdm.images.samples
+    out = []
+    for i in rows:
+        gt = bdm.val_set.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i]).astype(np.float32)
+        small = np.stack([cv2.GaussianBlur(cv2.resize(c, (10, 10), interpolation=cv2.INTER_AREA), (3, 3), 0.8)
+                          for c in gt])
+        out.append(small.ravel())
+    return l2(np.stack(out))
+
+
+def train_and_test(args, structural: bool, seed: int, workdir: Path) -> tuple[dict[str, float], int, float]:
+    L.seed_everything(seed, verbose=False)
+    dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), batch_size=args.batch,
+                       n_negatives=6, val_fraction=0.15, load_images=False, num_workers=0, pin_memory=False,
+                       cache_dir=args.cache, seed=seed)
+    module = BEV2PRModule(args.stage1, aggregator="convap", aggregator_kwargs={"s1": 2, "s2": 2},
+                          structural=structural, share_bottom=True, lr=args.lr, cache_dir=f"{args.cache}/vpr")
+    ckpt = ModelCheckpoint(dirpath=workdir / f"{'bev' if structural else 'plain'}-{seed}", monitor="val/recall@1",
+                           mode="max", save_top_k=1)
+    trainer = L.Trainer(max_epochs=1000, max_time={"minutes": args.minutes}, logger=False, callbacks=[ckpt],
+                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                        log_every_n_steps=10)
+    t0 = time.perf_counter()
+    trainer.fit(module, datamodule=dm)
+    train_s = time.perf_counter() - t0
+    out = trainer.test(module, datamodule=dm, ckpt_path=ckpt.best_model_path, verbose=False, weights_only=False)[0]
+    return {k.removeprefix("test/"): float(v) for k, v in out.items()}, trainer.current_epoch, train_s
+
+
+def row(name: str, res: dict[str, float]) -> str:
+    return f"{name:<34}" + "".join(f"{res.get(k, float('nan')):>7.1f}" for k, _ in COLUMNS)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--stage1", required=True, help="Stage I checkpoint (bev2pr bev fit on the same town)")
+    ap.add_argument("--dataroot", default="data/synth")
+    ap.add_argument("--index", default="data/synth-index")
+    ap.add_argument("--cache", default="data/cache")
+    ap.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(352, 128))
+    ap.add_argument("--minutes", type=float, default=4.0, help="training budget of each run")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if not Path(args.stage1).is_file():
+        raise SystemExit(f"--stage1 {args.stage1} does not exist: train Stage I first "
+                         "(bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml)")
+
+    dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), num_workers=0,
+                       val_fraction=0.15, cache_dir=args.cache)
+    dm.setup("test")
+    rows = dm.rows("test")
+    gt = RetrievalGroundTruth.from_index(dm.index, split=dm.splits)
+    bdm = BEVPretrainDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), num_workers=0,
+                                cache_dir=args.cache)
+    bdm.setup("test")
+    refs = {"floor: 32×18 grey thumbnail": recall_of(thumbnails(dm, rows), rows, gt),
+            "ceiling: ground-truth BEV 3×10×10": recall_of(bev_rasters(bdm, rows), rows, gt)}
+
+    results: dict[str, list[dict[str, float]]] = {"Conv-AP without BEV": [], "Conv-AP with BEV (BEV²PR)": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in args.seeds:
+            for name, structural in zip(results, (False, True)):
+                res, epochs, secs = train_and_test(args, structural, seed, Path(tmp))
+                results[name].append(res)
+                print(f"[seed {seed}] {name}: {epochs} epochs in {secs / 60:.1f} min; " + row("", res).strip(),
+                      flush=True)
+
+    n_q = int(refs["floor: 32×18 grey thumbnail"]["queries"])
+    print(f"\nSynthetic town (default), test split, {n_q} queries; {len(args.seeds)} seeds, {args.minutes:g} min each "
+          f"({args.threads} threads). The synthetic town's numbers, not the paper's.")
+    print(f"{'descriptor':<34}" + "".join(f"{h:>7}" for _, h in COLUMNS))
+    for name, res in refs.items():
+        print(row(name, res))
+    for name, runs in results.items():
+        mean = {k: float(np.mean([r.get(k, np.nan) for r in runs])) for k, _ in COLUMNS}
+        print(row(f"{name}, mean", mean))
+        for seed, r in zip(args.seeds, runs):
+            print(row(f"  seed {seed}", r))
+    hard = [np.mean([r.get("hard/recall@1", np.nan) for r in runs]) for runs in results.values()]
+    whole = [np.mean([r.get("recall@1", np.nan) for r in runs]) for runs in results.values()]
+    print(f"\nhard R@1: {hard[1]:.1f} with BEV vs {hard[0]:.1f} without ({hard[1] - hard[0]:+.1f}; target ≥ +10); "
+          f"whole R@1: {whole[1]:.1f} vs {whole[0]:.1f} ({whole[1] - whole[0]:+.1f}; target ≥ 0)")
+
+
+if __name__ == "__main__":
+    main()

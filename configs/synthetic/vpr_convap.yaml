@@ -1,0 +1,36 @@
+# Stage II, Conv-AP without BEV, on the default synthetic town, sized for a CPU (2 cores).
+#   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml          (Stage I first)
+#   bev2pr vpr fit --config configs/synthetic/vpr_convap.yaml
+# Without ImageNet weights the baseline sits on the Stage I bottom (paper Table 4 ②): the same visual
+# stream as vpr_convap_bev.yaml, without the structural stream.
+# The frozen parts' outputs are cached once (model.cache_dir), so an epoch trains only the visual top,
+# and the aggregator. Numbers on this town say the pipeline works, not how
+# bev2pr does on real roads.
+seed_everything: 0
+trainer:
+  max_epochs: 30
+  max_time: "00:00:05:00"
+  precision: 32-true
+  log_every_n_steps: 10
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args: {save_dir: runs, name: vpr_convap}
+model:
+  stage1_checkpoint: runs/bev_synthetic/version_0/checkpoints/last.ckpt
+  aggregator: convap
+  aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 160·4 = 640-d
+  structural: false
+  share_bottom: true
+  lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
+  cache_dir: data/cache/vpr
+data:
+  dataroot: data/synth
+  index_dir: data/synth-index
+  transform: {size: [352, 128]}
+  batch_size: 8
+  n_negatives: 6
+  val_fraction: 0.15
+  load_images: false                    # the model reads the cache
+  num_workers: 0
+  pin_memory: false
+  cache_dir: data/cache

@@ -1,0 +1,10 @@
+# Table 3, Conv-AP without BEV: the plain single-stream network on an ImageNet EfficientNet-B0.
+trainer: _trainer.yaml
+data: _data.yaml
+model:
+  aggregator: convap
+  aggregator_kwargs: {s1: 2, s2: 2}   # 640-d
+  structural: false
+  share_bottom: false
+  visual_weights: imagenet    # offline: a local timm efficientnet_b0 file
+  train_visual_bottom: true

@@ -1,0 +1,9 @@
+# Table 3, Conv-AP with BEV: BEV²PR with the Conv-AP visual stream.
+trainer: _trainer.yaml
+data: _data.yaml
+model:
+  stage1_checkpoint: checkpoints/stage1.ckpt   # best checkpoint of `bev2pr bev fit --config configs/bev/pretrain.yaml`
+  aggregator: convap
+  aggregator_kwargs: {s1: 2, s2: 2}   # 512-d visual + 128-d structural = 640
+  structural: true
+  share_bottom: true

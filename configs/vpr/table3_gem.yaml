@@ -1,0 +1,10 @@
+# Table 3, GeM without BEV: the plain single-stream network on an ImageNet EfficientNet-B0.
+trainer: _trainer.yaml
+data: _data.yaml
+model:
+  aggregator: gem
+  aggregator_kwargs: {}   # 640-d
+  structural: false
+  share_bottom: false
+  visual_weights: imagenet    # offline: a local timm efficientnet_b0 file
+  train_visual_bottom: true

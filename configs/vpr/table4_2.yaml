@@ -1,0 +1,9 @@
+# Table 4 ②: single stream on the BEV-pretrained (Stage I) bottom, frozen; no structural stream.
+trainer: _trainer.yaml
+data: _data.yaml
+model:
+  stage1_checkpoint: checkpoints/stage1.ckpt
+  aggregator: convap
+  aggregator_kwargs: {s1: 2, s2: 2}   # 640-d
+  structural: false
+  share_bottom: true

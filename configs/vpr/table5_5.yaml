@@ -1,0 +1,10 @@
+# Table 5 ⑤: BEV²PR (Conv-AP) on a Stage I model trained on [lane_divider, ped_crossing]:
+#   bev2pr bev fit --config configs/bev/pretrain.yaml --model.classes='[lane_divider, ped_crossing]'
+trainer: _trainer.yaml
+data: _data.yaml
+model:
+  stage1_checkpoint: checkpoints/stage1_div_pc.ckpt   # best checkpoint of `bev2pr bev fit --config configs/bev/pretrain.yaml`
+  aggregator: convap
+  aggregator_kwargs: {s1: 2, s2: 2}   # 512-d visual + 128-d structural = 640
+  structural: true
+  share_bottom: true

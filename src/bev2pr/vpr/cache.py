@@ -1,0 +1,101 @@
+"""A cache of the frozen parts' outputs: Stage II then computes only its trainable parts.
+
+The shared bottom and the frozen Stage I model are the bulk of Stage II's compute and never change during
+training, so their outputs for every sample (``block11`` and ``bev``, see
+:meth:`bev2pr.vpr.BEV2PRNet.frozen`) are computed once and kept on disk as float16 (or float32) ``.npy`` arrays,
+read memory-mapped. The folder is named by a sha256 of everything the features depend on — the frozen
+weights themselves, the index's tables and settings, the image transform, the image files' sizes and
+modification times, and :data:`CACHE_VERSION` — and written into a partial folder that is renamed into
+place when complete, so an interrupted build leaves nothing a later run would read.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from bev2pr.utils.io import atomic_output_dir, write_text_atomic
+
+CACHE_VERSION = 1
+
+
+def tensors_sha256(module: nn.Module) -> str:
+    """sha256 of a module's parameters and buffers (names, shapes, values)."""
+    h = hashlib.sha256()
+    for name, t in sorted({**dict(module.named_parameters()), **dict(module.named_buffers())}.items()):
+        h.update(name.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().float().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def cache_key(parts: dict) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class FrozenFeatureCache:
+    """The frozen features of ``n_rows`` index rows in ``folder`` (``<name>.npy`` each ``(n_rows, …)``).
+
+    Build with :meth:`build`; read with :meth:`lookup`.
+    """
+
+    def __init__(self, folder: str | os.PathLike) -> None:
+        self.folder = Path(folder)
+        meta = json.loads((self.folder / "meta.json").read_text())
+        self.names = tuple(meta["names"])
+        self.arrays = {n: np.load(self.folder / f"{n}.npy", mmap_mode="r") for n in self.names}
+        self.filled = np.load(self.folder / "filled.npy")
+
+    @staticmethod
+    def exists(folder: str | os.PathLike) -> bool:
+        return (Path(folder) / "meta.json").is_file()
+
+    @classmethod
+    @torch.no_grad()
+    def build(cls, folder: str | os.PathLike, compute, batches: Iterable[dict], n_rows: int,
+              dtype: str = "float16", total: int | None = None, progress: bool = True) -> FrozenFeatureCache:
+        """Run ``compute(batch) -> {name: (B, …) tensor}`` over ``batches`` (each with ``id``) and store it.
+
+        The arrays are filled in a hidden partial folder beside ``folder`` and renamed into place at the end
+        (:func:`bev2pr.utils.io.atomic_output_dir`: an interruption leaves nothing behind).
+        """
+        folder = Path(folder)
+        with atomic_output_dir(folder, "vpr feature cache", overwrite=True, flag="cache folder") as tmp:
+            arrays: dict[str, np.ndarray] = {}
+            filled = np.zeros(n_rows, bool)
+            for batch in tqdm(batches, total=total, desc="bev2pr: caching frozen features", unit="batch",
+                              disable=not progress):
+                out = compute(batch)
+                ids = batch["id"].cpu().numpy()
+                for name, t in out.items():
+                    if name not in arrays:
+                        arrays[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype,
+                                                                 shape=(n_rows, *t.shape[1:]))
+                    arrays[name][ids] = t.float().cpu().numpy().astype(dtype)
+                filled[ids] = True
+            for a in arrays.values():
+                a.flush()
+            del arrays
+            np.save(tmp / "filled.npy", filled)
+            write_text_atomic(tmp / "meta.json", json.dumps({"names": sorted(n.stem for n in tmp.glob("*.npy")
+                                                                             if n.stem != "filled"),
+                                                             "rows": int(filled.sum()), "version": CACHE_VERSION})
+                              + "\n")
+        return cls(folder)
+
+    def lookup(self, ids: Tensor, device=None, dtype=torch.float32) -> dict[str, Tensor]:
+        """The cached features of the index rows ``ids`` (any shape ``S``) as tensors ``(*S, …)``."""
+        flat = ids.reshape(-1).cpu().numpy()
+        if not self.filled[flat].all():
+            missing = flat[~self.filled[flat]]
+            raise KeyError(f"the feature cache {self.folder} lacks index rows {missing[:5].tolist()}: it was built "
+                           f"for other samples; delete it to rebuild")
+        return {n: torch.from_numpy(np.ascontiguousarray(a[flat])).to(device=device, dtype=dtype)
+                .reshape(*ids.shape, *a.shape[1:]) for n, a in self.arrays.items()}

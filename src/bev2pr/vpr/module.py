@@ -1,0 +1,300 @@
+"""``BEV2PRModule``: Stage II training of :class:`~bev2pr.vpr.BEV2PRNet` (paper §III-F, §IV-B).
+
+Loss ``α·L_F + β·L_V + γ·L_S`` (:class:`~bev2pr.vpr.loss.MultiHeadTripletLoss`, margin 0.5) over the
+triplets of a PML miner (default: the data's tuples), filtered by the VPR-NuScenes rules
+(:class:`~bev2pr.vpr.loss.TripletFilter`); Adam, lr 1e-5, weight decay 1e-3 (paper). Validation and test
+report ``RecallAtK`` (R@1/5/10, whole and easy / semi-hard / hard), built by the module from its
+DataModule's index and splits, so Lightning moves and syncs it with the module. NetVLAD's clusters are
+initialised from training features before the first epoch. With ``cache_dir`` the frozen parts'
+outputs are computed once (:class:`~bev2pr.vpr.cache.FrozenFeatureCache`) and every epoch runs only the
+trainable parts. ``predict_step`` returns descriptors with their sample tokens.
+
+The module receives tensors and the index from its DataModule (:class:`bev2pr.data.VPRDataModule`:
+batches of ``images``, cameras and ``ids``), never a devkit object.
+"""
+from __future__ import annotations
+
+import hashlib
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from pytorch_metric_learning import miners as pml_miners
+from torch import Tensor
+
+from bev2pr.bev.model import CameraToBEV
+from bev2pr.eval import RecallAtK, RetrievalGroundTruth
+from bev2pr.utils.config import init_args, plain
+from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
+from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
+from bev2pr.vpr.net import BEV2PRNet, Descriptors
+
+CAMERA_KEYS = ("intrinsics", "post_rot", "post_tran", "bev_from_camera")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is not what was asked for; the message says what it is and what would do."""
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
+    """The trained :class:`CameraToBEV` of a Stage I checkpoint and its hyper-parameters (``weights_only``)."""
+    from bev2pr.bev.module import BEVPretrainModule
+
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"Stage I checkpoint {p} does not exist; train one with `bev2pr bev fit` (its "
+                              f"checkpoints are in runs/<name>/version_<n>/checkpoints/)")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as err:  # unpickling, zip or weights_only errors all mean "not what we can read"
+        raise CheckpointError(f"{p} is not a readable torch checkpoint ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0] if str(err) else ''}); give a checkpoint of "
+                              f"`bev2pr bev fit`") from None
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise CheckpointError(f"{p} is not a Lightning checkpoint (no state_dict); give a Stage I checkpoint of "
+                              f"`bev2pr bev fit`")
+    keys = list(ckpt["state_dict"])
+    if not any(k.startswith("model.trunk.") for k in keys):
+        what = "a Stage II (bev2pr vpr) checkpoint" if any(k.startswith("net.") for k in keys) else "not Stage I"
+        raise CheckpointError(f"{p} is {what}; stage1_checkpoint needs a checkpoint of `bev2pr bev fit`")
+    hparams = dict(ckpt.get("hyper_parameters", {}))
+    module = BEVPretrainModule(**{k: v for k, v in hparams.items() if k != "pictures"}, pictures=0)
+    module.load_state_dict(ckpt["state_dict"])
+    return module.model, hparams
+
+
+def stage1_from_hparams(hparams: dict) -> CameraToBEV:
+    """An untrained :class:`CameraToBEV` shaped like a Stage I checkpoint's (its weights come from ours)."""
+    from bev2pr.bev.module import BEVPretrainModule
+
+    return BEVPretrainModule(**{k: v for k, v in hparams.items() if k != "pictures"}, pictures=0).model
+
+
+class BEV2PRModule(L.LightningModule):
+    """Stage II (module doc).
+
+    Args:
+        stage1_checkpoint: a checkpoint of ``bev2pr bev fit`` (needed for the structural stream and the
+            shared bottom; ``None`` only for a plain single-stream network).
+        aggregator: the visual stream's aggregator, by registry name (plugins included).
+        aggregator_kwargs: its options, e.g. ``{s1: 2, s2: 2}`` for Conv-AP.
+        descriptor_dim: length of the fused descriptor (paper: 640).
+        structural_dim: length of the structural descriptor (the visual one gets the rest).
+        structural: use the structural stream (paper Tables 3–4 "w" / ②④).
+        share_bottom: the visual stream sits on Stage I's frozen bottom (Table 4 ②④).
+        visual_weights: weights of the trunk parts the visual stream owns (``none``, ``imagenet``, a file).
+        visual_head: keep ``conv_head`` (1280 channels) in the visual stream.
+        train_visual_bottom: without sharing, train the visual trunk's bottom too.
+        bev_tap: the Stage I features the structural stream refines (``bottleneck`` or ``splat``).
+        normalize_fused: L2-normalise the fused descriptor (see :mod:`bev2pr.vpr.net`).
+        margin: triplet margin (paper: 0.5).
+        alpha: weight of the fused head's loss. beta: of the visual head's. gamma: of the structural head's.
+        reducer: ``mean`` (over all triplets, the paper's average) or ``nonzero`` (over active triplets).
+        miner: ``tuple`` (the data's tuples) or the name of a pytorch-metric-learning miner
+            (``TripletMarginMiner``, ``BatchHardMiner``, ``MultiSimilarityMiner``…).
+        miner_kwargs: the miner's options, e.g. ``{margin: 0.2, type_of_triplets: semihard}``.
+        lr: Adam learning rate (paper: 1e-5).
+        weight_decay: Adam weight decay (paper: 1e-3).
+        k: the ranks of recall@k.
+        cache_dir: keep the frozen parts' outputs here and train from them (``None``: compute every step).
+        cache_dtype: how the cache stores them: ``float16`` (half the disk) or ``float32`` (exact).
+        netvlad_init_samples: training samples whose features initialise NetVLAD's clusters.
+        stage1_hparams: Stage I's hyper-parameters (filled in from the checkpoint; lets a Stage II
+            checkpoint load without the Stage I file).
+    """
+
+    def __init__(self, stage1_checkpoint: str | None = None, aggregator: str = "convap",
+                 aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
+                 structural: bool = True, share_bottom: bool = True, visual_weights: str = "none",
+                 visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
+                 normalize_fused: bool = True, margin: float = 0.5, alpha: float = 1.0, beta: float = 1.0,
+                 gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple", miner_kwargs: dict | None = None,
+                 lr: float = 1e-5, weight_decay: float = 1e-3, k: Sequence[int] = (1, 5, 10),
+                 cache_dir: str | None = None, cache_dtype: str = "float16", netvlad_init_samples: int = 500,
+                 stage1_hparams: dict | None = None) -> None:
+        super().__init__()
+        # The frozen parts stay in eval mode by design (batch-norm statistics never move).
+        warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode at the start of training")
+        if cache_dtype not in ("float16", "float32"):
+            raise ValueError(f"cache_dtype must be float16 or float32, got {cache_dtype!r}")
+        stage1 = None
+        if structural or share_bottom:
+            if stage1_hparams is not None:  # restoring a Stage II checkpoint: our state_dict holds the weights
+                stage1 = stage1_from_hparams(stage1_hparams)
+            elif stage1_checkpoint is None:
+                raise CheckpointError("structural=True or share_bottom=True needs stage1_checkpoint (a checkpoint "
+                                      "of `bev2pr bev fit`); for a single-stream baseline set both to false")
+            else:
+                stage1, stage1_hparams = load_stage1(stage1_checkpoint)
+        args = locals()
+        self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
+        self.net = BEV2PRNet(stage1, aggregator, aggregator_kwargs, descriptor_dim, structural_dim, structural,
+                             share_bottom, visual_weights, visual_head, train_visual_bottom, bev_tap, normalize_fused)
+        self.loss = MultiHeadTripletLoss(margin, (alpha, beta, gamma), reducer)
+        self.miner = self._make_miner(miner, miner_kwargs or {})
+        self.register_buffer("clusters_initialised", torch.zeros((), dtype=torch.bool))
+        self.cache: FrozenFeatureCache | None = None
+        self.triplet_filter: TripletFilter | None = None
+
+    @staticmethod
+    def _make_miner(name: str, kwargs: dict):
+        if name == "tuple":
+            return TupleMiner(**kwargs)
+        cls = getattr(pml_miners, name, None)
+        if not (isinstance(cls, type) and issubclass(cls, pml_miners.BaseMiner)):
+            valid = sorted(n for n in dir(pml_miners) if n.endswith("Miner") and n != "BaseMiner")
+            raise ValueError(f"miner {name!r} is not a pytorch-metric-learning miner; valid: tuple, {', '.join(valid)}")
+        return cls(**kwargs)
+
+    # --- set-up from the DataModule --------------------------------------------------------------------
+    def setup(self, stage: str) -> None:
+        dm = self._trainer.datamodule if self._trainer is not None else None
+        if dm is None or not hasattr(dm, "index"):
+            raise ValueError("BEV2PRModule needs its DataModule (bev2pr.data.VPRDataModule) to know the index: "
+                             "call Trainer.fit/validate/test(module, datamodule=dm)")
+        if dm.index is None:
+            dm.setup(stage)
+        splits = getattr(dm, "splits", np.asarray(dm.index["split"]))
+        self.triplet_filter = TripletFilter(dm.index.positives, dm.index.scene_ids()).to(self.device)
+        gt_val = RetrievalGroundTruth.from_index(dm.index, split=splits)
+        self.val_recall = RecallAtK(gt_val, k=self.hparams.k)
+        self.test_recall = RecallAtK(RetrievalGroundTruth.from_index(dm.index, split=splits), k=self.hparams.k)
+
+    def on_fit_start(self) -> None:
+        self._prepare_cache()
+        self._init_clusters()
+
+    def on_validation_start(self) -> None:
+        self._prepare_cache()
+
+    def on_test_start(self) -> None:
+        self._prepare_cache()
+
+    def _prepare_cache(self) -> None:
+        if self.hparams.cache_dir is None or self.cache is not None:
+            return
+        dm = self.trainer.datamodule
+        frozen = torch.nn.ModuleList([m for m in (self.net.stage1, self.net.own_bottom) if m is not None])
+        key = cache_key({"frozen": tensors_sha256(frozen), "data": dm.content_key(), "tap": self.net.bev_tap,
+                         "share": self.net.share_bottom, "structural": self.net.structural,
+                         "dtype": self.hparams.cache_dtype, "version": CACHE_VERSION})
+        folder = Path(self.hparams.cache_dir) / f"frozen-{key}"
+        if self.trainer.is_global_zero and not FrozenFeatureCache.exists(folder):
+            loader = dm.image_loader(np.arange(len(dm.index)))  # every row: predict may ask for any split
+            was_training = self.net.training
+            self.net.eval()
+
+            def compute(batch: dict) -> dict[str, Tensor]:
+                batch = self.transfer_batch_to_device(batch, self.device, 0)
+                return self.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS))
+
+            FrozenFeatureCache.build(folder, compute, loader, len(dm.index), dtype=self.hparams.cache_dtype,
+                                     total=len(loader),
+                                     progress=self.trainer.progress_bar_callback is not None)
+            self.net.train(was_training)
+        self.trainer.strategy.barrier("bev2pr-feature-cache")
+        self.cache = FrozenFeatureCache(folder)
+
+    @torch.no_grad()
+    def _init_clusters(self) -> None:
+        agg = self.net.aggregator
+        if not hasattr(agg, "init_clusters") or bool(self.clusters_initialised):
+            return
+        dm = self.trainer.datamodule
+        rows = dm.rows("train")
+        rng = np.random.default_rng(0)
+        rows = rng.choice(rows, size=min(len(rows), self.hparams.netvlad_init_samples), replace=False)
+        maps = []
+        for batch in dm.image_loader(np.sort(rows)):
+            batch = self.transfer_batch_to_device(batch, self.device, 0)
+            fmap = self.net.visual_top(self._frozen(batch, single=True)["block11"])
+            maps.append((self.net.visual_head(fmap) if self.net.visual_head is not None else fmap).float())
+        agg.init_clusters(torch.cat(maps))
+        self.clusters_initialised.fill_(True)
+
+    # --- descriptors -----------------------------------------------------------------------------------
+    def _frozen(self, batch: dict, single: bool) -> dict[str, Tensor]:
+        ids = batch["id"] if single else batch["ids"]
+        if self.cache is not None:
+            return {k: v.reshape(-1, *v.shape[ids.ndim:]) for k, v in self.cache.lookup(ids, self.device).items()}
+        if "image" not in batch and "images" not in batch:
+            raise ValueError("the batch holds no images (load_images=False) and the module has no cache_dir")
+        images = batch["image"] if single else batch["images"].flatten(0, 1)
+        cams = [batch[k] if single else batch[k].flatten(0, 1) for k in CAMERA_KEYS] if self.net.structural else []
+        return self.net.frozen(images, *cams)
+
+    def forward(self, batch: dict) -> Descriptors:
+        """Descriptors of a validation/test/predict batch (``image`` or cached ``id`` and the cameras)."""
+        return self.net.from_frozen(self._frozen(batch, single=True))
+
+    # --- steps -----------------------------------------------------------------------------------------
+    def losses(self, batch: dict) -> dict[str, Tensor]:
+        """The loss of a training batch and its parts: ``loss``, ``fused``, ``visual`` (, ``structural``),
+        ``active`` (triplets with a positive hinge) and ``triplets`` (after the index's rules)."""
+        ids = batch["ids"]
+        B, T = ids.shape
+        desc = self.net.from_frozen(self._frozen(batch, single=False))
+        P = self.trainer.datamodule.n_positives if self._trainer is not None else 1
+        labels = tuple_labels(B, T, P, device=ids.device)
+        if isinstance(self.miner, TupleMiner):
+            self.miner.tuple_size, self.miner.n_positives = T, P
+        triplets = self.triplet_filter(mine(self.miner, desc.fused.detach(), labels), ids.reshape(-1))
+        out = self.loss(list(desc), labels, triplets)
+        out["triplets"] = torch.tensor(len(triplets[0]), device=ids.device)
+        return out
+
+    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        out = self.losses(batch)
+        B = len(batch["ids"])
+        log = {"train/loss": out["loss"], "train/loss_fused": out["fused"], "train/loss_visual": out["visual"],
+               "train/triplets": out["triplets"].float(), "train/active_triplets": out["active"].float()}
+        if "structural" in out:
+            log.update({"train/loss_structural": out["structural"], "train/w_v": self.net.w_v.detach(),
+                        "train/w_s": self.net.w_s.detach()})
+        self.log_dict(log, batch_size=B)
+        self.log("loss", out["loss"], prog_bar=True, logger=False, batch_size=B)
+        return out["loss"]
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self.val_recall.update(self(batch).fused.float(), batch["id"])
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self.test_recall.update(self(batch).fused.float(), batch["id"])
+
+    def _log_recall(self, metric: RecallAtK, prefix: str) -> None:
+        try:
+            res = metric.compute()
+        except ValueError as err:
+            limit = getattr(self.trainer, f"limit_{'val' if prefix == 'val' else 'test'}_batches", 1.0)
+            if limit == 1.0:
+                raise
+            raise ValueError(f"{err}; {prefix} ran on part of its split (limit_{prefix}_batches={limit}): "
+                             f"let it see the whole split") from None
+        self.log_dict({f"{prefix}/{k}": v.float() for k, v in res.items() if not torch.isnan(v)})
+        self.log(f"{prefix}/R@1", res["recall@1"].float(), prog_bar=True, logger=False)
+        metric.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_recall(self.val_recall, "val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_recall(self.test_recall, "test")
+
+    def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
+        """``{"token": [str], "id": (B,), "descriptor": (B, descriptor_dim)}``."""
+        return {"token": list(batch["token"]), "id": batch["id"], "descriptor": self(batch).fused.float()}
+
+    def configure_optimizers(self):
+        params = [p for p in self.parameters() if p.requires_grad]
+        return torch.optim.Adam(params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)

@@ -1,0 +1,184 @@
+"""``BEV2PRNet``: the two-stream place-recognition network of BEV²PR (paper §III-C to §III-E, Fig. 2).
+
+::
+
+    image ─ shared bottom (blocks 1–11, frozen, from Stage I) ─┬─ visual: copy of blocks 12–16 (trainable)
+                                                               │          [+ conv_head] ─ aggregator ─ f_v (L2)
+                                                               └─ structural: frozen Stage I (its blocks 12–16,
+                                                                  depth/context, lift, splat, encoder down path)
+                                                                  ─ FeatureRefinement ─ GeM ─ f_s (L2)
+    f = concat(w_v · f_v, w_s · f_s)        (two learnable scalars; L2-normalised by default)
+
+The frozen parts run under ``no_grad`` and stay in eval mode whatever ``train()`` says, so batch-norm
+statistics never move. :meth:`BEV2PRNet.frozen` computes everything frozen (what a feature cache holds)
+and :meth:`BEV2PRNet.from_frozen` the trainable rest.
+
+Fusion and normalisation: the paper concatenates ``w_v·f_v`` and ``w_s·f_s`` and says nothing of a final
+normalisation. Without one, growing both scalars inflates every distance and beats the triplet margin for
+free; so ``f`` is L2-normalised by default (only the ratio ``w_v / w_s`` matters), and
+``normalize_fused=False`` gives the literal reading.
+
+Ablations (paper Table 4), by ``structural`` and ``share_bottom``:
+① neither: a plain single-stream network on its own trunk (``visual_weights``);
+② ``share_bottom`` only: the visual stream on Stage I's bottom, no structural stream;
+③ ``structural`` only — read as *no sharing*: the structural stream keeps the whole frozen Stage I
+  model, trunk included, and the visual stream runs its own trunk (one more bottom at inference);
+④ both: BEV²PR.
+"""
+from __future__ import annotations
+
+import copy
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from bev2pr.aggregators import GeM, create_aggregator
+from bev2pr.backbone import HEAD_CHANNELS, TOP_CHANNELS, EfficientNetTrunk, normalize_images
+from bev2pr.bev.model import CameraToBEV
+from bev2pr.vpr.refinement import MOBILESAL_STAGES, FeatureRefinement
+
+#: Stride of the refinement's first four stages for each Stage I tap (see :class:`FeatureRefinement`).
+REFINEMENT_STRIDES = {"splat": (2, 2, 2, 2), "bottleneck": (1, 1, 2, 1)}
+
+
+class Descriptors(NamedTuple):
+    """The three descriptors of a batch: ``fused`` ``(B, D)`` (the place descriptor), ``visual``
+    ``(B, D_v)`` and ``structural`` ``(B, D_s)`` (``None`` without the structural stream), rows L2-normalised
+    (``fused`` unless ``normalize_fused=False``)."""
+
+    fused: Tensor
+    visual: Tensor
+    structural: Tensor | None
+
+
+def _freeze(module: nn.Module) -> nn.Module:
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module.eval()
+
+
+class BEV2PRNet(nn.Module):
+    """The BEV²PR network (module doc).
+
+    Args:
+        stage1: the trained Stage I model (frozen here); needed for ``structural`` or ``share_bottom``.
+        aggregator: registry name of the visual stream's aggregator (plugins included).
+        aggregator_kwargs: its options (``bev2pr.aggregators.PAPER_640[name]`` for the paper's).
+        descriptor_dim: length of the fused descriptor (paper: 640 for every method).
+        structural_dim: length of ``f_s``; the visual stream gives ``descriptor_dim − structural_dim``
+            (all of it without the structural stream).
+        structural: run the structural stream.
+        share_bottom: the visual stream sits on Stage I's frozen bottom; otherwise on its own trunk.
+        visual_weights: weights of the trunk the visual stream owns (``none``, ``imagenet`` or a file): its
+            whole trunk without sharing, else only ``conv_head`` when ``visual_head``.
+        visual_head: keep ``conv_head`` (1280 channels) in the visual stream.
+        train_visual_bottom: without sharing, also train the visual trunk's bottom (frozen by default).
+        bev_tap: the Stage I features the structural stream refines: ``bottleneck`` or ``splat``
+            (:meth:`bev2pr.bev.CameraToBEV.bev_features`).
+        normalize_fused: L2-normalise ``f`` (module doc).
+    """
+
+    def __init__(self, stage1: CameraToBEV | None = None, aggregator: str = "convap",
+                 aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
+                 structural: bool = True, share_bottom: bool = True, visual_weights: str = "none",
+                 visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
+                 normalize_fused: bool = True) -> None:
+        super().__init__()
+        if (structural or share_bottom) and stage1 is None:
+            raise ValueError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
+                             "plain single-stream network use structural=False, share_bottom=False")
+        if bev_tap not in REFINEMENT_STRIDES:
+            raise ValueError(f"bev_tap must be one of {', '.join(REFINEMENT_STRIDES)}, got {bev_tap!r}")
+        if structural and not 0 < structural_dim < descriptor_dim:
+            raise ValueError(f"structural_dim must lie in (0, descriptor_dim={descriptor_dim}), got {structural_dim}")
+        self.structural, self.share_bottom, self.bev_tap = structural, share_bottom, bev_tap
+        self.normalize_fused = normalize_fused
+        self.stage1 = _freeze(stage1) if stage1 is not None else None
+        own = None if share_bottom and not visual_head else EfficientNetTrunk(visual_weights, with_head=visual_head)
+        if share_bottom:
+            self.own_bottom = None
+            self.visual_top = copy.deepcopy(stage1.trunk.top)  # trainable copy of blocks 12–16
+            for p in self.visual_top.parameters():
+                p.requires_grad_(True)
+        else:
+            self.own_bottom = own.bottom if train_visual_bottom else _freeze(own.bottom)
+            self.visual_top = own.top
+            self.register_buffer("mean", own.mean.clone(), persistent=False)
+            self.register_buffer("std", own.std.clone(), persistent=False)
+        self.visual_head = own.head if visual_head else None
+        self.train_visual_bottom = train_visual_bottom
+        visual_dim = descriptor_dim - structural_dim if structural else descriptor_dim
+        self.aggregator = create_aggregator(aggregator, HEAD_CHANNELS if visual_head else TOP_CHANNELS,
+                                            out_dim=visual_dim, **(aggregator_kwargs or {}))
+        if structural:
+            tap_channels = (stage1.encoder.bottleneck_channels if bev_tap == "bottleneck"
+                            else stage1.image_head.context)
+            stages = [(t, c, n, s) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], REFINEMENT_STRIDES[bev_tap])]
+            self.refinement = FeatureRefinement(tap_channels, structural_dim, last_stride=1, stages=stages)
+            self.structural_pool = GeM(structural_dim)
+            self.w_v = nn.Parameter(torch.ones(()))
+            self.w_s = nn.Parameter(torch.ones(()))
+        self.descriptor_dim, self.visual_dim = descriptor_dim, visual_dim
+        self.structural_dim = structural_dim if structural else 0
+
+    # --- frozen / trainable parts ----------------------------------------------------------------------
+    def train(self, mode: bool = True) -> BEV2PRNet:
+        super().train(mode)
+        if self.stage1 is not None:
+            self.stage1.eval()  # frozen: batch-norm statistics never move
+        if self.own_bottom is not None and not self.train_visual_bottom:
+            self.own_bottom.eval()
+        return self
+
+    def _visual_bottom(self, image: Tensor) -> Tensor:
+        if self.share_bottom:
+            trunk = self.stage1.trunk
+            return trunk.bottom(trunk.normalize(image))
+        return self.own_bottom(normalize_images(image, self.mean, self.std, self.own_bottom[0].weight))
+
+    def frozen(self, image: Tensor, intrinsics: Tensor | None = None, post_rot: Tensor | None = None,
+               post_tran: Tensor | None = None, bev_from_camera: Tensor | None = None) -> dict[str, Tensor]:
+        """What the frozen parts compute for ``(B, 3, H, W)`` uint8 images and their cameras:
+        ``block11`` (the visual stream's input, ``(B, 112, H/16, W/16)``) and, with the structural stream,
+        ``bev`` (its input, see ``bev_tap``). A feature cache stores exactly these."""
+        out: dict[str, Tensor] = {}
+        with torch.no_grad():
+            if self.own_bottom is None or not self.train_visual_bottom:
+                out["block11"] = self._visual_bottom(image)
+            if self.structural:
+                if any(c is None for c in (intrinsics, post_rot, post_tran, bev_from_camera)):
+                    raise ValueError("the structural stream needs the cameras: intrinsics, post_rot, post_tran, "
+                                     "bev_from_camera")
+                trunk = self.stage1.trunk
+                f11 = out["block11"] if self.share_bottom else trunk.bottom(trunk.normalize(image))
+                out["bev"] = self.stage1.bev_features(f11, intrinsics, post_rot, post_tran, bev_from_camera,
+                                                      tap=self.bev_tap)
+        if "block11" not in out:  # the visual bottom trains: outside no_grad
+            out["block11"] = self._visual_bottom(image)
+        return out
+
+    def from_frozen(self, frozen: dict[str, Tensor]) -> Descriptors:
+        """The trainable parts: descriptors from :meth:`frozen`'s output."""
+        fmap = self.visual_top(frozen["block11"])
+        if self.visual_head is not None:
+            fmap = self.visual_head(fmap)
+        f_v = self.aggregator(fmap)
+        if not self.structural:
+            return Descriptors(f_v, f_v, None)
+        f_s = self.structural_pool(self.refinement(frozen["bev"].to(fmap.dtype)))
+        fused = torch.cat([self.w_v * f_v, self.w_s * f_s], dim=1)
+        if self.normalize_fused:
+            fused = F.normalize(fused, dim=1)
+        return Descriptors(fused, f_v, f_s)
+
+    def forward(self, image: Tensor, intrinsics: Tensor | None = None, post_rot: Tensor | None = None,
+                post_tran: Tensor | None = None, bev_from_camera: Tensor | None = None) -> Descriptors:
+        """``(B, 3, H, W)`` uint8 images (and, for the structural stream, their cameras as in
+        :class:`bev2pr.bev.CameraToBEV`) → :class:`Descriptors`."""
+        return self.from_frozen(self.frozen(image, intrinsics, post_rot, post_tran, bev_from_camera))
+
+    def embed(self, *args, **kwargs) -> Tensor:
+        """The place descriptor ``f`` ``(B, descriptor_dim)``."""
+        return self(*args, **kwargs).fused

@@ -1,0 +1,337 @@
+"""Stage II: split faithfulness, frozen parts, the loss by hand, the miner's rules, the cache, CLI, DDP."""
+import subprocess
+import sys
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from bev2pr.aggregators import GeM
+from bev2pr.bev import BEVPretrainModule
+from bev2pr.cli import main as cli_main
+from bev2pr.data import RasterConfig, ResizeCrop, VPRDataModule
+from bev2pr.vpr import BEV2PRModule, BEV2PRNet, MultiHeadTripletLoss, TripletFilter, TupleMiner, tuple_labels
+from bev2pr.vpr.loss import mine
+from test_bev_model import TINY_MODEL, _timm_name
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE = (176, 64)
+TINY_VPR = dict(aggregator="convap", aggregator_kwargs={"s1": 1, "s2": 2}, descriptor_dim=48, structural_dim=16)
+
+
+@pytest.fixture(scope="module")
+def vpr_data(tiny_root, tmp_path_factory):
+    dm = VPRDataModule(str(tiny_root), index_dir=str(tmp_path_factory.mktemp("vpr") / "index"),
+                       transform=ResizeCrop(SIZE), batch_size=2, n_negatives=3, num_workers=0, pin_memory=False,
+                       val_fraction=0.0)
+    dm.setup("fit")
+    return dm
+
+
+@pytest.fixture(scope="module")
+def stage1_ckpt(vpr_data, tmp_path_factory):
+    """A (randomly initialised) tiny Stage I checkpoint in Lightning's format."""
+    torch.manual_seed(0)
+    module = BEVPretrainModule(RasterConfig().grid(vpr_data.index.config.ahead_m), **TINY_MODEL, pictures=0)
+    path = tmp_path_factory.mktemp("stage1") / "stage1.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    return path
+
+
+def _trainer(tmp_path, **kw):
+    return L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                     default_root_dir=tmp_path, num_sanity_val_steps=0, **kw)
+
+
+def _eval_batch(dm, n=2):
+    return torch.utils.data.default_collate([dm.test_set[k] for k in range(n)])
+
+
+# --- the network ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("visual_head", [False, True])
+def test_split_faithfulness(stage1_ckpt, visual_head):
+    """shared bottom → visual copy of blocks 12–16 (→ conv_head) = the unsplit timm model, same weights."""
+    import timm
+
+    from bev2pr.vpr.module import load_stage1
+
+    stage1, _ = load_stage1(str(stage1_ckpt))
+    net = BEV2PRNet(stage1, visual_head=visual_head, structural=False, **TINY_VPR).eval()
+    trunk = stage1.trunk
+    state = {_timm_name(f"bottom.{k}"): v for k, v in trunk.bottom.state_dict().items()}
+    state |= {_timm_name(f"top.{k}"): v for k, v in net.visual_top.state_dict().items()}
+    full = timm.create_model("efficientnet_b0", pretrained=False).eval()
+    if visual_head:
+        state |= {_timm_name(f"head.{k}"): v for k, v in net.visual_head.state_dict().items()}
+    missing = full.load_state_dict(state, strict=False).missing_keys
+    assert all(k.startswith(("classifier", "conv_head", "bn2")) for k in missing)
+    x = torch.randint(0, 256, (2, 3, 64, 176), dtype=torch.uint8)
+    ref_in = (x / 255.0 - torch.tensor(full.pretrained_cfg["mean"]).view(1, 3, 1, 1)) / \
+        torch.tensor(full.pretrained_cfg["std"]).view(1, 3, 1, 1)
+    with torch.no_grad():
+        ours = net.visual_top(net.frozen(x)["block11"])
+        if visual_head:
+            ours = net.visual_head(ours)
+            ref = full.forward_features(ref_in)
+        else:
+            ref = full.forward_intermediates(ref_in, indices=[4], intermediates_only=True)[0]
+    assert ours.shape == ref.shape
+    assert torch.allclose(ours, ref, atol=1e-5)
+
+
+def test_descriptors_and_ablations(stage1_ckpt, vpr_data):
+    from bev2pr.vpr.module import load_stage1
+
+    stage1, _ = load_stage1(str(stage1_ckpt))
+    b = _eval_batch(vpr_data, 3)
+    cams = [b[k] for k in ("intrinsics", "post_rot", "post_tran", "bev_from_camera")]
+    for structural, share in [(True, True), (False, True), (True, False), (False, False)]:
+        net = BEV2PRNet(stage1 if structural or share else None, structural=structural, share_bottom=share,
+                        **TINY_VPR).eval()
+        with torch.no_grad():
+            out = net(b["image"], *cams)
+        assert out.fused.shape == (3, 48)
+        assert torch.allclose(out.fused.norm(dim=1), torch.ones(3), atol=1e-5)
+        assert out.visual.shape == (3, 32 if structural else 48)
+        assert (out.structural is not None) == structural
+        if structural:
+            assert out.structural.shape == (3, 16)
+            w = torch.cat([net.w_v * out.visual, net.w_s * out.structural], 1)
+            assert torch.allclose(out.fused, torch.nn.functional.normalize(w, dim=1), atol=1e-6)
+        assert torch.equal(net.embed(b["image"], *cams), out.fused)
+    with pytest.raises(ValueError, match="need a Stage I model"):
+        BEV2PRNet(None, structural=True)
+
+
+def test_gem_closed_form():
+    """GeM = (mean clamp(x)^p)^(1/p), L2: values and gradients (x and the learnable p) against pow."""
+    gem = GeM(4, p=2.7)
+    x = (torch.rand(2, 4, 5, 7, dtype=torch.float64) * 3 - 0.5).requires_grad_(True)
+    gem.double()
+    w = torch.randn(2, 4, dtype=torch.float64)
+    (gem(x) * w).sum().backward()
+    x2 = x.detach().clone().requires_grad_(True)
+    p2 = torch.tensor(2.7, dtype=torch.float64, requires_grad=True)
+    ref = torch.nn.functional.normalize(x2.clamp(min=gem.eps).pow(p2).mean((2, 3)).pow(1 / p2), dim=1)
+    (ref * w).sum().backward()
+    assert torch.allclose(gem(x), ref, rtol=1e-10)
+    assert torch.allclose(x.grad, x2.grad, rtol=1e-6, atol=1e-9)
+    assert torch.allclose(gem.p.grad, p2.grad, rtol=1e-6)
+
+
+# --- the loss and the miner ----------------------------------------------------------------------------------
+
+def test_loss_equals_a_hand_computation():
+    torch.manual_seed(0)
+    T, P = 5, 1
+    heads = [torch.randn(2 * T, d) for d in (6, 4, 3)]
+    labels = tuple_labels(2, T, P)
+    triplets = TupleMiner(T, P)(heads[0], labels)
+    loss = MultiHeadTripletLoss(margin=0.5, weights=(1.0, 0.5, 2.0))(heads, labels, triplets)
+    total = 0.0
+    for emb, w in zip(heads, (1.0, 0.5, 2.0)):
+        hinges = []
+        for t in range(2):
+            q, p = emb[t * T], emb[t * T + 1]
+            for j in range(2, T):
+                n = emb[t * T + j]
+                hinges.append(max(0.0, float((q - p).norm() - (q - n).norm()) + 0.5))
+        total += w * sum(hinges) / len(hinges)  # the paper's mean over every (q, p, n) of a tuple
+    assert len(triplets[0]) == 2 * (T - 2)
+    assert loss["loss"].item() == pytest.approx(total, rel=1e-5)
+    f = heads[0]
+    active = sum(float((f[a] - f[p]).norm() - (f[a] - f[n]).norm()) + 0.5 > 0 for a, p, n in zip(*triplets))
+    assert int(loss["active"]) == active
+
+
+@pytest.mark.parametrize("miner", ["tuple", "TripletMarginMiner", "BatchHardMiner", "MultiSimilarityMiner"])
+def test_miner_never_uses_a_positive_or_own_scene_as_negative(miner):
+    # Rows 0–9 in scenes 0..; tuple 1: q=0, p=1, negatives 2 (a positive of 0), 3 (0's own scene), 4.
+    # Tuple 2: q=5 (a positive of 0: across tuples it must not be 0's negative either), p=6, n 7, 8, 9.
+    scene = np.array([0, 1, 2, 0, 3, 4, 5, 6, 7, 8])
+    positives = np.array([[0, 1], [0, 2], [0, 5], [5, 6]])
+    rows = torch.tensor([0, 1, 2, 3, 4, 5, 6, 7, 8, 9])
+    flt = TripletFilter(positives, scene)
+    emb = torch.nn.functional.normalize(torch.randn(10, 8, generator=torch.Generator().manual_seed(1)), dim=1)
+    labels = tuple_labels(2, 5, 1)
+    kwargs = {"TripletMarginMiner": {"margin": 10.0, "type_of_triplets": "all"}}.get(miner, {})
+    m = BEV2PRModule._make_miner(miner, kwargs)
+    if isinstance(m, TupleMiner):
+        m.tuple_size, m.n_positives = 5, 1
+    a, p, n = flt(mine(m, emb, labels), rows)
+    pos = {tuple(x) for x in positives.tolist()} | {tuple(x[::-1]) for x in positives.tolist()}
+    for ai, pi, ni in zip(rows[a].tolist(), rows[p].tolist(), rows[n].tolist()):
+        assert (ai, pi) in pos
+        assert (ai, ni) not in pos and scene[ni] != scene[ai] and scene[pi] != scene[ai]
+    if miner in ("tuple", "TripletMarginMiner"):
+        kept = set(zip(rows[a].tolist(), rows[n].tolist()))
+        assert (0, 4) in kept and (0, 2) not in kept and (0, 3) not in kept and (0, 5) not in kept
+
+
+def test_unknown_miner_lists_the_valid_ones():
+    with pytest.raises(ValueError, match="miner 'Hardest' is not a pytorch-metric-learning miner; valid: tuple, "
+                                         ".*TripletMarginMiner"):
+        BEV2PRModule._make_miner("Hardest", {})
+
+
+# --- the LightningModule --------------------------------------------------------------------------------------
+
+def test_frozen_parts_do_not_move(stage1_ckpt, vpr_data, tmp_path):
+    torch.manual_seed(0)
+    module = BEV2PRModule(str(stage1_ckpt), lr=1e-2, **TINY_VPR)
+    before = {k: v.clone() for k, v in module.state_dict().items()}
+    _trainer(tmp_path, max_steps=1, limit_val_batches=0).fit(module, datamodule=vpr_data)
+    after = module.state_dict()
+    frozen = [k for k in before if k.startswith("net.stage1.")]
+    assert frozen and any("running_mean" in k for k in frozen)
+    assert all(torch.equal(before[k], after[k]) for k in frozen)
+    for part in ("net.w_v", "net.w_s", "net.aggregator.", "net.visual_top.", "net.refinement."):
+        keys = [k for k in before if k.startswith(part) and before[k].is_floating_point()]
+        assert any(not torch.equal(before[k], after[k]) for k in keys), part
+    assert not module.net.stage1.training and module.net.training
+
+
+def test_cache_gives_the_same_loss(stage1_ckpt, vpr_data, tmp_path):
+    torch.manual_seed(0)
+    plain = BEV2PRModule(str(stage1_ckpt), **TINY_VPR)
+    cached = BEV2PRModule(str(stage1_ckpt), cache_dir=str(tmp_path / "cache"), cache_dtype="float32", **TINY_VPR)
+    cached.load_state_dict(plain.state_dict())
+    losses = []
+    for m in (plain, cached):
+        trainer = _trainer(tmp_path, max_steps=1, limit_val_batches=0)
+        trainer.fit(m, datamodule=vpr_data)  # builds the cache (cached) and sets both up
+        m.eval()  # same batch-norm behaviour for the comparison
+        batch = next(iter(vpr_data.train_dataloader()))
+        with torch.no_grad():
+            losses.append(m.losses(batch)["loss"])
+    folders = list((tmp_path / "cache").iterdir())
+    assert len(folders) == 1 and folders[0].name.startswith("frozen-")
+    assert cached.cache is not None and plain.cache is None
+    # Both moved one identical step from identical weights on identical data.
+    assert losses[1].item() == pytest.approx(losses[0].item(), rel=1e-4)
+    # float16 storage: close, not exact; and a cache that lacks rows says so.
+    assert not list(tmp_path.glob("cache/.*"))  # no partial folder left
+
+
+def test_recall_on_validation(stage1_ckpt, vpr_data, tmp_path):
+    module = BEV2PRModule(str(stage1_ckpt), **TINY_VPR)
+    out = _trainer(tmp_path).validate(module, datamodule=vpr_data, verbose=False)[0]
+    assert 0 <= out["val/recall@1"] <= out["val/recall@5"] <= out["val/recall@10"] <= 100
+    subsets = [s for s in ("easy", "semi_hard", "hard") if f"val/{s}/recall@1" in out]
+    assert subsets, out.keys()
+    for s in subsets:
+        assert out[f"val/{s}/recall@1"] <= out[f"val/{s}/recall@5"]
+    assert out["val/queries"] == sum(out[f"val/{s}/queries"] for s in subsets)
+
+
+def test_netvlad_clusters_are_initialised(stage1_ckpt, vpr_data, tmp_path):
+    module = BEV2PRModule(str(stage1_ckpt), aggregator="netvlad", aggregator_kwargs={"num_clusters": 4, "local_dim": 8},
+                          descriptor_dim=48, structural_dim=16, netvlad_init_samples=6)
+    before = module.net.aggregator.centroids.detach().clone()
+    _trainer(tmp_path, max_steps=1, limit_val_batches=0).fit(module, datamodule=vpr_data)
+    assert bool(module.clusters_initialised) and not torch.equal(before, module.net.aggregator.centroids)
+
+
+# --- the CLI ---------------------------------------------------------------------------------------------------
+
+def _cli_args(tiny_root, vpr_data, stage1_ckpt, structural=True):
+    return ["--config", str(ROOT / "configs/synthetic/vpr_convap_bev.yaml"), f"--data.dataroot={tiny_root}",
+            f"--data.index_dir={vpr_data.index_dir}", f"--data.transform.size=[{SIZE[0]}, {SIZE[1]}]",
+            "--data.num_workers=0", "--data.batch_size=2", "--data.n_negatives=3", "--data.cache_dir=null",
+            "--data.val_fraction=0", "--data.load_images=true", "--model.cache_dir=null",
+            f"--model.stage1_checkpoint={stage1_ckpt}", "--model.descriptor_dim=48", "--model.structural_dim=16",
+            "--model.aggregator_kwargs={s1: 1, s2: 2}", f"--model.structural={str(structural).lower()}",
+            "--trainer.limit_train_batches=2", "--trainer.num_sanity_val_steps=0",
+            "--trainer.max_time=null", "--trainer.enable_model_summary=false", "--trainer.enable_progress_bar=false"]
+
+
+@pytest.mark.parametrize("structural", [True, False])
+def test_cli_fit_step(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch, structural):
+    monkeypatch.chdir(tmp_path)
+    cli_main(["vpr", "fit", *_cli_args(tiny_root, vpr_data, stage1_ckpt, structural), "--trainer.max_epochs=1"])
+    run = tmp_path / "runs" / "vpr_convap_bev" / "version_0"
+    ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert any(k.startswith("net.refinement.") for k in ckpt["state_dict"]) == structural
+    assert "val/recall@1" in str(ckpt["callbacks"])
+
+
+def test_cli_resume_reproduces_an_uninterrupted_run(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):
+    args = _cli_args(tiny_root, vpr_data, stage1_ckpt)
+    runs = {}
+    for name in ("whole", "resumed"):
+        folder = tmp_path / name
+        folder.mkdir()
+        monkeypatch.chdir(folder)
+        last = folder / "runs" / "vpr_convap_bev" / "version_0" / "checkpoints" / "last.ckpt"
+        if name == "whole":
+            cli_main(["vpr", "fit", *args, "--trainer.max_epochs=2"])
+        else:
+            cli_main(["vpr", "fit", *args, "--trainer.max_epochs=1"])
+            cli_main(["vpr", "fit", *args, "--trainer.max_epochs=2", f"--ckpt_path={last}"])
+        runs[name] = torch.load(last, weights_only=True)
+    a, b = runs["whole"], runs["resumed"]
+    assert a["epoch"] == b["epoch"] == 1
+    for k in a["state_dict"]:
+        assert torch.allclose(a["state_dict"][k].float(), b["state_dict"][k].float(), atol=1e-6), k
+    score = [next(v["best_model_score"] for k, v in r["callbacks"].items() if "'monitor': 'val/recall@1'" in k)
+             for r in (a, b)]
+    assert float(score[0]) == pytest.approx(float(score[1]))
+
+
+def test_cli_predict_writes_descriptors(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cli_main(["vpr", "predict", *_cli_args(tiny_root, vpr_data, stage1_ckpt), "--data.predict_split=train",
+              f"--prediction_writer.output_dir={tmp_path / 'pred'}"])
+    desc = np.load(tmp_path / "pred" / "descriptors.npy")
+    tokens = (tmp_path / "pred" / "tokens.csv").read_text().split("\n")[1:-1]
+    train = vpr_data.rows("train")
+    assert desc.shape == (len(train), 48) and desc.dtype == np.float32
+    assert tokens == [str(t) for t in vpr_data.index.tokens[train]]
+    assert np.allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+
+
+def test_every_vpr_config_parses(capsys):
+    configs = sorted((ROOT / "configs" / "vpr").glob("*.yaml")) + sorted((ROOT / "configs" / "synthetic").glob("vpr*"))
+    assert len(configs) >= 12 + 4 + 8
+    for cfg in configs:
+        if cfg.name.startswith("_"):
+            continue
+        with pytest.raises(SystemExit) as err:
+            cli_main(["vpr", "fit", "--config", str(cfg), "--print_config"])
+        assert err.value.code in (0, None), cfg
+        assert "aggregator:" in capsys.readouterr().out, cfg
+
+
+# --- DDP ---------------------------------------------------------------------------------------------------------
+
+def test_two_process_ddp_validation_equals_one_process(tiny_root, vpr_data, stage1_ckpt, tmp_path):
+    """RecallAtK under Lightning's DDP (gloo, two CPU processes) gathers every rank's descriptors."""
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        "import sys, json, torch, lightning as L\n"
+        "from bev2pr.data import ResizeCrop, VPRDataModule\n"
+        "from bev2pr.vpr import BEV2PRModule\n"
+        "root, index, ckpt, devices = sys.argv[1:5]\n"
+        "torch.manual_seed(0)\n"
+        f"dm = VPRDataModule(root, index_dir=index, transform=ResizeCrop({SIZE}), batch_size=2, eval_batch_size=3,\n"
+        "                   n_negatives=3, num_workers=0, pin_memory=False, val_fraction=0.0)\n"
+        f"m = BEV2PRModule(ckpt, **{TINY_VPR!r})\n"
+        "strategy = 'ddp' if int(devices) > 1 else 'auto'\n"
+        "t = L.Trainer(accelerator='cpu', devices=int(devices), strategy=strategy, logger=False,\n"
+        "              enable_progress_bar=False, enable_model_summary=False, enable_checkpointing=False)\n"
+        "out = t.validate(m, datamodule=dm, verbose=False)[0]\n"
+        "if t.is_global_zero: print('RESULT', json.dumps({k: float(v) for k, v in out.items()}))\n")
+    results = []
+    for devices in ("1", "2"):
+        run = subprocess.run([sys.executable, str(script), str(tiny_root), vpr_data.index_dir, str(stage1_ckpt),
+                              devices], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        assert run.returncode == 0, run.stderr[-3000:]
+        line = next(x for x in run.stdout.splitlines() if x.startswith("RESULT"))
+        import json
+        results.append(json.loads(line.split(" ", 1)[1]))
+    assert results[0].keys() == results[1].keys()
+    for k in results[0]:
+        assert results[1][k] == pytest.approx(results[0][k], abs=1e-4), k
