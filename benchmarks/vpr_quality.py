@@ -56,15 +56,33 @@ def thumbnails(dm: VPRDataModule, rows: np.ndarray) -> np.ndarray:
     return l2(np.stack(out))
 
 
+def pooled_bev(maps: np.ndarray) -> np.ndarray:
+    """``(3, 200, 200)`` BEV maps, area-downsampled to 3×10×10 and blurred, as one row."""
+    return np.stack([cv2.GaussianBlur(cv2.resize(c, (10, 10), interpolation=cv2.INTER_AREA), (3, 3), 0.8)
+                     for c in maps.astype(np.float32)]).ravel()
+
+
 def bev_rasters(bdm: BEVPretrainDataModule, rows: np.ndarray) -> np.ndarray:
-    """Ground-truth BEV rasters, area-downsampled to 3×10×10, blurred, L2."""
+    """Ground-truth BEV rasters, pooled (:func:`pooled_bev`), L2."""
     s = bdm.images.samples
+    return l2(np.stack([pooled_bev(bdm.val_set.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i]))
+                        for i in rows]))
+
+
+@torch.no_grad()
+def predicted_bev(stage1_path: str, bdm: BEVPretrainDataModule, rows: np.ndarray) -> np.ndarray:
+    """Stage I's predicted BEV probabilities, pooled like the ground truth, L2: the signal the frozen
+    structural stream starts from, before any Stage II training."""
+    from bev2pr.vpr.module import load_stage1
+
+    model, _ = load_stage1(stage1_path)
+    model.eval()
     out = []
     for i in rows:
-        gt = bdm.val_set.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i]).astype(np.float32)
-        small = np.stack([cv2.GaussianBlur(cv2.resize(c, (10, 10), interpolation=cv2.INTER_AREA), (3, 3), 0.8)
-                          for c in gt])
-        out.append(small.ravel())
+        item = bdm.images.item(int(i))
+        prob = model(item["image"][None], *(item[k][None] for k in ("intrinsics", "post_rot", "post_tran",
+                                                                     "bev_from_camera"))).sigmoid()[0]
+        out.append(pooled_bev(prob.numpy()))
     return l2(np.stack(out))
 
 
@@ -103,6 +121,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--variants", nargs="*", choices=["plain", "bev"], default=["plain", "bev"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if not Path(args.stage1).is_file():
@@ -118,12 +137,15 @@ def main() -> None:
                                 cache_dir=args.cache)
     bdm.setup("test")
     refs = {"floor: 32×18 grey thumbnail": recall_of(thumbnails(dm, rows), rows, gt),
+            "Stage I's predicted BEV 3×10×10": recall_of(predicted_bev(args.stage1, bdm, rows), rows, gt),
             "ceiling: ground-truth BEV 3×10×10": recall_of(bev_rasters(bdm, rows), rows, gt)}
 
     results: dict[str, list[dict[str, float]]] = {"Conv-AP without BEV": [], "Conv-AP with BEV (BEV²PR)": []}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:
             for name, structural in zip(results, (False, True)):
+                if ("bev" if structural else "plain") not in args.variants:
+                    continue
                 res, epochs, secs = train_and_test(args, structural, seed, Path(tmp))
                 results[name].append(res)
                 print(f"[seed {seed}] {name}: {epochs} epochs in {secs / 60:.1f} min; " + row("", res).strip(),
@@ -136,10 +158,14 @@ def main() -> None:
     for name, res in refs.items():
         print(row(name, res))
     for name, runs in results.items():
+        if not runs:
+            continue
         mean = {k: float(np.mean([r.get(k, np.nan) for r in runs])) for k, _ in COLUMNS}
         print(row(f"{name}, mean", mean))
         for seed, r in zip(args.seeds, runs):
             print(row(f"  seed {seed}", r))
+    if not all(results.values()):
+        return
     hard = [np.mean([r.get("hard/recall@1", np.nan) for r in runs]) for runs in results.values()]
     whole = [np.mean([r.get("recall@1", np.nan) for r in runs]) for runs in results.values()]
     print(f"\nhard R@1: {hard[1]:.1f} with BEV vs {hard[0]:.1f} without ({hard[1] - hard[0]:+.1f}; target ≥ +10); "
