@@ -1,7 +1,7 @@
 """Stage II quality on the default synthetic town: Conv-AP without and with BEV, against a floor and a ceiling.
 
     python benchmarks/vpr_quality.py --stage1 runs/bev_synthetic/version_0/checkpoints/last.ckpt
-        [--dataroot data/synth --index data/synth-index] [--minutes 4] [--seeds 0 1 2] [--lr 1e-4]
+        [--dataroot data/synth --index data/synth-index] [--minutes 4] [--seeds 0 1 2] [--lr 1e-4] [--new-lr 1e-3]
 
 Trains, for each seed, Conv-AP without BEV (the visual stream on the frozen Stage I bottom: Table 4 ②,
 since there are no ImageNet weights offline) and with BEV (BEV²PR), each for ``--minutes`` of CPU time from
@@ -92,7 +92,8 @@ def train_and_test(args, structural: bool, seed: int, workdir: Path) -> tuple[di
                        n_negatives=6, val_fraction=0.15, load_images=False, num_workers=0, pin_memory=False,
                        cache_dir=args.cache, seed=seed)
     module = BEV2PRModule(args.stage1, aggregator="convap", aggregator_kwargs={"s1": 2, "s2": 2},
-                          structural=structural, share_bottom=True, lr=args.lr, cache_dir=f"{args.cache}/vpr")
+                          structural=structural, share_bottom=True, lr=args.lr, new_lr=args.new_lr,
+                          feature_cache_dir=f"{args.cache}/vpr")
     ckpt = ModelCheckpoint(dirpath=workdir / f"{'bev' if structural else 'plain'}-{seed}", monitor="val/recall@1",
                            mode="max", save_top_k=1)
     trainer = L.Trainer(max_epochs=1000, max_time={"minutes": args.minutes}, logger=False, callbacks=[ckpt],
@@ -119,6 +120,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=4.0, help="training budget of each run")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--new-lr", type=float, default=1e-3, help="learning rate of the randomly initialised parts")
     ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--variants", nargs="*", choices=["plain", "bev"], default=["plain", "bev"])

@@ -952,7 +952,7 @@ def test_stage1_checkpoint_errors(tmp_path):
     ({"miner": "Hardest"}, r"miner 'Hardest' is not a pytorch-metric-learning miner; valid: tuple, .*BatchHardMiner"),
     ({"bev_tap": "neck"}, r"bev_tap must be one of splat, bottleneck, got 'neck'"),
     ({"structural_dim": 640}, r"structural_dim must lie in \(0, descriptor_dim=640\), got 640"),
-    ({"cache_dtype": "int8"}, r"cache_dtype must be float16 or float32, got 'int8'"),
+    ({"feature_cache_dtype": "int8"}, r"feature_cache_dtype must be float16 or float32, got 'int8'"),
     ({"reducer": "sum"}, r"reducer must be 'mean' or 'nonzero', got 'sum'"),
     ({"aggregator": "vlad"}, r"vlad"),
 ])

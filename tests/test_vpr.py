@@ -194,10 +194,24 @@ def test_frozen_parts_do_not_move(stage1_ckpt, vpr_data, tmp_path):
     assert not module.net.stage1.training and module.net.training
 
 
+def test_new_lr_groups_the_randomly_initialised_parts(stage1_ckpt):
+    module = BEV2PRModule(str(stage1_ckpt), lr=1e-5, new_lr=1e-3, **TINY_VPR)
+    groups = module.configure_optimizers().param_groups
+    assert [g["lr"] for g in groups] == [1e-5, 1e-3]
+    new = {id(p) for p in groups[1]["params"]}
+    for part in (module.net.aggregator, module.net.refinement, module.net.structural_pool):
+        assert all(id(p) in new for p in part.parameters())
+    assert id(module.net.w_s) in new and all(id(p) not in new for p in module.net.visual_top.parameters())
+    n_trainable = sum(1 for p in module.parameters() if p.requires_grad)
+    assert sum(len(g["params"]) for g in groups) == n_trainable
+    assert len(BEV2PRModule(str(stage1_ckpt), **TINY_VPR).configure_optimizers().param_groups) == 2
+
+
 def test_cache_gives_the_same_loss(stage1_ckpt, vpr_data, tmp_path):
     torch.manual_seed(0)
     plain = BEV2PRModule(str(stage1_ckpt), **TINY_VPR)
-    cached = BEV2PRModule(str(stage1_ckpt), cache_dir=str(tmp_path / "cache"), cache_dtype="float32", **TINY_VPR)
+    cached = BEV2PRModule(str(stage1_ckpt), feature_cache_dir=str(tmp_path / "cache"), feature_cache_dtype="float32",
+                          **TINY_VPR)
     cached.load_state_dict(plain.state_dict())
     losses = []
     for m in (plain, cached):
@@ -237,11 +251,15 @@ def test_netvlad_clusters_are_initialised(stage1_ckpt, vpr_data, tmp_path):
 
 # --- the CLI ---------------------------------------------------------------------------------------------------
 
-def _cli_args(tiny_root, vpr_data, stage1_ckpt, structural=True):
+def _cli_args(tiny_root, vpr_data, stage1_ckpt, structural=True, cache=None):
+    """The synthetic config on the tiny world; with ``cache``, both caches on, as the config has them."""
+    caches = ([f"--data.cache_dir={cache / 'images'}", f"--model.feature_cache_dir={cache / 'features'}",
+               "--data.load_images=false"] if cache else
+              ["--data.cache_dir=null", "--model.feature_cache_dir=null", "--data.load_images=true"])
     return ["--config", str(ROOT / "configs/synthetic/vpr_convap_bev.yaml"), f"--data.dataroot={tiny_root}",
             f"--data.index_dir={vpr_data.index_dir}", f"--data.transform.size=[{SIZE[0]}, {SIZE[1]}]",
-            "--data.num_workers=0", "--data.batch_size=2", "--data.n_negatives=3", "--data.cache_dir=null",
-            "--data.val_fraction=0", "--data.load_images=true", "--model.cache_dir=null",
+            "--data.num_workers=0", "--data.batch_size=2", "--data.n_negatives=3", *caches,
+            "--data.val_fraction=0",
             f"--model.stage1_checkpoint={stage1_ckpt}", "--model.descriptor_dim=48", "--model.structural_dim=16",
             "--model.aggregator_kwargs={s1: 1, s2: 2}", f"--model.structural={str(structural).lower()}",
             "--trainer.limit_train_batches=2", "--trainer.num_sanity_val_steps=0",
@@ -251,7 +269,9 @@ def _cli_args(tiny_root, vpr_data, stage1_ckpt, structural=True):
 @pytest.mark.parametrize("structural", [True, False])
 def test_cli_fit_step(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch, structural):
     monkeypatch.chdir(tmp_path)
-    cli_main(["vpr", "fit", *_cli_args(tiny_root, vpr_data, stage1_ckpt, structural), "--trainer.max_epochs=1"])
+    cli_main(["vpr", "fit", *_cli_args(tiny_root, vpr_data, stage1_ckpt, structural, cache=tmp_path / "cache"),
+              "--trainer.max_epochs=1", "--trainer.num_sanity_val_steps=1"])  # the config's sanity check too
+    assert len(list((tmp_path / "cache" / "features").glob("frozen-*"))) == 1
     run = tmp_path / "runs" / "vpr_convap_bev" / "version_0"
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
     assert any(k.startswith("net.refinement.") for k in ckpt["state_dict"]) == structural

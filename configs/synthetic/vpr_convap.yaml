@@ -3,7 +3,7 @@
 #   bev2pr vpr fit --config configs/synthetic/vpr_convap.yaml
 # Without ImageNet weights the baseline sits on the Stage I bottom (paper Table 4 ②): the same visual
 # stream as vpr_convap_bev.yaml, without the structural stream.
-# The frozen parts' outputs are cached once (model.cache_dir), so an epoch trains only the visual top,
+# The frozen parts' outputs are cached once (model.feature_cache_dir), so an epoch trains only the visual top,
 # and the aggregator. Numbers on this town say the pipeline works, not how
 # bev2pr does on real roads.
 seed_everything: 0
@@ -22,7 +22,8 @@ model:
   structural: false
   share_bottom: true
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
-  cache_dir: data/cache/vpr
+  new_lr: 1.0e-3                        # the randomly initialised parts
+  feature_cache_dir: data/cache/vpr
 data:
   dataroot: data/synth
   index_dir: data/synth-index

@@ -1,7 +1,7 @@
 # Stage II, Conv-AP with BEV (BEV²PR), on the default synthetic town, sized for a CPU (2 cores).
 #   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml          (Stage I first)
 #   bev2pr vpr fit --config configs/synthetic/vpr_convap_bev.yaml
-# The frozen parts' outputs are cached once (model.cache_dir), so an epoch trains only the visual top,
+# The frozen parts' outputs are cached once (model.feature_cache_dir), so an epoch trains only the visual top,
 # the aggregator, the refinement and the fusion. Numbers on this town say the pipeline works, not how
 # bev2pr does on real roads.
 seed_everything: 0
@@ -20,7 +20,8 @@ model:
   structural: true
   share_bottom: true
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
-  cache_dir: data/cache/vpr
+  new_lr: 1.0e-3                        # the randomly initialised parts
+  feature_cache_dir: data/cache/vpr
 data:
   dataroot: data/synth
   index_dir: data/synth-index

@@ -5,7 +5,7 @@ triplets of a PML miner (default: the data's tuples), filtered by the VPR-NuScen
 (:class:`~bev2pr.vpr.loss.TripletFilter`); Adam, lr 1e-5, weight decay 1e-3 (paper). Validation and test
 report ``RecallAtK`` (R@1/5/10, whole and easy / semi-hard / hard), built by the module from its
 DataModule's index and splits, so Lightning moves and syncs it with the module. NetVLAD's clusters are
-initialised from training features before the first epoch. With ``cache_dir`` the frozen parts'
+initialised from training features before the first epoch. With ``feature_cache_dir`` the frozen parts'
 outputs are computed once (:class:`~bev2pr.vpr.cache.FrozenFeatureCache`) and every epoch runs only the
 trainable parts. ``predict_step`` returns descriptors with their sample tokens.
 
@@ -14,7 +14,6 @@ batches of ``images``, cameras and ``ids``), never a devkit object.
 """
 from __future__ import annotations
 
-import hashlib
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,14 +36,6 @@ CAMERA_KEYS = ("intrinsics", "post_rot", "post_tran", "bev_from_camera")
 
 class CheckpointError(ValueError):
     """A checkpoint that is not what was asked for; the message says what it is and what would do."""
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
@@ -105,10 +96,12 @@ class BEV2PRModule(L.LightningModule):
             (``TripletMarginMiner``, ``BatchHardMiner``, ``MultiSimilarityMiner``…).
         miner_kwargs: the miner's options, e.g. ``{margin: 0.2, type_of_triplets: semihard}``.
         lr: Adam learning rate (paper: 1e-5).
+        new_lr: learning rate of the parts that start from random weights — the aggregator, the refinement,
+            the structural GeM and the fusion scalars (``None``: ``lr`` for everything, the paper's setting).
         weight_decay: Adam weight decay (paper: 1e-3).
         k: the ranks of recall@k.
-        cache_dir: keep the frozen parts' outputs here and train from them (``None``: compute every step).
-        cache_dtype: how the cache stores them: ``float16`` (half the disk) or ``float32`` (exact).
+        feature_cache_dir: keep the frozen parts' outputs here and train from them (``None``: compute every step).
+        feature_cache_dtype: how the cache stores them: ``float16`` (half the disk) or ``float32`` (exact).
         netvlad_init_samples: training samples whose features initialise NetVLAD's clusters.
         stage1_hparams: Stage I's hyper-parameters (filled in from the checkpoint; lets a Stage II
             checkpoint load without the Stage I file).
@@ -120,14 +113,15 @@ class BEV2PRModule(L.LightningModule):
                  visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
                  normalize_fused: bool = True, margin: float = 0.5, alpha: float = 1.0, beta: float = 1.0,
                  gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple", miner_kwargs: dict | None = None,
-                 lr: float = 1e-5, weight_decay: float = 1e-3, k: Sequence[int] = (1, 5, 10),
-                 cache_dir: str | None = None, cache_dtype: str = "float16", netvlad_init_samples: int = 500,
+                 lr: float = 1e-5, new_lr: float | None = None, weight_decay: float = 1e-3,
+                 k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
+                 feature_cache_dtype: str = "float16", netvlad_init_samples: int = 500,
                  stage1_hparams: dict | None = None) -> None:
         super().__init__()
         # The frozen parts stay in eval mode by design (batch-norm statistics never move).
         warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode at the start of training")
-        if cache_dtype not in ("float16", "float32"):
-            raise ValueError(f"cache_dtype must be float16 or float32, got {cache_dtype!r}")
+        if feature_cache_dtype not in ("float16", "float32"):
+            raise ValueError(f"feature_cache_dtype must be float16 or float32, got {feature_cache_dtype!r}")
         stage1 = None
         if structural or share_bottom:
             if stage1_hparams is not None:  # restoring a Stage II checkpoint: our state_dict holds the weights
@@ -182,14 +176,14 @@ class BEV2PRModule(L.LightningModule):
         self._prepare_cache()
 
     def _prepare_cache(self) -> None:
-        if self.hparams.cache_dir is None or self.cache is not None:
+        if self.hparams.feature_cache_dir is None or self.cache is not None:
             return
         dm = self.trainer.datamodule
         frozen = torch.nn.ModuleList([m for m in (self.net.stage1, self.net.own_bottom) if m is not None])
         key = cache_key({"frozen": tensors_sha256(frozen), "data": dm.content_key(), "tap": self.net.bev_tap,
                          "share": self.net.share_bottom, "structural": self.net.structural,
-                         "dtype": self.hparams.cache_dtype, "version": CACHE_VERSION})
-        folder = Path(self.hparams.cache_dir) / f"frozen-{key}"
+                         "dtype": self.hparams.feature_cache_dtype, "version": CACHE_VERSION})
+        folder = Path(self.hparams.feature_cache_dir) / f"frozen-{key}"
         if self.trainer.is_global_zero and not FrozenFeatureCache.exists(folder):
             loader = dm.image_loader(np.arange(len(dm.index)))  # every row: predict may ask for any split
             was_training = self.net.training
@@ -199,7 +193,7 @@ class BEV2PRModule(L.LightningModule):
                 batch = self.transfer_batch_to_device(batch, self.device, 0)
                 return self.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS))
 
-            FrozenFeatureCache.build(folder, compute, loader, len(dm.index), dtype=self.hparams.cache_dtype,
+            FrozenFeatureCache.build(folder, compute, loader, len(dm.index), dtype=self.hparams.feature_cache_dtype,
                                      total=len(loader),
                                      progress=self.trainer.progress_bar_callback is not None)
             self.net.train(was_training)
@@ -229,7 +223,7 @@ class BEV2PRModule(L.LightningModule):
         if self.cache is not None:
             return {k: v.reshape(-1, *v.shape[ids.ndim:]) for k, v in self.cache.lookup(ids, self.device).items()}
         if "image" not in batch and "images" not in batch:
-            raise ValueError("the batch holds no images (load_images=False) and the module has no cache_dir")
+            raise ValueError("the batch holds no images (load_images=False) and the module has no feature_cache_dir")
         images = batch["image"] if single else batch["images"].flatten(0, 1)
         cams = [batch[k] if single else batch[k].flatten(0, 1) for k in CAMERA_KEYS] if self.net.structural else []
         return self.net.frozen(images, *cams)
@@ -286,6 +280,9 @@ class BEV2PRModule(L.LightningModule):
         metric.reset()
 
     def on_validation_epoch_end(self) -> None:
+        if self.trainer.sanity_checking:  # a few batches hold too few places for a recall; the steps ran
+            self.val_recall.reset()
+            return
         self._log_recall(self.val_recall, "val")
 
     def on_test_epoch_end(self) -> None:
@@ -296,5 +293,11 @@ class BEV2PRModule(L.LightningModule):
         return {"token": list(batch["token"]), "id": batch["id"], "descriptor": self(batch).fused.float()}
 
     def configure_optimizers(self):
+        lr, new_lr = self.hparams.lr, self.hparams.new_lr
+        new = {id(p) for m in (self.net.aggregator, getattr(self.net, "refinement", None),
+                               getattr(self.net, "structural_pool", None)) if m is not None for p in m.parameters()}
+        new |= {id(getattr(self.net, w)) for w in ("w_v", "w_s") if hasattr(self.net, w)}
         params = [p for p in self.parameters() if p.requires_grad]
-        return torch.optim.Adam(params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        groups = [{"params": [p for p in params if id(p) not in new], "lr": lr},
+                  {"params": [p for p in params if id(p) in new], "lr": lr if new_lr is None else new_lr}]
+        return torch.optim.Adam([g for g in groups if g["params"]], lr=lr, weight_decay=self.hparams.weight_decay)
