@@ -101,14 +101,19 @@ def peak_memory_child(args) -> None:
     print(json.dumps({"peak_mib": peak}))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--batch", type=int, default=4)
+def cost_arguments(doc: str) -> argparse.ArgumentParser:
+    """The options every cost benchmark takes (and ``--mode`` for its fresh-process memory probe)."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=4, help="images per batch")
     ap.add_argument("--size", default="704x256")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--mode", help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    args = cost_arguments(__doc__).parse_args()
     if args.mode:
         return peak_memory_child(args)
     torch.set_num_threads(args.threads)

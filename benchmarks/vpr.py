@@ -22,22 +22,15 @@ import sys
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bev import batch, proc_status_kib, timed  # noqa: E402
+from bev import batch, cost_arguments, macs, proc_status_kib, timed  # noqa: E402
 
 from bev2pr.aggregators import PAPER_640, create_aggregator  # noqa: E402
 from bev2pr.bev import CameraToBEV  # noqa: E402
 from bev2pr.vpr import BEV2PRNet, MultiHeadTripletLoss, TupleMiner, tuple_labels  # noqa: E402
 
 TUPLE = 8  # query, positive, six negatives
-
-
-def macs(fn) -> float:
-    with FlopCounterMode(display=False) as fc:
-        fn()
-    return fc.get_total_flops() / 2
 
 
 def networks(device: str) -> dict[str, BEV2PRNet]:
@@ -80,13 +73,8 @@ def peak_memory_child(args) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--batch", type=int, default=4, help="images per extraction batch")
+    ap = cost_arguments(__doc__)
     ap.add_argument("--tuples", type=int, default=2, help="tuples (of 8 images) per training batch")
-    ap.add_argument("--size", default="704x256")
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--mode", help=argparse.SUPPRESS)
     ap.add_argument("--net", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.mode:

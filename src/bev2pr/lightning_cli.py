@@ -26,6 +26,11 @@ from bev2pr.utils.config import init_args
 from bev2pr.utils.io import write_bytes_atomic, write_image_atomic, write_text_atomic
 
 
+def predictions_folder(output_dir: str | None, trainer) -> Path:
+    """Where a prediction writer writes: ``output_dir``, else the run folder's ``predictions/``."""
+    return Path(output_dir) if output_dir else Path(trainer.log_dir or ".") / "predictions"
+
+
 class BEVPredictionWriter(BasePredictionWriter):
     """Writes each predicted BEV map as ``<run>/predictions/<token>.png``: one 8-bit probability per
     class in the colour channels (R, G, B = lane_divider, ped_crossing, lane_boundary; absent classes 0),
@@ -40,12 +45,9 @@ class BEVPredictionWriter(BasePredictionWriter):
         self.output_dir = output_dir
         self._tokens: list[str] = []
 
-    def _folder(self, trainer) -> Path:
-        return Path(self.output_dir) if self.output_dir else Path(trainer.log_dir or ".") / "predictions"
-
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx,
                            dataloader_idx) -> None:
-        folder = self._folder(trainer)
+        folder = predictions_folder(self.output_dir, trainer)
         channels = [CLASSES.index(c) for c in pl_module.classes]
         probs = prediction["probabilities"].cpu().numpy()
         for token, p in zip(prediction["token"], probs):
@@ -56,7 +58,8 @@ class BEVPredictionWriter(BasePredictionWriter):
 
     def on_predict_epoch_end(self, trainer, pl_module) -> None:
         if self._tokens:
-            write_text_atomic(self._folder(trainer) / "tokens.csv", "token\n" + "\n".join(self._tokens) + "\n")
+            write_text_atomic(predictions_folder(self.output_dir, trainer) / "tokens.csv",
+                              "token\n" + "\n".join(self._tokens) + "\n")
         self._tokens = []
 
 
@@ -73,7 +76,7 @@ class DescriptorWriter(BasePredictionWriter):
         self.output_dir = output_dir
 
     def write_on_epoch_end(self, trainer, pl_module, predictions, batch_indices) -> None:
-        folder = Path(self.output_dir) if self.output_dir else Path(trainer.log_dir or ".") / "predictions"
+        folder = predictions_folder(self.output_dir, trainer)
         batches = predictions[0] if predictions and isinstance(predictions[0], list) else predictions
         desc = np.concatenate([b["descriptor"].cpu().numpy() for b in batches]).astype(np.float32)
         tokens = [t for b in batches for t in b["token"]]
@@ -118,7 +121,7 @@ class BEV2PRCLI(LightningCLI):
         ckpt = self.config[sub].get("ckpt_path") if sub else None
         if not ckpt or not Path(ckpt).is_file():
             return
-        hparams = torch.load(ckpt, weights_only=True, map_location="cpu").get("hyper_parameters", {})
+        hparams = torch.load(ckpt, weights_only=True, map_location="cpu", mmap=True).get("hyper_parameters", {})
         hparams = {k: v for k, v in hparams.items() if k not in self.linked and not k.startswith("_")}
         if hparams:
             self.config = self.parser.parse_object({sub: {"model": hparams}}, self.config)
@@ -149,7 +152,6 @@ class BEV2PRCLI(LightningCLI):
 
 
 class BEVCLI(BEV2PRCLI):
-    monitor = "val/miou"
     prediction_writer = BEVPredictionWriter
 
 

@@ -25,6 +25,7 @@ from pytorch_metric_learning import miners as pml_miners
 from torch import Tensor
 
 from bev2pr.bev.model import CameraToBEV
+from bev2pr.bev.module import BEVPretrainModule
 from bev2pr.eval import RecallAtK, RetrievalGroundTruth
 from bev2pr.utils.config import init_args, plain
 from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
@@ -40,8 +41,6 @@ class CheckpointError(ValueError):
 
 def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
     """The trained :class:`CameraToBEV` of a Stage I checkpoint and its hyper-parameters (``weights_only``)."""
-    from bev2pr.bev.module import BEVPretrainModule
-
     p = Path(path)
     if not p.is_file():
         raise CheckpointError(f"Stage I checkpoint {p} does not exist; train one with `bev2pr bev fit` (its "
@@ -60,15 +59,14 @@ def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
         what = "a Stage II (bev2pr vpr) checkpoint" if any(k.startswith("net.") for k in keys) else "not Stage I"
         raise CheckpointError(f"{p} is {what}; stage1_checkpoint needs a checkpoint of `bev2pr bev fit`")
     hparams = dict(ckpt.get("hyper_parameters", {}))
-    module = BEVPretrainModule(**{k: v for k, v in hparams.items() if k != "pictures"}, pictures=0)
-    module.load_state_dict(ckpt["state_dict"])
-    return module.model, hparams
+    model = stage1_from_hparams(hparams)
+    model.load_state_dict({k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()
+                           if k.startswith("model.")})
+    return model, hparams
 
 
 def stage1_from_hparams(hparams: dict) -> CameraToBEV:
     """An untrained :class:`CameraToBEV` shaped like a Stage I checkpoint's (its weights come from ours)."""
-    from bev2pr.bev.module import BEVPretrainModule
-
     return BEVPretrainModule(**{k: v for k, v in hparams.items() if k != "pictures"}, pictures=0).model
 
 
@@ -161,9 +159,9 @@ class BEV2PRModule(L.LightningModule):
             dm.setup(stage)
         splits = getattr(dm, "splits", np.asarray(dm.index["split"]))
         self.triplet_filter = TripletFilter(dm.index.positives, dm.index.scene_ids()).to(self.device)
-        gt_val = RetrievalGroundTruth.from_index(dm.index, split=splits)
-        self.val_recall = RecallAtK(gt_val, k=self.hparams.k)
-        self.test_recall = RecallAtK(RetrievalGroundTruth.from_index(dm.index, split=splits), k=self.hparams.k)
+        gt = RetrievalGroundTruth.from_index(dm.index, split=splits)  # val and test rows lie in their own splits
+        self.val_recall = RecallAtK(gt, k=self.hparams.k)
+        self.test_recall = RecallAtK(gt, k=self.hparams.k)
 
     def on_fit_start(self) -> None:
         self._prepare_cache()
@@ -270,7 +268,7 @@ class BEV2PRModule(L.LightningModule):
         try:
             res = metric.compute()
         except ValueError as err:
-            limit = getattr(self.trainer, f"limit_{'val' if prefix == 'val' else 'test'}_batches", 1.0)
+            limit = getattr(self.trainer, f"limit_{prefix}_batches", 1.0)
             if limit == 1.0:
                 raise
             raise ValueError(f"{err}; {prefix} ran on part of its split (limit_{prefix}_batches={limit}): "
