@@ -3,12 +3,28 @@
 ``data/`` reads datasets and knows no model; the shared vocabulary it uses lives in
 :mod:`bev2pr.geometry` (frames, grid, classes) and :mod:`bev2pr.protocol` (conditions, difficulty, splits).
 """
-from bev2pr.data.datamodules import BEVPretrainDataModule, VPRDataModule
-from bev2pr.data.errors import DatasetError
-from bev2pr.data.ground_truth import BEVGroundTruth, MapGeometry, RasterConfig, rasterize_bev
-from bev2pr.data.index import IndexConfig, VPRIndex, build_index, build_index_arrays, positive_pairs
-from bev2pr.data.reading import ConditionWarning, FrontCameraSamples, read_front_camera
-from bev2pr.data.transforms import ResizeCrop
+
+from bev2pr.utils.lazy import lazy_exports
+
+_EXPORTS = {
+    "BEVPretrainDataModule": "datamodules",
+    "VPRDataModule": "datamodules",
+    "DatasetError": "errors",
+    "BEVGroundTruth": "ground_truth",
+    "MapGeometry": "ground_truth",
+    "RasterConfig": "ground_truth",
+    "rasterize_bev": "ground_truth",
+    "IndexConfig": "index",
+    "VPRIndex": "index",
+    "build_index": "index",
+    "build_index_arrays": "index",
+    "positive_pairs": "index",
+    "ConditionWarning": "reading",
+    "FrontCameraSamples": "reading",
+    "read_front_camera": "reading",
+    "ResizeCrop": "transforms",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 __all__ = [
     "BEVGroundTruth",

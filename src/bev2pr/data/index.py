@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 from pyquaternion import Quaternion
-from scipy.spatial import cKDTree
 
 from bev2pr.data.errors import DatasetError
 from bev2pr.data.reading import FrontCameraSamples
@@ -61,6 +60,8 @@ def positive_pairs(xy: np.ndarray, heading: np.ndarray, scene: np.ndarray, locat
     scene, location = np.asarray(scene), np.asarray(location)
     if len(xy) < 2:
         return np.zeros((0, 2), np.int64)
+    from scipy.spatial import cKDTree  # here, not at import: `bev2pr --help` reads IndexConfig
+
     pairs = cKDTree(xy).query_pairs(r=dist_m, output_type="ndarray").astype(np.int64)
     if len(pairs) == 0:
         return np.zeros((0, 2), np.int64)
@@ -198,6 +199,7 @@ class VPRIndex:
 
     @property
     def tokens(self) -> np.ndarray:
+        """``(N,)`` sample_data token of each row."""
         return self.columns["sample_data_token"]
 
     def rows(self, split: str | Sequence[str]) -> np.ndarray:
@@ -228,6 +230,7 @@ class VPRIndex:
             tables_sha256=str(self.meta.get("tables_sha256", "")))
 
     def positives_of(self, row: int) -> np.ndarray:
+        """``(k,)`` index rows of the positives of ``row`` (all in its split)."""
         p = self.positives
         return p[p[:, 0] == row, 1]
 
@@ -261,7 +264,8 @@ class VPRIndex:
         with atomic_output_dir(out, "index", overwrite) as tmp:
             (tmp / "samples.csv").write_text(samples_csv)
             (tmp / "positives.csv").write_text(buf.getvalue())
-            (tmp / "meta.json").write_text(json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
+            meta = {k: asdict(v) if dataclasses.is_dataclass(v) else v for k, v in self.meta.items()}  # a loaded
+            (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")  # index holds IndexConfig
         return Path(out)
 
     @classmethod

@@ -3,11 +3,23 @@
 It is a test and demo world, not evidence about real roads: numbers measured on it say that the
 pipeline runs end to end, not how bev2pr performs on nuScenes.
 """
-from bev2pr.synth.drive import condition_counts, plan_scenes
-from bev2pr.synth.generate import WorldConfig, generate_world, render_preview
-from bev2pr.synth.nuscenes_format import LOCATIONS, scaled_intrinsics
-from bev2pr.synth.render import Camera, Renderer
-from bev2pr.synth.world import Town, build_town
+
+from bev2pr.utils.lazy import lazy_exports
+
+_EXPORTS = {
+    "condition_counts": "drive",
+    "plan_scenes": "drive",
+    "WorldConfig": "config",
+    "generate_world": "generate",
+    "render_preview": "generate",
+    "LOCATIONS": "config",
+    "scaled_intrinsics": "nuscenes_format",
+    "Camera": "render",
+    "Renderer": "render",
+    "Town": "world",
+    "build_town": "world",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 __all__ = [
     "LOCATIONS",

@@ -40,6 +40,7 @@ class Loop:
 
     @property
     def length(self) -> float:
+        """Length of the closed path, m."""
         return float(self.s[-1])
 
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -4,10 +4,8 @@ from __future__ import annotations
 import ctypes
 import multiprocessing as mp
 import os
-import re
 import signal
 import sys
-from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
@@ -16,10 +14,14 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from bev2pr.protocol import CONDITIONS, NUSCENES_TABLES
+from bev2pr.synth.config import (
+    MAX_IMAGE_SIDE,
+    WorldConfig,
+    _is_int,
+)
 from bev2pr.synth.drive import KEYFRAME_DT_US, ScenePlan, plan_scenes
 from bev2pr.synth.nuscenes_format import (
     CAM_MOUNT,
-    LOCATIONS,
     TokenFactory,
     camera_mount_rotation,
     map_expansion,
@@ -35,57 +37,7 @@ from bev2pr.utils.io import atomic_output_dir, check_writable_parent, write_imag
 
 SCENES_PER_LOG = 4
 JPEG_QUALITY = 90
-MAX_IMAGE_SIDE = 4096
-MAX_IMAGES = 500_000  # 15× the CAM_FRONT keyframes of nuScenes; more would not fit the job list in memory
 MAX_WORKERS = 256
-VERSION_NAME = re.compile(r"[A-Za-z0-9._-]+")
-RESERVED_FOLDERS = ("maps", "samples", "sweeps")  # the dataroot's other folders
-
-
-@dataclass(frozen=True)
-class WorldConfig:
-    """Options of :func:`generate_world` (all have the CLI's defaults)."""
-
-    scenes: int = 24
-    seed: int = 0
-    image_size: tuple[int, int] = (800, 450)  # width, height
-    location: str = "boston-seaport"
-    version: str = "v1.0-trainval"
-    grid: tuple[int, int] = (4, 3)  # column streets, row streets
-    frames_per_scene: int = 40
-
-    def validate(self) -> None:
-        """Raise ``ValueError`` naming the first invalid field and what would be valid."""
-        if self.location not in LOCATIONS:
-            raise ValueError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
-        for name in ("scenes", "seed", "frames_per_scene"):
-            if not _is_int(getattr(self, name)):
-                raise ValueError(f"{name} must be an integer, got {getattr(self, name)!r}")
-        if not (len(self.image_size) == 2 and all(_is_int(v) for v in self.image_size)):
-            raise ValueError(f"image_size must be (width, height) in pixels, got {self.image_size!r}")
-        w, h = self.image_size
-        if w < 64 or h < 36 or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
-            raise ValueError(f"image size {w}x{h} is out of range; use 64x36 up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} "
-                             f"(WIDTHxHEIGHT; nuScenes is 1600x900)")
-        if self.scenes < 1:
-            raise ValueError(f"scenes must be ≥ 1, got {self.scenes}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be ≥ 0, got {self.seed}")
-        if self.frames_per_scene < 2:
-            raise ValueError(f"frames_per_scene must be ≥ 2, got {self.frames_per_scene}")
-        if self.scenes * self.frames_per_scene > MAX_IMAGES:
-            raise ValueError(f"{self.scenes} scenes × {self.frames_per_scene} frames = "
-                             f"{self.scenes * self.frames_per_scene:,} images is more than {MAX_IMAGES:,}; ask for "
-                             f"fewer scenes or frames")
-        if not (len(self.grid) == 2 and all(_is_int(v) and v >= 2 for v in self.grid)):
-            raise ValueError(f"grid must be two integers ≥ 2 (column and row streets), got {self.grid!r}")
-        if not VERSION_NAME.fullmatch(self.version) or self.version in (".", "..", *RESERVED_FOLDERS):
-            raise ValueError(f"version {self.version!r} is not a table folder name; use letters, digits, '.', '_' "
-                             f"and '-' (e.g. v1.0-trainval), not {', '.join(RESERVED_FOLDERS)}")
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
 
 def camera_for(ego_xy: np.ndarray, heading: np.ndarray, mount_R: np.ndarray, mount_t: np.ndarray,

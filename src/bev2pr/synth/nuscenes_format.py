@@ -9,10 +9,9 @@ import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
+from bev2pr.synth.config import LOCATIONS  # noqa: F401 - re-exported
 from bev2pr.synth.world import Town, drivable_union
 from bev2pr.utils.io import write_text_atomic
-
-LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 
 # nuScenes CAM_FRONT (1600x900) intrinsics and mount, from the public v1.0 calibration.
 NUSCENES_CAM_FRONT_K = np.array([[1266.417203046554, 0.0, 816.2670197447984],
@@ -54,6 +53,7 @@ def camera_mount_rotation(pitch_down_deg: float, yaw_deg: float = 0.0, roll_deg:
 
 
 def quat(R: np.ndarray) -> list[float]:
+    """nuScenes quaternion ``[w, x, y, z]`` of the rotation matrix ``R``, with ``w ≥ 0``."""
     q = Quaternion(matrix=R, rtol=1e-6, atol=1e-6)
     if q.w < 0:
         q = -q
@@ -61,11 +61,13 @@ def quat(R: np.ndarray) -> list[float]:
 
 
 def yaw_rotation(heading: np.ndarray) -> np.ndarray:
+    """Rotation global ← ego, about z, of a car facing ``heading`` ``(2,)`` (global xy direction, any length)."""
     c, s = heading / np.linalg.norm(heading)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def write_json(path: Path, obj) -> None:
+    """Write ``obj`` to ``path`` as JSON (indent 1), atomically."""
     write_text_atomic(path, json.dumps(obj, indent=1))
 
 

@@ -171,6 +171,8 @@ class GroundRaster:
         return out, paint
 
     def lamps_at(self, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """Street-lamp light ``(n,)`` float32 (1 right under a lone lamp) at global points ``gx``, ``gy`` ``(n,)``, m;
+        bilinear, 0 off the town."""
         return _remap_points(self.lamp_light, gx / LAMP_RES - 0.5, gy / LAMP_RES - 0.5, 0)
 
 
@@ -331,6 +333,9 @@ def _clip_near(pc: np.ndarray, near: float) -> np.ndarray:
 
 @dataclass
 class Lighting:
+    """How a condition lights the scene: ambient, sun, headlight and street-lamp strengths, sun direction,
+    sky and fog colours (linear RGB), fog e-folding distance (m), and the night and rain flags."""
+
     ambient: float
     sun: float
     sun_dir: np.ndarray
@@ -345,6 +350,7 @@ class Lighting:
 
 
 def lighting_for(condition: str, sun_dir: np.ndarray) -> Lighting:
+    """The :class:`Lighting` of ``condition`` (one of ``CONDITIONS``), with the sun along ``sun_dir``."""
     if condition not in CONDITIONS:
         raise ValueError(f"unknown condition {condition!r}; valid: {', '.join(CONDITIONS)}")
     night = condition.startswith("night")

@@ -74,6 +74,7 @@ class Street:
 
     @property
     def half_width(self) -> float:
+        """Half the road's width, m: ``lanes_per_dir`` lanes of ``LANE_WIDTH`` on each side of the centre line."""
         return self.lanes_per_dir * LANE_WIDTH
 
 

@@ -31,7 +31,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from bev2pr.utils.warn import warn
@@ -315,6 +314,8 @@ def write_bytes_atomic(path: Path, data: bytes, strict: bool = False) -> bool:
 def write_image_atomic(path: Path, image: np.ndarray, params: list[int] | None = None, strict: bool = False) -> bool:
     """Encode ``image`` (BGR or gray uint8) by the suffix of ``path`` and write it as :func:`write_bytes_atomic`."""
     path = Path(path)
+    import cv2  # here: the CLI's parser imports this module and must start fast
+
     ok, buf = cv2.imencode(path.suffix, image, params or [])
     if not ok:
         raise ValueError(f"cannot encode an image of shape {image.shape} as {path.suffix}")
