@@ -6,7 +6,7 @@ STAMP := $(VENV)/.bev2pr-installed
 export HF_HUB_OFFLINE := 1
 export MPLBACKEND := Agg
 
-.PHONY: install test lint bench clean
+.PHONY: install test lint bench clean demo
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,59 @@ lint: install
 
 test: lint
 	$(VENV)/bin/pytest -q
+
+# --- make demo: the synthetic town end to end, with the same `bev2pr` commands and configs a user runs ---------
+# Town and index go to data/ (the configs' paths), runs to runs/demo/. Every step leaves a stamp when it
+# finishes, so a second `make demo` redoes nothing; an interrupted training resumes from its last.ckpt.
+DEMO ?= runs/demo
+BEV2PR := $(VENV)/bin/bev2pr
+DEMO_STAGE1_TIME ?= 00:00:07:00
+DEMO_STAGE2_TIME ?= 00:00:03:30
+DEMO_RUN := --trainer.logger.init_args.save_dir=$(DEMO) --trainer.logger.init_args.version=0
+STAGE1 := $(DEMO)/bev_synthetic/version_0/checkpoints/last.ckpt
+DONE := $(DEMO)/.done
+
+data/synth/.bev2pr-output.json: | $(STAMP)
+	@echo "== 1/5 the synthetic town (bev2pr synth)"
+	@mkdir -p $(DEMO)
+	$(BEV2PR) synth --out data/synth --preview $(DEMO)/town.png --overwrite
+
+data/synth-index/.bev2pr-output.json: data/synth/.bev2pr-output.json
+	@echo "== 2/5 its VPR-NuScenes index (bev2pr index)"
+	$(BEV2PR) index --dataroot data/synth --out data/synth-index --overwrite
+
+$(DONE)/stage1: data/synth-index/.bev2pr-output.json
+	@echo "== 3/5 Stage I, camera to BEV ($(DEMO_STAGE1_TIME)), then its BEV maps of the test split"
+	$(BEV2PR) bev fit --config configs/synthetic/bev_pretrain.yaml $(DEMO_RUN) \
+		--trainer.max_time=$(DEMO_STAGE1_TIME) $$(test -f $(STAGE1) && echo --ckpt_path=$(STAGE1))
+	$(BEV2PR) bev predict --config configs/synthetic/bev_pretrain.yaml $(DEMO_RUN) --ckpt_path=$(STAGE1)
+	@mkdir -p $(DONE) && touch $@
+
+# $(call stage2,config name): fit, then test and predict the test split from the best checkpoint.
+define stage2
+$(DONE)/$(1): $(DONE)/stage1
+	@echo "== 4/5 Stage II, $(1) ($(DEMO_STAGE2_TIME))"
+	$(BEV2PR) vpr fit --config configs/synthetic/$(1).yaml $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
+		--checkpoint.filename=best --trainer.max_time=$(DEMO_STAGE2_TIME) \
+		$$$$(test -f $(DEMO)/$(1)/version_0/checkpoints/last.ckpt && \
+		     echo --ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/last.ckpt)
+	$(BEV2PR) vpr test --config configs/synthetic/$(1).yaml $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
+		--ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/best.ckpt
+	$(BEV2PR) vpr predict --config configs/synthetic/$(1).yaml $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
+		--ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/best.ckpt --data.predict_split=test
+	@touch $$@
+endef
+$(eval $(call stage2,vpr_convap))
+$(eval $(call stage2,vpr_convap_bev))
+
+$(DEMO)/report/results.md: $(DONE)/vpr_convap $(DONE)/vpr_convap_bev
+	@echo "== 5/5 the report: results table, recall curves, retrieval examples, BEV maps (bev2pr report)"
+	$(BEV2PR) report $(DEMO)/vpr_convap/version_0 $(DEMO)/vpr_convap_bev/version_0 \
+		--stage1 $(DEMO)/bev_synthetic/version_0 --out $(DEMO)/report --overwrite
+
+demo: $(DEMO)/report/results.md
+	@cat $(DEMO)/report/results.md
+	@echo "everything is in $(DEMO)/ (tensorboard --logdir $(DEMO))"
 
 bench: install
 	$(PY) benchmarks/aggregators.py

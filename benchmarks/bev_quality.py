@@ -1,7 +1,7 @@
 """Stage I quality on the default synthetic town: train for a fixed CPU budget, report IoU on the test scenes.
 
     python benchmarks/bev_quality.py [--dataroot data/synth --index data/synth-index] [--minutes 20]
-                                     [--size 352x128] [--no-ground-prior] [--seed 0]
+                                     [--size 352x128] [--no-ground-prior] [--seed 0] [--save CKPT] [--resume CKPT]
 
 Without the town it is generated first (``bev2pr synth``, about two minutes). Next to the model's IoU the
 same run reports the floor any model must beat: the mean ground-truth map of the training samples,
@@ -65,6 +65,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--save", help="write the trained module's checkpoint here")
+    ap.add_argument("--resume", help="continue a checkpoint written by --save (same model options) until --minutes "
+                                     "of training in all")
     ap.add_argument("--pictures", help="write pictures of a few test samples into this folder")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -85,7 +87,7 @@ def main() -> None:
     trainer = L.Trainer(max_time={"minutes": args.minutes}, max_epochs=1000, logger=False, enable_checkpointing=False,
                         num_sanity_val_steps=0, check_val_every_n_epoch=1000, enable_model_summary=False)
     t0 = time.perf_counter()
-    trainer.fit(module, datamodule=dm)
+    trainer.fit(module, datamodule=dm, ckpt_path=args.resume, weights_only=False)
     minutes = (time.perf_counter() - t0) / 60
     seen = trainer.global_step * args.batch
     res = trainer.validate(module, datamodule=dm, verbose=False)[0]

@@ -205,6 +205,9 @@ def test_index_files_round_trip(tiny_index, tmp_path):
     assert np.allclose(back["x"], tiny_index["x"], atol=1e-3)
     assert set(back["condition"]) <= set(CONDITIONS)
     assert set(back["difficulty"]) <= {"easy", "semi_hard", "hard", "none"}
+    again = back.save(tmp_path / "again")  # a loaded index saves too, byte for byte the same files
+    for name in ("samples.csv", "positives.csv", "meta.json"):
+        assert (again / name).read_text() == (out / name).read_text(), name
 
 
 def test_index_with_other_thresholds_refused(tiny_index, tmp_path):

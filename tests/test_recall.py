@@ -154,3 +154,33 @@ def test_subsets_follow_evaluated_positives():
     m.update(torch.tensor([[0.0], [5.0]]), torch.tensor([0, 2]))
     out = m.compute()
     assert out["hard/queries"] == 2 and out["easy/queries"] == 0
+
+
+def reference_ranking(desc, ids, gt, q, k):
+    """The protocol's ranked list of query ``q``: other samples of its split, its scene dropped, by distance."""
+    row = {int(i): j for j, i in enumerate(ids)}
+    cands = [int(c) for c in ids if gt.split[c] == gt.split[q] and gt.scene[c] != gt.scene[q]]
+    d = [float(np.sum((desc[row[q]] - desc[row[c]]) ** 2)) for c in cands]
+    return [cands[j] for j in np.argsort(d, kind="stable")[:k]]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rankings_match_brute_force_and_compute(seed):
+    rng = np.random.default_rng(seed)
+    gt, desc = random_case(rng, 50, 8)
+    ids = rng.permutation(50)
+    metric = RecallAtK(gt, k=(1, 5, 10))
+    metric.update(torch.from_numpy(desc[ids]), torch.from_numpy(ids))
+    r = metric.rankings(25)
+    pos = {(int(a), int(b)) for a, b in gt.positives}
+    for q, ranked, hits in zip(r.query, r.ranked, r.hits):
+        want = reference_ranking(desc[ids], ids, gt, int(q), 25)
+        assert [int(c) for c in ranked if c >= 0] == want
+        assert hits[:len(want)].tolist() == [(int(q), c) in pos for c in want]
+    out = metric.compute()
+    for key in ("recall@1", "recall@5", "recall@10"):
+        n = int(key.split("@")[1])
+        assert r.recall_at(n) == pytest.approx(float(out[key]))
+        for sub in ("easy", "semi_hard", "hard"):
+            want = float(out[f"{sub}/{key}"])
+            assert (np.isnan(want) and np.isnan(r.recall_at(n, sub))) or r.recall_at(n, sub) == pytest.approx(want)

@@ -3,6 +3,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import lightning as L
 import numpy as np
 import pytest
@@ -276,6 +277,8 @@ def test_cli_fit_step(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch, s
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
     assert any(k.startswith("net.refinement.") for k in ckpt["state_dict"]) == structural
     assert "val/recall@1" in str(ckpt["callbacks"])
+    pic = cv2.imread(str(run / "pictures" / "epoch000_retrievals.png"))  # hard queries and their top 5
+    assert pic is not None and pic.shape[0] >= 4 * 96
 
 
 def test_cli_resume_reproduces_an_uninterrupted_run(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):

@@ -60,8 +60,7 @@ def _float(low: float, high: float | None = None, low_open: bool = False, high_o
 
 
 def _add_synth(sub) -> None:
-    from bev2pr.synth.generate import WorldConfig
-    from bev2pr.synth.nuscenes_format import LOCATIONS
+    from bev2pr.synth.config import LOCATIONS, WorldConfig
 
     d = WorldConfig()
     p = sub.add_parser(
@@ -94,7 +93,8 @@ def _add_synth(sub) -> None:
 
 
 def _run_synth(args: argparse.Namespace) -> int:
-    from bev2pr.synth.generate import WorldConfig, check_preview_path, generate_world, render_preview
+    from bev2pr.synth.config import WorldConfig
+    from bev2pr.synth.generate import check_preview_path, generate_world, render_preview
 
     if not args.out and not args.preview:
         raise SystemExit("bev2pr synth: give --out DIR (the dataroot to write), --preview PNG, or both")
@@ -176,6 +176,87 @@ def _run_index(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_configs(sub) -> None:
+    p = sub.add_parser(
+        "configs",
+        help="list or copy the YAML configs that ship with bev2pr",
+        description="The configs of every experiment ship inside the package. `bev2pr configs list` names them "
+                    "(Stage I, Table 3, 4, 5 rows on nuScenes, CPU-sized ones for the synthetic town); `bev2pr "
+                    "configs copy NAME... DIR` writes them, with the shared files they compose, into DIR for "
+                    "`bev2pr bev|vpr fit --config DIR/NAME.yaml`.",
+    )
+    cmds = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    ls = cmds.add_parser("list", help="name and describe every packaged config")
+    ls.add_argument("--paths", action="store_true", help="print each installed file's path instead")
+    cp = cmds.add_parser("copy", help="copy configs (or whole folders: bev, vpr, synthetic) into a folder")
+    cp.add_argument("names", nargs="+", metavar="NAME", help="config names as `bev2pr configs list` shows them "
+                                                             "(e.g. synthetic/vpr_convap_bev), or a folder")
+    cp.add_argument("out", metavar="DIR", help="folder to copy into (created if needed)")
+    cp.add_argument("--overwrite", action="store_true", help="replace files of the same name in DIR")
+    p.set_defaults(func=_run_configs)
+
+
+def _run_configs(args: argparse.Namespace) -> int:
+    from bev2pr.config_files import copy_configs, list_configs
+
+    try:
+        if args.action == "list":
+            configs = list_configs()
+            width = max(len(c.name) for c in configs)
+            for c in configs:
+                print(str(c.path) if args.paths else f"{c.name:<{width}}  {c.summary}")
+            return 0
+        for path in copy_configs(args.names, args.out, overwrite=args.overwrite):
+            print(f"wrote {path}")
+    except (ValueError, OSError) as err:
+        raise SystemExit(f"bev2pr configs: {_oserror(err)}") from None
+    return 0
+
+
+def _add_report(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="results table (paper Table 3), recall@N curves and retrieval examples of Stage II runs",
+        description="Read Stage II run folders and their test-split descriptors (`bev2pr vpr predict "
+                    "--data.predict_split test`), compute recall@1..25 as `bev2pr vpr test` does, and write "
+                    "results.md / results.csv (Table 3 layout, with a Δ row per aggregator run with and without "
+                    "BEV), recall_at_n.png and retrieval_examples.png; with --stage1, bev_examples.png.",
+    )
+    p.add_argument("runs", nargs="+", metavar="RUN",
+                   help="Stage II run folder runs/<name>/version_<n>/, or runs/<name>/ for its newest version")
+    p.add_argument("--out", help="folder to write (default: report/ beside the first run's <name>/ folder, "
+                                 "e.g. runs/report)")
+    p.add_argument("--names", nargs="+", metavar="NAME",
+                   help="row names, one per RUN in order (default: aggregator and w/o BEV or w/ BEV)")
+    p.add_argument("--stage1", metavar="RUN_OR_CKPT",
+                   help="a Stage I run folder (or a checkpoint in its checkpoints/) with predictions/ of "
+                        "`bev2pr bev predict`: draws its BEV predictions beside the ground truth")
+    p.add_argument("--queries", type=_int(1, 32), default=4,
+                   help="queries in retrieval_examples.png, hard ones first, 1 to 32 (default 4)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out that `bev2pr report` wrote")
+    p.set_defaults(func=_run_report)
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from bev2pr.report import default_out, find_run, load_runs, results_table, write_report
+    from bev2pr.utils.io import check_output_dir
+
+    try:
+        first = find_run(args.runs[0])
+        out = args.out or str(default_out(first))
+        check_output_dir(out, "report", args.overwrite)  # before reading every run
+        runs = load_runs(args.runs, args.names)
+        write_report(runs, out, stage1=args.stage1, overwrite=args.overwrite, n_queries=args.queries)
+    except (ValueError, OSError) as err:
+        raise SystemExit(f"bev2pr report: {_oserror(err)}") from None
+    print(results_table(runs))
+    if args.stage1 is None:
+        print("BEV predictions: skipped (no --stage1 run given)")
+    print(f"wrote {out}/results.md, results.csv, recall_at_n.png, retrieval_examples.png"
+          + (", bev_examples.png" if args.stage1 is not None else ""))
+    return 0
+
+
 LIGHTNING_COMMANDS = {"bev": "Stage I, the camera-to-BEV model: bev2pr bev {fit,validate,test,predict} --config …",
                       "vpr": "Stage II, the two-stream VPR network: bev2pr vpr {fit,validate,test,predict} --config …"}
 
@@ -217,6 +298,8 @@ def _run(argv: list[str]) -> int:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     _add_synth(sub)
     _add_index(sub)
+    _add_configs(sub)
+    _add_report(sub)
     for name, text in LIGHTNING_COMMANDS.items():
         sub.add_parser(name, help=text, add_help=False)  # handled above; listed for --help
     args = parser.parse_args(argv)

@@ -82,6 +82,7 @@ class BEVGrid:
 
     @property
     def shape(self) -> tuple[int, int]:
+        """``(rows, columns)``: cells along x (row 0 farthest) and along y (column 0 leftmost)."""
         return (int(round((self.x_max - self.x_min) / self.resolution)),
                 int(round(2 * self.y_half / self.resolution)))
 

@@ -152,10 +152,15 @@ class BEV2PRCLI(LightningCLI):
 
 
 class BEVCLI(BEV2PRCLI):
+    """Stage I (``bev2pr bev``): checkpoints by ``val/miou``; ``predict`` writes PNGs (:class:`BEVPredictionWriter`)."""
+
     prediction_writer = BEVPredictionWriter
 
 
 class VPRCLI(BEV2PRCLI):
+    """Stage II (``bev2pr vpr``): checkpoints by ``val/recall@1``; ``predict`` writes descriptors
+    (:class:`DescriptorWriter`)."""
+
     monitor = "val/recall@1"
     prediction_writer = DescriptorWriter
 

@@ -34,5 +34,6 @@ def check_gem(p: float, eps: float, who: str) -> None:
 
 
 def check_map(x: torch.Tensor, in_channels: int, who: str) -> None:
+    """Raise ``ValueError`` unless ``x`` is a ``(B, in_channels, H, W)`` feature map (``who`` names the caller)."""
     if x.ndim != 4 or x.shape[1] != in_channels:
         raise ValueError(f"{who} expects a (B, {in_channels}, H, W) feature map, got shape {tuple(x.shape)}")

@@ -172,6 +172,7 @@ def list_aggregators() -> list[str]:
 
 
 def is_aggregator(name: str) -> bool:
+    """Whether ``name`` (case-insensitive, ``-`` same as ``_``) names an available aggregator, built-in or plugin."""
     return _normalise(name) in _all()
 
 

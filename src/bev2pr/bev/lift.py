@@ -36,6 +36,7 @@ class DepthBins:
             raise ValueError(f"DepthBins need 0 < start < stop and step > 0, got {self}")
 
     def values(self, device=None, dtype=torch.float32) -> Tensor:
+        """``(D,)`` depths ``start, start + step, … < stop``, m."""
         return torch.arange(self.start, self.stop - 1e-9, self.step, device=device, dtype=dtype)
 
     def __len__(self) -> int:

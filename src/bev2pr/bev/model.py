@@ -37,6 +37,7 @@ GROUND_SIGMA_M = 0.5
 
 
 def conv_bn_relu(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
+    """``k``×``k`` convolution (same padding, no bias), batch norm, ReLU: ``(B, cin, H, W) → (B, cout, H/s, W/s)``."""
     return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout),
                          nn.ReLU(inplace=True))
 

@@ -95,6 +95,7 @@ class BEVPretrainModule(L.LightningModule):
         return gt
 
     def loss(self, logits: Tensor, gt: Tensor) -> Tensor:
+        """Mean BCE with ``pos_weight`` of logits and ground truth ``(B, len(classes), H, W)``, in float32."""
         return F.binary_cross_entropy_with_logits(logits.float(), gt, pos_weight=self.pos_weight)
 
     # --- steps -----------------------------------------------------------------------------------------
@@ -170,6 +171,8 @@ class BEVPretrainModule(L.LightningModule):
         return out
 
     def log_pictures(self, batch: dict, probs: Tensor) -> None:
+        """On rank zero only: the :meth:`pictures` of ``probs`` ``(n, len(classes), H, W)`` to the logger (when it takes
+        images) and as PNG files under ``<log dir>/pictures/``."""
         if self.trainer is None or not self.trainer.is_global_zero:
             return
         pics = self.pictures(batch, probs)
@@ -177,5 +180,6 @@ class BEVPretrainModule(L.LightningModule):
         for k, pic in enumerate(pics):
             if hasattr(experiment, "add_image"):
                 experiment.add_image(f"val/picture_{k}", pic, self.global_step, dataformats="HWC")
-            folder = Path(self.trainer.log_dir or self.trainer.default_root_dir) / "pictures"
-            write_image_atomic(folder / f"epoch{self.current_epoch:03d}_sample{k}.png", pic[..., ::-1].copy())
+            if self.logger is not None:  # no logger, no run folder: nothing written into the working directory
+                folder = Path(self.trainer.log_dir) / "pictures"
+                write_image_atomic(folder / f"epoch{self.current_epoch:03d}_sample{k}.png", pic[..., ::-1].copy())

@@ -10,10 +10,12 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from pathlib import Path
 
 import lightning as L
 import numpy as np
+import torch
 from torch.utils.data import DataLoader
 
 from bev2pr.data.datasets import (
@@ -34,6 +36,15 @@ from bev2pr.utils.config import as_config, init_args, plain
 from bev2pr.utils.io import check_output_dir
 
 
+def default_num_workers() -> int:
+    """DataLoader workers that fit the machine: the cores this process may use, at most 8."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        cores = os.cpu_count() or 1
+    return min(8, cores)
+
+
 def _check_int(name: str, value, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
         raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
@@ -44,11 +55,15 @@ class _NuScenesData(L.LightningDataModule):
 
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(), batch_size: int = 8,
-                 num_workers: int = 4, pin_memory: bool = True, cache_dir: str | None = None,
+                 num_workers: int | None = None, pin_memory: bool | None = None, cache_dir: str | None = None,
                  strict_conditions: bool = False) -> None:
         super().__init__()
         _check_int("batch_size", batch_size, 1)
+        if num_workers is None:
+            num_workers = default_num_workers()
         _check_int("num_workers", num_workers, 0)
+        if pin_memory is None:
+            pin_memory = torch.cuda.is_available()
         index, transform = as_config(IndexConfig, index, "index"), as_config(ResizeCrop, transform, "transform")
         index.validate()
         self.dataroot, self.version = str(dataroot), version
@@ -126,16 +141,16 @@ class BEVPretrainDataModule(_NuScenesData):
         transform: resize and crop of the images to the network input.
         raster: how the ground truth is drawn (line width, map size, resolution).
         batch_size: samples per batch.
-        num_workers: DataLoader worker processes.
-        pin_memory: pin batches in page-locked memory (faster copies to a GPU).
+        num_workers: DataLoader worker processes (``None``: the usable cores, at most 8).
+        pin_memory: pin batches in page-locked memory, for faster copies to a GPU (``None``: when CUDA is there).
         cache_dir: keeps resized images and ground truth on disk between runs (``None``: no cache).
         strict_conditions: fail on scene descriptions that name no condition (index building only).
     """
 
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(),
-                 raster: RasterConfig = RasterConfig(), batch_size: int = 8, num_workers: int = 4,
-                 pin_memory: bool = True, cache_dir: str | None = None, strict_conditions: bool = False) -> None:
+                 raster: RasterConfig = RasterConfig(), batch_size: int = 8, num_workers: int | None = None,
+                 pin_memory: bool | None = None, cache_dir: str | None = None, strict_conditions: bool = False) -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
                          cache_dir, strict_conditions)
         self.raster = as_config(RasterConfig, raster, "raster")
@@ -193,8 +208,8 @@ class VPRDataModule(_NuScenesData):
         index: the index's thresholds and split; must match those of ``index_dir``.
         transform: resize and crop of the images to the network input.
         batch_size: tuples per training batch.
-        num_workers: DataLoader worker processes.
-        pin_memory: pin batches in page-locked memory.
+        num_workers: DataLoader worker processes (``None``: the usable cores, at most 8).
+        pin_memory: pin batches in page-locked memory (``None``: when CUDA is there).
         cache_dir: keeps resized images on disk between runs (``None``: no cache).
         strict_conditions: fail on scene descriptions that name no condition (index building only).
         n_positives: positives per tuple.
@@ -213,7 +228,7 @@ class VPRDataModule(_NuScenesData):
 
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(), batch_size: int = 8,
-                 num_workers: int = 4, pin_memory: bool = True, cache_dir: str | None = None,
+                 num_workers: int | None = None, pin_memory: bool | None = None, cache_dir: str | None = None,
                  strict_conditions: bool = False, n_positives: int = 1, n_negatives: int = 6,
                  eval_batch_size: int | None = None, seed: int = 0, negative_min_dist_m: float = 0.0,
                  val_fraction: float = 0.15, load_images: bool = True, predict_split: str = "test") -> None:

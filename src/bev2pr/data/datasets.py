@@ -85,6 +85,7 @@ class FrontCameraImages:
         return out, post_rot, post_tran
 
     def tensor(self, i: int) -> torch.Tensor:
+        """``(3, H, W)`` uint8 RGB transformed image of sample ``i``."""
         return to_tensor(self.load(i)[0])
 
     def item(self, i: int, image: bool = True) -> dict[str, torch.Tensor]:
@@ -149,6 +150,7 @@ class EpochSampler(Sampler):
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
+        """The epoch of the next pass when there is no ``epoch_fn`` (Lightning calls it before each epoch)."""
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
@@ -211,9 +213,11 @@ class VPRTupleDataset(Dataset):
                                  f"that the {split} split spans: no sample could be a negative")
 
     def set_epoch(self, epoch: int) -> None:
+        """The epoch of items indexed by ``item`` alone (an ``(item, epoch)`` index brings its own)."""
         self.epoch = int(epoch)
 
     def set_negative_sampler(self, fn: NegativeSampler) -> None:
+        """Draw negatives with ``fn(query_row, candidate_rows, count, rng) -> rows`` from now on (class doc)."""
         self.negative_sampler = fn
 
     def __len__(self) -> int:

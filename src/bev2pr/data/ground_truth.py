@@ -62,6 +62,7 @@ class MapGeometry:
             self.trees[layer] = STRtree(geoms)
 
     def query(self, layer: str, patch: Polygon) -> list:
+        """Geometries of ``layer`` whose bounding boxes meet ``patch`` (global frame; R-tree candidates, not exact)."""
         idx = self.trees[layer].query(patch)
         return [self.geoms[layer][i] for i in idx]
 
@@ -178,6 +179,7 @@ MAP_LAYERS = ("polygon", "line", "node", "canvas_edge", "lane_divider", "road_di
 
 
 def file_sha256(path: Path) -> str:
+    """Hex sha256 of a file's bytes, read in 4 MiB chunks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 22), b""):
@@ -258,6 +260,7 @@ def _dangling_map_token(data: dict) -> str | None:
 
 
 def map_expansion_path(dataroot: Path, location: str) -> Path:
+    """``<dataroot>/maps/expansion/<location>.json``, the map expansion file of a location."""
     return Path(dataroot) / "maps" / "expansion" / f"{location}.json"
 
 
@@ -318,6 +321,8 @@ class BEVGroundTruth:
         return self._maps[location]
 
     def cache_path(self, token: str, location: str) -> Path | None:
+        """Where the raster of sample ``token`` is cached (``None`` without a cache); a missing map file raises
+        :class:`DatasetError`."""
         if self.cache_dir is None:
             return None
         return self.cache_dir / self.map_key(location) / f"{token}.png"

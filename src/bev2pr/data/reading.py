@@ -98,6 +98,7 @@ class FrontCameraSamples:
         return Path(cache_dir) / self.tables_sha256[:12]
 
     def image_path(self, i: int) -> Path:
+        """Path of sample ``i``'s image file, ``dataroot / image[i]``."""
         return self.dataroot / self.image[i]
 
     def check_images(self) -> None:

@@ -26,6 +26,7 @@ BOOL = (lambda v: isinstance(v, bool), "true or false")
 
 
 def vector(n: int):
+    """Field check ``(predicate, what is expected)`` for a list of ``n`` finite numbers."""
     return (lambda v: isinstance(v, list) and len(v) == n and all(_finite(x) for x in v), f"a list of {n} numbers")
 
 
@@ -130,6 +131,7 @@ class TableReader:
         self.table_dir, self._get = Path(table_dir), get
 
     def where(self, table: str, rec: dict) -> str:
+        """``<table file>: record <token>``: how error messages name ``rec``."""
         return f"{self.table_dir / f'{table}.json'}: record {rec.get('token', '?')}"
 
     def field(self, table: str, rec: dict, key: str, spec: tuple = (None, "")) -> object:
@@ -143,6 +145,8 @@ class TableReader:
         return value
 
     def dangling(self, table: str, rec: dict, key: str, target: str, token: object) -> DatasetError:
+        """The :class:`DatasetError` (returned, not raised) for ``rec[key]`` naming a ``target`` ``token`` that
+        ``target.json`` lacks."""
         return DatasetError(f"{self.where(table, rec)}: field '{key}' names {target} {token!r}, which "
                             f"{target}.json lacks (a dangling token: tables of different downloads or versions?)")
 

@@ -1,4 +1,4 @@
 """Evaluation: recall@k with the VPR-NuScenes protocol."""
-from bev2pr.eval.recall import RecallAtK, RetrievalGroundTruth
+from bev2pr.eval.recall import Rankings, RecallAtK, RetrievalGroundTruth
 
-__all__ = ["RecallAtK", "RetrievalGroundTruth"]
+__all__ = ["Rankings", "RecallAtK", "RetrievalGroundTruth"]

@@ -86,6 +86,29 @@ def _search(db: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
     return nn
 
 
+@dataclass(frozen=True)
+class Rankings:
+    """Ranked retrievals of every query (rows in one order), see :meth:`RecallAtK.rankings`.
+
+    Attributes:
+        query: ``(Q,)`` sample ids of the queries.
+        ranked: ``(Q, k)`` sample ids of their first k candidates, nearest first (``-1`` past the end).
+        hits: ``(Q, k)`` whether each candidate is a positive of its query.
+        difficulty: ``(Q,)`` each query's difficulty (``easy`` / ``semi_hard`` / ``hard``).
+    """
+
+    query: np.ndarray
+    ranked: np.ndarray
+    hits: np.ndarray
+    difficulty: np.ndarray
+
+    def recall_at(self, n: int, subset: str | None = None) -> float:
+        """Recall@n in percent over all queries or one difficulty (NaN without queries)."""
+        found = self.hits[:, :max(n, 0)].any(axis=1)
+        m = np.ones(len(self.query), bool) if subset is None else self.difficulty == subset
+        return 100.0 * float(found[m].mean()) if m.any() else float("nan")
+
+
 class RecallAtK(Metric):
     """Recall@k in percent, for all queries and the Easy / Semi-Hard / Hard subsets.
 
@@ -179,10 +202,23 @@ class RecallAtK(Metric):
         at = np.minimum(at, max(len(self._pos_codes) - 1, 0))
         return (self._pos_codes[at] == codes) if len(self._pos_codes) else np.zeros(codes.shape, bool)
 
-    def _recall(self, desc: np.ndarray, ids: np.ndarray) -> dict[str, float]:
+    def rankings(self, k: int | None = None) -> Rankings:
+        """The ranked lists behind :meth:`compute`: for every query, its first ``k`` (default: the largest
+        k) candidates after the same-scene exclusion, whether each is a positive, and the query's difficulty.
+        For pictures of retrieval results and for curves (recall@N for every N ≤ k)."""
+        if isinstance(self.ids, list) and not self.ids:
+            raise ValueError("RecallAtK.rankings() called before any update()")
+        desc = dim_zero_cat(self.descriptors).cpu().numpy().astype(np.float32)
+        ids = dim_zero_cat(self.ids).cpu().numpy().astype(np.int64)
+        ids, first = np.unique(ids, return_index=True)
+        return self._rank(desc[first], ids, self.k[-1] if k is None else int(k))
+
+    def _rank(self, desc: np.ndarray, ids: np.ndarray, k: int) -> Rankings:
         gt = self.gt
         # A ranking never holds more than the evaluated samples: recall@k for a larger k is recall@(all).
-        kmax = min(self.k[-1], len(ids))
+        kmax = min(k, len(ids))
+        q_all: list[np.ndarray] = []
+        ranked_all: list[np.ndarray] = []
         hits_all: list[np.ndarray] = []
         diff_all: list[np.ndarray] = []
         evaluated = np.zeros(len(gt), bool)
@@ -212,14 +248,23 @@ class RecallAtK(Metric):
             ranked = np.take_along_axis(cand, order, axis=1)
             valid = np.take_along_axis(keep, order, axis=1)
             hit = valid & self._is_pos(np.repeat(q_ids[:, None], ranked.shape[1], axis=1), np.maximum(ranked, 0))
+            q_all.append(q_ids)
+            ranked_all.append(np.where(valid, ranked, -1))
             hits_all.append(hit)
             diff_all.append(difficulty[q_ids])
         if not hits_all:
             raise ValueError("no evaluated sample has a positive among the evaluated samples of its split: "
                              "recall is undefined (evaluate a split that has queries)")
         width = max(h.shape[1] for h in hits_all)
-        hits = np.concatenate([np.pad(h, ((0, 0), (0, width - h.shape[1]))) for h in hits_all])
-        diff = np.concatenate(diff_all)
+
+        def pad(blocks: list[np.ndarray], value) -> np.ndarray:
+            return np.concatenate([np.pad(b, ((0, 0), (0, width - b.shape[1])), constant_values=value) for b in blocks])
+
+        return Rankings(np.concatenate(q_all), pad(ranked_all, -1), pad(hits_all, False), np.concatenate(diff_all))
+
+    def _recall(self, desc: np.ndarray, ids: np.ndarray) -> dict[str, float]:
+        r = self._rank(desc, ids, self.k[-1])
+        hits, diff, width = r.hits, r.difficulty, r.hits.shape[1]
         found = np.cumsum(hits, axis=1) > 0  # success at rank ≤ j
         col = {k: min(k, width) - 1 for k in self.k}
         out: dict[str, float] = {"queries": float(len(hits))}

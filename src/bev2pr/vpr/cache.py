@@ -37,6 +37,7 @@ def tensors_sha256(module: nn.Module) -> str:
 
 
 def cache_key(parts: dict) -> str:
+    """16 hex digits of the sha256 of ``parts`` as sorted-key JSON (other values by ``str``): a cache folder's name."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -55,6 +56,7 @@ class FrozenFeatureCache:
 
     @staticmethod
     def exists(folder: str | os.PathLike) -> bool:
+        """Whether ``folder`` holds a built cache (its ``meta.json``)."""
         return (Path(folder) / "meta.json").is_file()
 
     @classmethod

@@ -39,6 +39,8 @@ class TupleMiner(BaseMiner):
         self.tuple_size, self.n_positives = tuple_size, n_positives
 
     def mine(self, embeddings: Tensor, labels: Tensor, ref_emb: Tensor, ref_labels: Tensor):
+        """``(anchors, positives, negatives)`` index tensors, each ``(B · P · (T − 1 − P),)`` for ``B`` tuples of
+        ``T = tuple_size`` rows of ``embeddings`` ``(B · T, D)``."""
         T, P = self.tuple_size, self.n_positives
         n = len(embeddings)
         if n % T:
@@ -79,6 +81,7 @@ class TripletFilter(nn.Module):
         self.n = n
 
     def is_positive(self, a: Tensor, b: Tensor) -> Tensor:
+        """Elementwise whether index rows ``a`` and ``b`` (same shape) are a positive pair (bool, that shape)."""
         codes = a * self.n + b
         if not len(self.codes):
             return torch.zeros_like(codes, dtype=torch.bool)

@@ -26,8 +26,10 @@ from torch import Tensor
 
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.bev.module import BEVPretrainModule
-from bev2pr.eval import RecallAtK, RetrievalGroundTruth
+from bev2pr.eval import Rankings, RecallAtK, RetrievalGroundTruth
+from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.utils.config import init_args, plain
+from bev2pr.utils.io import write_image_atomic
 from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
 from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
 from bev2pr.vpr.net import BEV2PRNet, Descriptors
@@ -103,6 +105,8 @@ class BEV2PRModule(L.LightningModule):
         netvlad_init_samples: training samples whose features initialise NetVLAD's clusters.
         stage1_hparams: Stage I's hyper-parameters (filled in from the checkpoint; lets a Stage II
             checkpoint load without the Stage I file).
+        pictures: hard validation queries drawn with their top 5 after every validation (TensorBoard and the
+            run's ``pictures/``; ``0``: none).
     """
 
     def __init__(self, stage1_checkpoint: str | None = None, aggregator: str = "convap",
@@ -114,7 +118,7 @@ class BEV2PRModule(L.LightningModule):
                  lr: float = 1e-5, new_lr: float | None = None, weight_decay: float = 1e-3,
                  k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
                  feature_cache_dtype: str = "float16", netvlad_init_samples: int = 500,
-                 stage1_hparams: dict | None = None) -> None:
+                 stage1_hparams: dict | None = None, pictures: int = 4) -> None:
         super().__init__()
         # The frozen parts stay in eval mode by design (batch-norm statistics never move).
         warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode at the start of training")
@@ -281,7 +285,41 @@ class BEV2PRModule(L.LightningModule):
         if self.trainer.sanity_checking:  # a few batches hold too few places for a recall; the steps ran
             self.val_recall.reset()
             return
+        if self.hparams.get("pictures", 0) and self.trainer.is_global_zero:
+            self.log_retrievals(self.val_recall.rankings(5))
         self._log_recall(self.val_recall, "val")
+
+    def retrieval_picture(self, rankings: Rankings, n: int) -> np.ndarray | None:
+        """RGB picture of ``n`` queries (hard ones first, in id order) beside their top 5, framed green where a
+        match is a positive; images come from the DataModule (``images.item(row)["image"]``)."""
+        images = getattr(self.trainer.datamodule, "images", None) if self._trainer is not None else None
+        if images is None or not len(rankings.query):
+            return None
+        order = np.argsort(rankings.difficulty != "hard", kind="stable")[:n]
+
+        def rgb(row: int) -> np.ndarray:
+            return images.item(int(row))["image"].permute(1, 2, 0).numpy().astype(np.uint8)
+
+        rows = []
+        for q in order:
+            ranked = [int(r) for r in rankings.ranked[q] if r >= 0]
+            rows.append(draw_retrievals(rgb(rankings.query[q]), [rgb(r) for r in ranked],
+                                        rankings.hits[q][:len(ranked)].tolist(),
+                                        query_label=f"query ({rankings.difficulty[q]})"))
+        return stack_rows(rows)
+
+    def log_retrievals(self, rankings: Rankings) -> None:
+        """The :meth:`retrieval_picture` of ``rankings`` to the logger (when it takes images) and as PNG under
+        ``<log dir>/pictures/``."""
+        pic = self.retrieval_picture(rankings, self.hparams.pictures)
+        if pic is None:
+            return
+        experiment = getattr(self.logger, "experiment", None) if self.logger is not None else None
+        if hasattr(experiment, "add_image"):
+            experiment.add_image("val/retrievals", pic, self.global_step, dataformats="HWC")
+        if self.logger is not None:  # no logger, no run folder: nothing written into the working directory
+            folder = Path(self.trainer.log_dir) / "pictures"
+            write_image_atomic(folder / f"epoch{self.current_epoch:03d}_retrievals.png", pic[..., ::-1].copy())
 
     def on_test_epoch_end(self) -> None:
         self._log_recall(self.test_recall, "test")

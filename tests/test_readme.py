@@ -1,0 +1,149 @@
+"""Every command of the README is run, so that none goes stale.
+
+* ``python`` blocks run as written, in a folder whose ``data/synth`` is the default town (tiny images),
+  ``data/synth-index`` its index and ``runs/bev_synthetic/…/last.ckpt`` a tiny Stage I checkpoint; the
+  Trainer is cut to one training batch per fit (validation and test run whole).
+* ``bash`` lines: ``bev2pr synth`` runs on a tiny world (a few scenes and frames appended), ``bev2pr index`` and
+  ``bev2pr configs`` run as written; the LightningCLI commands (``bev2pr bev|vpr …``) run with
+  ``--print_config`` appended, which parses the config and every option (their training is what ``make demo``
+  and tests/test_vpr.py run); the lines ``make demo`` runs must appear in its recipe (``make -n demo``).
+* The option table of "Configs and options" matches the CLI's own defaults.
+"""
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from bev2pr.cli import main as cli_main
+from bev2pr.data import RasterConfig, build_index, read_front_camera
+from test_bev_model import TINY_MODEL
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+BLOCKS = re.findall(r"```(\w+)\n(.*?)```", README, re.S)
+PYTHON = [b for lang, b in BLOCKS if lang == "python"]
+BASH = [line.split(" #")[0].strip() for lang, b in BLOCKS if lang == "bash" for line in b.splitlines()]
+BASH = [c for line in BASH for c in line.split(" && ") if c]
+# Commands run elsewhere: the Makefile targets themselves, installing, building, viewing logs, benchmarks.
+ELSEWHERE = ("make ", "pip ", "python -m build", "tensorboard ", "python benchmarks/")
+
+
+@pytest.fixture(scope="module")
+def workdir(default_poses_root, tmp_path_factory):
+    """A user's folder: data/synth, data/synth-index and a Stage I checkpoint where the README says."""
+    from bev2pr.bev import BEVPretrainModule
+
+    work = tmp_path_factory.mktemp("readme")
+    (work / "data").mkdir()
+    (work / "data" / "synth").symlink_to(default_poses_root)
+    index = build_index(read_front_camera(str(default_poses_root), "v1.0-trainval"))
+    index.save(work / "data" / "synth-index")
+    torch.manual_seed(0)
+    module = BEVPretrainModule(RasterConfig().grid(index.config.ahead_m), **TINY_MODEL, pictures=0)
+    ckpt = work / "runs" / "bev_synthetic" / "version_0" / "checkpoints" / "last.ckpt"
+    ckpt.parent.mkdir(parents=True)
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    return work
+
+
+PRELUDE = """
+import lightning as L
+_init = L.Trainer.__init__
+def _one_batch(self, *args, **kwargs):
+    kwargs.pop("max_time", None)
+    kwargs.update(max_epochs=1, limit_train_batches=1, num_sanity_val_steps=0, enable_progress_bar=False,
+                  enable_model_summary=False)
+    _init(self, *args, **kwargs)
+L.Trainer.__init__ = _one_batch
+"""
+
+
+def test_readme_has_commands():
+    assert len(PYTHON) >= 3 and len(BASH) >= 15
+
+
+@pytest.mark.parametrize("k", range(len(PYTHON)))
+def test_python_block_runs(workdir, k):
+    code = PYTHON[k]
+    run = subprocess.run([sys.executable, "-c", PRELUDE + code], cwd=workdir, capture_output=True, text=True,
+                         timeout=600, env={**__import__("os").environ, "PYTHONWARNINGS": "ignore"})
+    assert run.returncode == 0, f"README python block {k}:\n{code}\n{run.stderr[-4000:]}"
+
+
+def _demo_recipe() -> str:
+    run = subprocess.run(["make", "-n", "-B", "demo"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    return " ".join(run.stdout.replace("\\\n", " ").split())
+
+
+@pytest.mark.parametrize("command", [c for c in BASH if c.startswith("bev2pr ")])
+def test_bash_command_runs(workdir, command, tmp_path, capsys):
+    argv = shlex.split(command)[1:]
+    if argv[0] in ("bev", "vpr"):
+        with pytest.raises(SystemExit) as stop:  # jsonargparse ends --print_config with exit 0
+            cli_main([*argv, "--print_config"])
+        assert stop.value.code in (0, None), command
+        assert "model:" in capsys.readouterr().out
+        return
+    if argv[0] == "report":
+        assert " ".join(argv[1:]) in _demo_recipe(), f"{command!r} is not what make demo runs"
+        return
+    import os
+
+    os.chdir(workdir)  # the module's other tests chdir too; pytest restores cwd per test via monkeypatch only
+    try:
+        if argv[0] == "synth":
+            out = argv[argv.index("--out") + 1] if "--out" in argv else None
+            if out:
+                argv[argv.index("--out") + 1] = str(tmp_path / out)
+            if "--preview" in argv:
+                argv[argv.index("--preview") + 1] = str(tmp_path / argv[argv.index("--preview") + 1])
+            argv += ["--scenes", "2", "--frames", "2", "--image-size", "96x54", "--no-progress"]
+        elif argv[0] == "index":
+            argv[argv.index("--out") + 1] = str(tmp_path / "index")
+            if not Path(argv[argv.index("--dataroot") + 1]).exists():
+                pytest.skip(f"{command}: a real nuScenes dataroot (not on this machine)")
+        elif argv[0] == "configs" and argv[1] == "copy":
+            argv[-1] = str(tmp_path / argv[-1])
+        assert cli_main(argv) == 0, command
+    finally:
+        os.chdir(ROOT)
+
+
+def test_every_bash_line_is_covered():
+    """A README command is a `bev2pr` command (run above) or one of the few run elsewhere."""
+    for c in BASH:
+        assert c.startswith("bev2pr ") or c.startswith(ELSEWHERE), f"README command not exercised: {c!r}"
+
+
+def test_demo_runs_the_commands_the_readme_lists():
+    recipe = _demo_recipe()
+    for listed in ("bev2pr synth --out data/synth", "bev2pr index --dataroot data/synth --out data/synth-index",
+                   "bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml",
+                   "bev2pr vpr fit --config configs/synthetic/vpr_convap.yaml",
+                   "bev2pr vpr test --config configs/synthetic/vpr_convap_bev.yaml", "bev2pr report"):
+        assert listed in recipe, listed
+
+
+def test_option_table_matches_the_cli(capsys):
+    """Each row of the README's option table names a real option with the default the CLI prints."""
+    section = README.split("## Configs and options", 1)[1].split("\n## ", 1)[0]
+    rows = re.findall(r"^\| `--([\w.]+)` \| (.+?) \|", section, re.M)
+    assert len(rows) >= 10
+    with pytest.raises(SystemExit):
+        cli_main(["vpr", "fit", "--print_config", "--model.stage1_checkpoint=x.ckpt", "--data.dataroot=x"])
+    config = yaml.safe_load(capsys.readouterr().out)
+    for option, default in rows:
+        node = config
+        for part in option.split("."):
+            assert isinstance(node, dict) and part in node, f"--{option} is not an option of bev2pr vpr fit"
+            node = node[part]
+        default = default.strip("`")
+        if default in ("—",) or " " in default:
+            continue  # required, or described in words
+        assert yaml.safe_load(default) == node, f"--{option}: README says {default}, the CLI {node!r}"
