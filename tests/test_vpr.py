@@ -281,6 +281,28 @@ def test_cli_fit_step(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch, s
     assert pic is not None and pic.shape[0] >= 4 * 96
 
 
+def test_cli_pair_shares_one_cache_and_predicts_from_it(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):
+    """Without and with BEV on one Stage I fill one feature cache (whichever runs first), and ``predict`` reads it:
+    its descriptors match those computed from the images."""
+    monkeypatch.chdir(tmp_path)
+    short = ["--trainer.max_epochs=1", "--trainer.limit_train_batches=1", "--trainer.limit_val_batches=0"]
+    for structural in (False, True):
+        name = f"--trainer.logger.init_args.name=pair_{structural}"
+        cli_main(["vpr", "fit", *_cli_args(tiny_root, vpr_data, stage1_ckpt, structural, cache=tmp_path / "cache"),
+                  name, *short])
+    assert len(list((tmp_path / "cache" / "features").glob("frozen-*"))) == 1
+    run = tmp_path / "runs" / "pair_True" / "version_0"
+    out = {}
+    for cache in (tmp_path / "cache", None):
+        folder = tmp_path / f"pred_{cache is not None}"
+        cli_main(["vpr", "predict", *_cli_args(tiny_root, vpr_data, stage1_ckpt, True, cache=cache),
+                  "--trainer.logger=false",
+                  f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}", f"--prediction_writer.output_dir={folder}"])
+        out[cache is not None] = np.load(folder / "descriptors.npy")
+    assert len(list((tmp_path / "cache" / "features").glob("frozen-*"))) == 1  # predict reused it
+    np.testing.assert_allclose(out[True], out[False], atol=2e-2)  # float16 storage
+
+
 def test_cli_resume_reproduces_an_uninterrupted_run(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):
     args = _cli_args(tiny_root, vpr_data, stage1_ckpt)
     runs = {}

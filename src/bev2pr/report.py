@@ -46,6 +46,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from bev2pr.data.index import VPRIndex
+    from bev2pr.eval.recall import Rankings
 
 #: The ranks N of the recall curves (``recall@N`` for N = 1..25).
 RECALL_N: tuple[int, ...] = tuple(range(1, 26))
@@ -83,6 +84,7 @@ class RunResult:
         recall: :meth:`RecallAtK.compute` with k = 1..25, as floats (percent): ``recall@k``,
             ``<subset>/recall@k`` for ``easy``, ``semi_hard``, ``hard`` (NaN without queries), ``queries``
             and ``<subset>/queries``.
+        rankings: :meth:`RecallAtK.rankings` behind ``recall``: each query's first 25 test samples.
     """
 
     path: Path
@@ -95,6 +97,7 @@ class RunResult:
     rows: np.ndarray
     descriptors: np.ndarray
     recall: dict[str, float] = field(default_factory=dict)
+    rankings: Rankings | None = None
 
     def recall_at(self, subset: str, k: int) -> float:
         """Recall@k in percent of ``subset`` (``whole``, ``easy``, ``semi_hard``, ``hard``); NaN without queries."""
@@ -326,10 +329,11 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
     try:
         metric.update(torch.from_numpy(desc), torch.from_numpy(rows))
         recall = {k: float(v) for k, v in metric.compute().items()}
+        rankings = metric.rankings()
     except ValueError as err:
         raise ReportError(f"{desc_path}: {err}") from None
     return RunResult(run, name or default_name(aggregator, structural), aggregator, structural, cfg, dataroot, index,
-                     rows, desc, recall)
+                     rows, desc, recall, rankings)
 
 
 def load_runs(paths: Sequence[str | Path], names: Sequence[str] | None = None) -> list[RunResult]:
@@ -496,30 +500,33 @@ def example_queries(run: RunResult, n: int = 4) -> np.ndarray:
 
 
 def retrievals(run: RunResult, queries: Sequence[int] | np.ndarray, k: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """The top-``k`` test samples of each query, as recall ranks them: L2 distance, nearest first, the query's
-    own scene (itself included) excluded.
+    """The top-``k`` test samples of each query, as recall ranks them (:attr:`RunResult.rankings`): L2
+    distance, nearest first, the query's own scene (itself included) excluded.
 
     Args:
-        queries: ``(Q,)`` index rows of test samples.
+        queries: ``(Q,)`` index rows of test queries (test samples with a positive in the test split),
+            ``k`` ≤ 25.
 
     Returns:
         ``(Q, k)`` int64 index rows (``-1`` where fewer than ``k`` remain) and ``(Q, k)`` bool, True for a positive.
     """
     queries = np.asarray(queries, dtype=np.int64).reshape(-1)
-    at = np.searchsorted(run.rows, queries)
-    if len(queries) and (np.any(at >= len(run.rows)) or np.any(run.rows[np.minimum(at, len(run.rows) - 1)] != queries)):
-        raise ReportError(f"queries must be index rows of the test split of {run.path}")
-    scene = run.index.scene_ids()
-    pos = {(int(q), int(p)) for q, p in run.index.positives}
+    ranked = run.rankings
+    if ranked is None:
+        raise ReportError(f"run {run.path} holds no rankings: load it with load_run")
+    if not 1 <= k <= RECALL_N[-1]:
+        raise ReportError(f"k must lie in 1..{RECALL_N[-1]}, got {k}")
+    at = {int(q): i for i, q in enumerate(ranked.query)}
+    missing = [int(q) for q in queries if int(q) not in at]
+    if missing:
+        raise ReportError(f"index row {missing[0]} is not a test query of {run.path} (a test sample with a positive "
+                          f"in the test split)")
+    sel = [at[int(q)] for q in queries]
+    width = ranked.ranked.shape[1]
     top = -np.ones((len(queries), k), np.int64)
     is_pos = np.zeros((len(queries), k), bool)
-    for i, (q, a) in enumerate(zip(queries, at)):
-        d = ((run.descriptors.astype(np.float64) - run.descriptors[a].astype(np.float64)) ** 2).sum(axis=1)
-        d[scene[run.rows] == scene[q]] = np.inf
-        order = np.argsort(d, kind="stable")
-        order = order[np.isfinite(d[order])][:k]
-        top[i, :len(order)] = run.rows[order]
-        is_pos[i, :len(order)] = [(int(q), int(c)) in pos for c in run.rows[order]]
+    top[:, :min(k, width)] = ranked.ranked[sel, :k]
+    is_pos[:, :min(k, width)] = ranked.hits[sel, :k]
     return top, is_pos
 
 

@@ -92,12 +92,13 @@ class FrozenFeatureCache:
                               + "\n")
         return cls(folder)
 
-    def lookup(self, ids: Tensor, device=None, dtype=torch.float32) -> dict[str, Tensor]:
-        """The cached features of the index rows ``ids`` (any shape ``S``) as tensors ``(*S, …)``."""
+    def lookup(self, ids: Tensor, device=None, dtype=torch.float32, names=None) -> dict[str, Tensor]:
+        """The cached features of the index rows ``ids`` (any shape ``S``) as tensors ``(*S, …)``: those named
+        in ``names`` (default: all)."""
         flat = ids.reshape(-1).cpu().numpy()
         if not self.filled[flat].all():
             missing = flat[~self.filled[flat]]
             raise KeyError(f"the feature cache {self.folder} lacks index rows {missing[:5].tolist()}: it was built "
                            f"for other samples; delete it to rebuild")
         return {n: torch.from_numpy(np.ascontiguousarray(a[flat])).to(device=device, dtype=dtype)
-                .reshape(*ids.shape, *a.shape[1:]) for n, a in self.arrays.items()}
+                .reshape(*ids.shape, *a.shape[1:]) for n, a in self.arrays.items() if names is None or n in names}

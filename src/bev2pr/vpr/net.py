@@ -139,15 +139,20 @@ class BEV2PRNet(nn.Module):
         return self.own_bottom(normalize_images(image, self.mean, self.std, self.own_bottom[0].weight))
 
     def frozen(self, image: Tensor, intrinsics: Tensor | None = None, post_rot: Tensor | None = None,
-               post_tran: Tensor | None = None, bev_from_camera: Tensor | None = None) -> dict[str, Tensor]:
+               post_tran: Tensor | None = None, bev_from_camera: Tensor | None = None,
+               bev: bool | None = None) -> dict[str, Tensor]:
         """What the frozen parts compute for ``(B, 3, H, W)`` uint8 images and their cameras:
         ``block11`` (the visual stream's input, ``(B, 112, H/16, W/16)``) and, with the structural stream,
-        ``bev`` (its input, see ``bev_tap``). A feature cache stores exactly these."""
+        ``bev`` (its input, see ``bev_tap``). A feature cache stores exactly these.
+
+        ``bev`` (default: ``structural``) computes ``bev`` whenever there is a Stage I model, so that one
+        cache serves a network with and one without the structural stream on the same Stage I."""
+        bev = self.structural if bev is None else bev and self.stage1 is not None
         out: dict[str, Tensor] = {}
         with torch.no_grad():
             if self.own_bottom is None or not self.train_visual_bottom:
                 out["block11"] = self._visual_bottom(image)
-            if self.structural:
+            if bev:
                 if any(c is None for c in (intrinsics, post_rot, post_tran, bev_from_camera)):
                     raise ValueError("the structural stream needs the cameras: intrinsics, post_rot, post_tran, "
                                      "bev_from_camera")
