@@ -48,6 +48,18 @@ def workdir(default_poses_root, tmp_path_factory):
     ckpt = work / "runs" / "bev_synthetic" / "version_0" / "checkpoints" / "last.ckpt"
     ckpt.parent.mkdir(parents=True)
     torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    # A tiny Stage II run where the README's export command reads it, and its export where its snippet does.
+    from bev2pr.export import export_descriptor_model
+    from test_export import write_tiny_stage2
+
+    stage2 = work / "runs" / "demo" / "vpr_convap_bev" / "version_0" / "checkpoints" / "last.ckpt"
+    write_tiny_stage2(stage2, ckpt)
+    saved = torch.load(stage2, weights_only=True)  # the data it was trained on, as Lightning records it
+    saved["datamodule_hyper_parameters"] = {
+        "dataroot": "data/synth", "index_dir": "data/synth-index", "version": "v1.0-trainval",
+        "transform": {"size": [176, 64], "crop_bottom": 0}, "val_fraction": 0.15}
+    torch.save(saved, stage2)
+    export_descriptor_model(stage2, work / "exports" / "convap_bev", "both", progress=False)
     return work
 
 
@@ -108,6 +120,9 @@ def test_bash_command_runs(workdir, command, tmp_path, capsys):
             argv[argv.index("--out") + 1] = str(tmp_path / "index")
             if not Path(argv[argv.index("--dataroot") + 1]).exists():
                 pytest.skip(f"{command}: a real nuScenes dataroot (not on this machine)")
+        elif argv[0] == "export":
+            argv[argv.index("--out") + 1] = str(tmp_path / "export")
+            argv += ["--format", "torchscript", "--no-progress"]
         elif argv[0] == "configs" and argv[1] == "copy":
             argv[-1] = str(tmp_path / argv[-1])
         assert cli_main(argv) == 0, command

@@ -119,6 +119,10 @@ class BEV2PRCLI(LightningCLI):
         # are no options and would not parse, so they are left out (the link sets them again).
         sub = self.config.get("subcommand")
         ckpt = self.config[sub].get("ckpt_path") if sub else None
+        if ckpt and not Path(ckpt).is_file() and ckpt not in ("best", "last", "hpc") and "registry" not in ckpt:
+            # Said here, before the model is built from the config instead (whose error would mislead).
+            raise FileNotFoundError(f"--ckpt_path {ckpt} is not a file: give a checkpoint of `{self.parser.prog} "
+                                    f"fit` (runs/<name>/version_<n>/checkpoints/*.ckpt)")
         if not ckpt or not Path(ckpt).is_file():
             return
         hparams = torch.load(ckpt, weights_only=True, map_location="cpu", mmap=True).get("hyper_parameters", {})
@@ -165,8 +169,38 @@ class VPRCLI(BEV2PRCLI):
     prediction_writer = DescriptorWriter
 
 
+def _names_data_class(argv: Sequence[str], configs: Sequence[str]) -> bool:
+    """Whether a command picks its DataModule by class: ``--data.class_path`` on the command line, or a config
+    whose ``data:`` (or the ``_*.yaml`` file it names, next to the config) holds a ``class_path``.
+
+    Such a command (``configs/kitti/eval.yaml``: ``bev2pr.data.kitti.KITTIOdometryDataModule``) gets the
+    LightningCLI's subclass mode for ``data``, any LightningDataModule by ``class_path`` / ``init_args``;
+    every other keeps :class:`~bev2pr.data.VPRDataModule` as the fixed class, so that its plain ``data:``
+    options, ``--help`` and ``--print_config`` stay as they are. A config that does not read is left to the
+    LightningCLI to report.
+    """
+    import yaml
+
+    if any(a.startswith("--data.class_path") for a in argv):
+        return True
+    for path in configs:
+        try:
+            data = (yaml.safe_load(Path(path).read_text()) or {}).get("data")
+            if isinstance(data, str) and data.endswith((".yaml", ".yml")):
+                data = yaml.safe_load((Path(path).parent / data).read_text())
+        except (OSError, AttributeError, yaml.YAMLError):
+            continue
+        if isinstance(data, dict) and "class_path" in data:
+            return True
+    return False
+
+
 def run(stage: str, argv: Sequence[str]) -> None:
-    """``bev2pr bev …`` (Stage I) or ``bev2pr vpr …`` (Stage II) through the LightningCLI."""
+    """``bev2pr bev …`` (Stage I) or ``bev2pr vpr …`` (Stage II) through the LightningCLI.
+
+    ``bev2pr vpr`` takes :class:`~bev2pr.data.VPRDataModule` options under ``data:``, or any DataModule named
+    by ``data: {class_path: …, init_args: …}`` (:func:`_names_data_class`), e.g. KITTI for ``test``.
+    """
     if stage == "bev":
         from bev2pr.bev.module import BEVPretrainModule as model
         from bev2pr.data.datamodules import BEVPretrainDataModule as data
@@ -181,9 +215,14 @@ def run(stage: str, argv: Sequence[str]) -> None:
     configs = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--config"]
     configs += [a.split("=", 1)[1] for a in argv if a.startswith("--config=")]
     name = Path(configs[-1]).stem if configs else stage  # runs/<config name>/ unless the config names one
+    mode = {}
+    if stage == "vpr" and _names_data_class(argv, configs):
+        import lightning as L
+
+        data, mode = L.LightningDataModule, {"subclass_mode_data": True}
     logger = {"class_path": "lightning.pytorch.loggers.TensorBoardLogger", "init_args": {"save_dir": "runs",
                                                                                       "name": name}}
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")  # we pass ours on purpose
         cli(model, data, args=argv, trainer_defaults={"logger": logger}, save_config_kwargs={"overwrite": True},
-            parser_kwargs={"prog": f"bev2pr {stage}"})
+            parser_kwargs={"prog": f"bev2pr {stage}"}, **mode)

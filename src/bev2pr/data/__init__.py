@@ -9,6 +9,7 @@ from bev2pr.utils.lazy import lazy_exports
 _EXPORTS = {
     "BEVPretrainDataModule": "datamodules",
     "VPRDataModule": "datamodules",
+    "KITTIOdometryDataModule": "kitti",
     "DatasetError": "errors",
     "BEVGroundTruth": "ground_truth",
     "MapGeometry": "ground_truth",
@@ -30,6 +31,7 @@ __all__ = [
     "BEVGroundTruth",
     "BEVPretrainDataModule",
     "ConditionWarning",
+    "KITTIOdometryDataModule",
     "DatasetError",
     "FrontCameraSamples",
     "IndexConfig",

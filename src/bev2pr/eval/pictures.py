@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 RIGHT, WRONG, QUERY = (40, 200, 80), (230, 50, 50), (255, 255, 255)
+UNKNOWN = (150, 150, 150)  # a match whose rightness is not known (a query without a pose)
 
 
 def _tile(image: np.ndarray, height: int, color: tuple[int, int, int], label: str, border: int) -> np.ndarray:
@@ -28,7 +29,7 @@ def _tile(image: np.ndarray, height: int, color: tuple[int, int, int], label: st
     return tile
 
 
-def draw_retrievals(query: np.ndarray, matches: Sequence[np.ndarray], correct: Sequence[bool],
+def draw_retrievals(query: np.ndarray, matches: Sequence[np.ndarray], correct: Sequence[bool | None],
                     labels: Sequence[str] | None = None, query_label: str = "query", height: int = 96,
                     border: int = 4) -> np.ndarray:
     """One RGB row: the query (white frame), then its matches in rank order, green if a positive, red if not.
@@ -36,7 +37,7 @@ def draw_retrievals(query: np.ndarray, matches: Sequence[np.ndarray], correct: S
     Args:
         query: the query image, ``(H, W, 3)`` uint8.
         matches: the retrieved images, nearest first.
-        correct: for each match, whether it is a positive of the query.
+        correct: for each match, whether it is a positive of the query (``None``: unknown, a grey frame).
         labels: a caption per match (default ``#1``, ``#2``…).
         height: tile height in pixels (widths keep each image's aspect ratio).
     """
@@ -44,7 +45,8 @@ def draw_retrievals(query: np.ndarray, matches: Sequence[np.ndarray], correct: S
         raise ValueError(f"one correct flag per match: {len(matches)} matches, {len(correct)} flags")
     labels = list(labels) if labels is not None else [f"#{i + 1}" for i in range(len(matches))]
     tiles = [_tile(query, height, QUERY, query_label, border)]
-    tiles += [_tile(m, height, RIGHT if ok else WRONG, lab, border) for m, ok, lab in zip(matches, correct, labels)]
+    tiles += [_tile(m, height, UNKNOWN if ok is None else RIGHT if ok else WRONG, lab, border)
+              for m, ok, lab in zip(matches, correct, labels)]
     gap = np.zeros((tiles[0].shape[0], 6, 3), np.uint8)
     return np.hstack([t for pair in zip(tiles, [gap] * len(tiles)) for t in pair][:-1])
 

@@ -1,7 +1,7 @@
 """Recall@k for place recognition with the consecutive-frame exclusion of VPR-NuScenes (paper §IV-B)."""
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +25,17 @@ class RetrievalGroundTruth:
         condition: optional ``(N,)`` str (``day``, ``night``, ``day_rain``, ``night_rain``); when given,
             a query's subset is recomputed from its *evaluated* positives (Table 1), so evaluating part of
             a split never files a query under a difficulty that only unevaluated positives give it.
+        database: optional ``(N,)`` bool, for a database / query protocol (KITTI, BEVPlace's split): a
+            query ranks only the database samples of its split, and only samples outside the database
+            can be queries; every positive must then pair a non-database query with a database sample.
+            ``None``: every evaluated sample is a candidate of every other (VPR-NuScenes).
+        group: optional ``(N,)`` str, e.g. the KITTI sequence (``seq00``): recall is also reported per
+            group (``<group>/recall@k``) and as the unweighted mean over the groups (``mean/recall@k``).
+            A group name holds no ``/`` and is none of ``mean``, ``easy``, ``semi_hard``, ``hard``.
+
+    Difficulty subsets (``easy/recall@k``, …) are reported when the ground truth knows difficulties
+    (``condition`` given, or some ``difficulty`` other than ``none``); a protocol without them
+    (KITTI) passes ``difficulty`` all ``none``.
     """
 
     scene: np.ndarray
@@ -32,10 +43,12 @@ class RetrievalGroundTruth:
     difficulty: np.ndarray
     positives: np.ndarray
     condition: np.ndarray | None = None
+    database: np.ndarray | None = None
+    group: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.scene)
-        for name in ("split", "difficulty", "condition"):
+        for name in ("split", "difficulty", "condition", "database", "group"):
             v = getattr(self, name)
             if v is not None and len(v) != n:
                 raise ValueError(f"RetrievalGroundTruth.{name} has {len(v)} entries but scene has {n}: one per sample")
@@ -52,6 +65,21 @@ class RetrievalGroundTruth:
                              f"{pos.shape}")
         if pos.size and (pos.min() < 0 or pos.max() >= n):
             raise ValueError(f"RetrievalGroundTruth.positives name sample ids outside [0, {n})")
+        if self.database is not None:
+            db = np.asarray(self.database)
+            if db.dtype != bool:
+                raise ValueError(f"RetrievalGroundTruth.database must be a (N,) bool mask (True: a database sample), "
+                                 f"got {db.dtype}")
+            if pos.size and (not db[pos[:, 1]].all() or db[pos[:, 0]].any()):
+                bad = pos[np.argmax(~db[pos[:, 1]] | db[pos[:, 0]])]
+                raise ValueError(f"RetrievalGroundTruth.positives must pair a query outside the database with a "
+                                 f"database sample; ({bad[0]}, {bad[1]}) does not")
+        if self.group is not None:
+            names = sorted(set(np.asarray(self.group).astype(str)))
+            bad = [g for g in names if "/" in g or not g or g in ("mean", *DIFFICULTIES)]
+            if bad:
+                raise ValueError(f"RetrievalGroundTruth.group holds {bad[0]!r}: a group name must be non-empty, "
+                                 f"hold no '/' and be none of mean, {', '.join(DIFFICULTIES)} (e.g. seq00)")
         if pos.size:
             same = np.asarray(self.scene)[pos[:, 0]] == np.asarray(self.scene)[pos[:, 1]]
             if same.any():
@@ -124,6 +152,11 @@ class RecallAtK(Metric):
 
     Returns ``{"recall@k": …, "<subset>/recall@k": …, "queries": …, "<subset>/queries": …}``; a subset
     without queries gives NaN. Raises ``ValueError`` if no evaluated sample has a positive.
+
+    With a ``database`` mask in the ground truth a query ranks only the evaluated database samples of its
+    split, and ``left_out`` counts the samples outside the database that were no query; with ``group``,
+    ``<group>/recall@k``, ``<group>/queries`` (, ``<group>/left_out``) and ``mean/recall@k``, the unweighted
+    mean over the groups with queries (:func:`group_table` prints them as the paper's Table 6).
     """
 
     full_state_update = False
@@ -225,6 +258,7 @@ class RecallAtK(Metric):
         evaluated[ids] = True
         pos = np.asarray(gt.positives, dtype=np.int64).reshape(-1, 2)
         pos = pos[evaluated[pos[:, 0]] & evaluated[pos[:, 1]] & (gt.split[pos[:, 0]] == gt.split[pos[:, 1]])]
+        database = None if gt.database is None else np.asarray(gt.database, bool)
         has_pos = np.zeros(len(gt), bool)
         has_pos[pos[:, 0]] = True
         if gt.condition is not None:
@@ -233,14 +267,17 @@ class RecallAtK(Metric):
             difficulty = gt.difficulty
         for s in np.unique(gt.split[ids]):
             in_s = gt.split[ids] == s
-            db_ids, db = ids[in_s], desc[in_s]
-            q_local = np.nonzero(has_pos[db_ids])[0]
+            split_ids, split_desc = ids[in_s], desc[in_s]
+            q_local = np.nonzero(has_pos[split_ids])[0]
             if not len(q_local):
                 continue
+            # With a database mask only its samples are ranked; without, every evaluated sample of the split.
+            in_db = database[split_ids] if database is not None else np.ones(len(split_ids), bool)
+            db_ids, db = split_ids[in_db], split_desc[in_db]
             # The query's own scene (itself included) is removed, so look that much further.
             _, counts = np.unique(gt.scene[db_ids], return_counts=True)
-            nn = _search(db, db[q_local], kmax + int(counts.max()))
-            q_ids = db_ids[q_local]
+            nn = _search(db, split_desc[q_local], kmax + int(counts.max()))
+            q_ids = split_ids[q_local]
             cand = np.where(nn >= 0, db_ids[np.maximum(nn, 0)], -1)
             keep = (nn >= 0) & (gt.scene[np.maximum(cand, 0)] != gt.scene[q_ids][:, None])
             # First kmax kept candidates per query, in rank order.
@@ -270,9 +307,62 @@ class RecallAtK(Metric):
         out: dict[str, float] = {"queries": float(len(hits))}
         for k in self.k:
             out[f"recall@{k}"] = 100.0 * float(found[:, col[k]].mean())
-        for sub in DIFFICULTIES:
-            m = diff == sub
-            out[f"{sub}/queries"] = float(m.sum())
-            for k in self.k:
-                out[f"{sub}/recall@{k}"] = 100.0 * float(found[m, col[k]].mean()) if m.any() else float("nan")
+        gt = self.gt
+        if gt.condition is not None or (np.asarray(gt.difficulty).astype(str) != "none").any():
+            for sub in DIFFICULTIES:
+                m = diff == sub
+                out[f"{sub}/queries"] = float(m.sum())
+                for k in self.k:
+                    out[f"{sub}/recall@{k}"] = 100.0 * float(found[m, col[k]].mean()) if m.any() else float("nan")
+        # left_out: the samples outside the database that did not count as queries (no evaluated positive,
+        # or not evaluated at all), so that kept + left out = every query candidate of the protocol.
+        not_db = None if gt.database is None else ~np.asarray(gt.database, bool)
+        if not_db is not None:
+            out["left_out"] = float(not_db.sum() - len(hits))
+        if gt.group is not None:
+            group = np.asarray(gt.group).astype(str)
+            q_group = group[r.query]
+            for g in self.groups:
+                m = q_group == g
+                out[f"{g}/queries"] = float(m.sum())
+                if not_db is not None:
+                    out[f"{g}/left_out"] = float((not_db & (group == g)).sum() - m.sum())
+                for k in self.k:
+                    out[f"{g}/recall@{k}"] = 100.0 * float(found[m, col[k]].mean()) if m.any() else float("nan")
+            for k in self.k:  # the unweighted mean over the groups that have queries (the paper's "Mean")
+                per_group = [out[f"{g}/recall@{k}"] for g in self.groups if out[f"{g}/queries"] > 0]
+                out[f"mean/recall@{k}"] = float(np.mean(per_group)) if per_group else float("nan")
         return out
+
+    @property
+    def groups(self) -> tuple[str, ...]:
+        """The ground truth's group names in the order of their first sample (empty without groups)."""
+        if self.gt.group is None:
+            return ()
+        return tuple(dict.fromkeys(np.asarray(self.gt.group).astype(str).tolist()))
+
+
+def group_table(results: Mapping[str, float | Tensor], groups: Sequence[str], k: Sequence[int] = (1, 5, 10)) -> str:
+    """A Markdown table of per-group recall, laid out as the paper's Table 6: one column per group and the mean,
+    rows ``R@k`` (percent, one decimal), then ``queries`` and, when reported, ``left out``.
+
+    ``results`` is what :meth:`RecallAtK.compute` returns (keys ``<group>/recall@k``, ``mean/recall@k``,
+    ``<group>/queries``, ``<group>/left_out``; no ``test/`` prefix). A group without queries shows ``–``.
+    """
+    def value(key: str) -> float:
+        v = results.get(key, float("nan"))
+        return float(v.item() if isinstance(v, Tensor) else v)
+
+    def cell(v: float, digits: int) -> str:
+        return "–" if not np.isfinite(v) else f"{v:.{digits}f}"
+
+    cols = [*groups, "mean"]
+    lines = ["| recall (%) | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for n in k:
+        lines.append(f"| R@{n} | " + " | ".join(cell(value(f"{g}/recall@{n}"), 1) for g in cols) + " |")
+    counts = [("queries", "queries")] + ([("left out", "left_out")] if any(f"{g}/left_out" in results
+                                                                           for g in groups) else [])
+    for label, key in counts:  # counts add up: the mean column holds their sum
+        per = [value(f"{g}/{key}") for g in groups]
+        lines.append(f"| {label} | " + " | ".join(cell(v, 0) for v in per) + f" | Σ {cell(float(np.nansum(per)), 0)} |")
+    return "\n".join(lines)

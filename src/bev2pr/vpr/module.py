@@ -10,7 +10,11 @@ outputs are computed once (:class:`~bev2pr.vpr.cache.FrozenFeatureCache`) and ev
 trainable parts. ``predict_step`` returns descriptors with their sample tokens.
 
 The module receives tensors and the index from its DataModule (:class:`bev2pr.data.VPRDataModule`:
-batches of ``images``, cameras and ``ids``), never a devkit object.
+batches of ``images``, cameras and ``ids``), never a devkit object. An evaluation DataModule without an
+index brings its own protocol instead, ``dm.retrieval_ground_truth()`` (KITTI,
+:class:`bev2pr.data.kitti.KITTIOdometryDataModule`): it tests and predicts, never fits; when that ground
+truth has groups, ``test`` also prints recall per group and their mean (the paper's Table 6) and writes it
+to the run folder's ``test_recall.md``.
 """
 from __future__ import annotations
 
@@ -28,8 +32,9 @@ from bev2pr.bev.model import CameraToBEV
 from bev2pr.bev.module import BEVPretrainModule
 from bev2pr.eval import Rankings, RecallAtK, RetrievalGroundTruth
 from bev2pr.eval.pictures import draw_retrievals, stack_rows
+from bev2pr.eval.recall import group_table
 from bev2pr.utils.config import init_args, plain
-from bev2pr.utils.io import write_image_atomic
+from bev2pr.utils.io import write_image_atomic, write_text_atomic
 from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
 from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
 from bev2pr.vpr.net import BEV2PRNet, Descriptors
@@ -156,6 +161,15 @@ class BEV2PRModule(L.LightningModule):
     # --- set-up from the DataModule --------------------------------------------------------------------
     def setup(self, stage: str) -> None:
         dm = self._trainer.datamodule if self._trainer is not None else None
+        if dm is not None and hasattr(dm, "retrieval_ground_truth") and not hasattr(dm, "index"):
+            # An evaluation DataModule with a protocol of its own (KITTI): its ground truth, no training tuples.
+            if stage == "fit":
+                raise ValueError(f"{type(dm).__name__} has no training tuples (no VPR index): it evaluates "
+                                 f"(`bev2pr vpr test`); fit on bev2pr.data.VPRDataModule")
+            gt = dm.retrieval_ground_truth()
+            self.val_recall = RecallAtK(gt, k=self.hparams.k)
+            self.test_recall = RecallAtK(gt, k=self.hparams.k)
+            return
         if dm is None or not hasattr(dm, "index"):
             raise ValueError("BEV2PRModule needs its DataModule (bev2pr.data.VPRDataModule) to know the index: "
                              "call Trainer.fit/validate/test(module, datamodule=dm)")
@@ -177,25 +191,32 @@ class BEV2PRModule(L.LightningModule):
     def on_test_start(self) -> None:
         self._prepare_cache()
 
+    def on_predict_start(self) -> None:
+        self._prepare_cache()
+
     def _prepare_cache(self) -> None:
         if self.hparams.feature_cache_dir is None or self.cache is not None:
             return
         dm = self.trainer.datamodule
         frozen = torch.nn.ModuleList([m for m in (self.net.stage1, self.net.own_bottom) if m is not None])
+        # With a Stage I model the cache always holds its BEV features too: one cache for the with / without
+        # BEV pair of the same Stage I (Table 3's rows), whichever trains first.
+        bev = self.net.stage1 is not None
         key = cache_key({"frozen": tensors_sha256(frozen), "data": dm.content_key(), "tap": self.net.bev_tap,
-                         "share": self.net.share_bottom, "structural": self.net.structural,
+                         "share": self.net.share_bottom, "bev": bev,
                          "dtype": self.hparams.feature_cache_dtype, "version": CACHE_VERSION})
         folder = Path(self.hparams.feature_cache_dir) / f"frozen-{key}"
         if self.trainer.is_global_zero and not FrozenFeatureCache.exists(folder):
-            loader = dm.image_loader(np.arange(len(dm.index)))  # every row: predict may ask for any split
+            n_rows = len(self.test_recall.gt)  # the DataModule's rows (its index, or its own ground truth)
+            loader = dm.image_loader(np.arange(n_rows))  # every row: predict may ask for any split
             was_training = self.net.training
             self.net.eval()
 
             def compute(batch: dict) -> dict[str, Tensor]:
                 batch = self.transfer_batch_to_device(batch, self.device, 0)
-                return self.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS))
+                return self.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS), bev=bev)
 
-            FrozenFeatureCache.build(folder, compute, loader, len(dm.index), dtype=self.hparams.feature_cache_dtype,
+            FrozenFeatureCache.build(folder, compute, loader, n_rows, dtype=self.hparams.feature_cache_dtype,
                                      total=len(loader),
                                      progress=self.trainer.progress_bar_callback is not None)
             self.net.train(was_training)
@@ -223,7 +244,9 @@ class BEV2PRModule(L.LightningModule):
     def _frozen(self, batch: dict, single: bool) -> dict[str, Tensor]:
         ids = batch["id"] if single else batch["ids"]
         if self.cache is not None:
-            return {k: v.reshape(-1, *v.shape[ids.ndim:]) for k, v in self.cache.lookup(ids, self.device).items()}
+            names = ("block11", "bev") if self.net.structural else ("block11",)
+            return {k: v.reshape(-1, *v.shape[ids.ndim:])
+                    for k, v in self.cache.lookup(ids, self.device, names=names).items()}
         if "image" not in batch and "images" not in batch:
             raise ValueError("the batch holds no images (load_images=False) and the module has no feature_cache_dir")
         images = batch["image"] if single else batch["images"].flatten(0, 1)
@@ -268,7 +291,7 @@ class BEV2PRModule(L.LightningModule):
     def test_step(self, batch: dict, batch_idx: int) -> None:
         self.test_recall.update(self(batch).fused.float(), batch["id"])
 
-    def _log_recall(self, metric: RecallAtK, prefix: str) -> None:
+    def _log_recall(self, metric: RecallAtK, prefix: str) -> dict[str, Tensor]:
         try:
             res = metric.compute()
         except ValueError as err:
@@ -280,6 +303,7 @@ class BEV2PRModule(L.LightningModule):
         self.log_dict({f"{prefix}/{k}": v.float() for k, v in res.items() if not torch.isnan(v)})
         self.log(f"{prefix}/R@1", res["recall@1"].float(), prog_bar=True, logger=False)
         metric.reset()
+        return res
 
     def on_validation_epoch_end(self) -> None:
         if self.trainer.sanity_checking:  # a few batches hold too few places for a recall; the steps ran
@@ -322,7 +346,13 @@ class BEV2PRModule(L.LightningModule):
             write_image_atomic(folder / f"epoch{self.current_epoch:03d}_retrievals.png", pic[..., ::-1].copy())
 
     def on_test_epoch_end(self) -> None:
-        self._log_recall(self.test_recall, "test")
+        groups = self.test_recall.groups
+        res = self._log_recall(self.test_recall, "test")
+        if groups and self.trainer.is_global_zero:  # per-group recall (KITTI sequences): the paper's Table 6
+            table = group_table(res, groups, self.test_recall.k)
+            print(f"\nrecall@k per group, test ({type(self.trainer.datamodule).__name__}):\n{table}\n", flush=True)
+            if self.logger is not None and self.trainer.log_dir:
+                write_text_atomic(Path(self.trainer.log_dir) / "test_recall.md", table + "\n")
 
     def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
         """``{"token": [str], "id": (B,), "descriptor": (B, descriptor_dim)}``."""
