@@ -178,11 +178,17 @@ def test_many_scenes_get_valid_dates(tmp_path):
 SYNTH_ARGS = ["--scenes", "4", "--frames", "20", "--image-size", "320x180", "--workers", "2", "--no-progress"]
 
 
+def _default_sigint() -> None:
+    # A suite started in the background (`make test &`) hands its children SIGINT ignored, which Python keeps;
+    # the tests send SIGINT as a terminal would, to a command started in the foreground.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_synth(out: Path, *extra: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen([sys.executable, "-m", "bev2pr.cli", "synth", "--out", str(out), *SYNTH_ARGS, *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_default_sigint)
 
 
 def _wait_for_images(parent: Path, name: str, proc: subprocess.Popen, timeout: float = 120.0) -> Path:
