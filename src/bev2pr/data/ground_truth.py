@@ -33,7 +33,7 @@ from shapely.strtree import STRtree
 
 from bev2pr.data.errors import DatasetError
 from bev2pr.geometry import BEVGrid, camera_heading
-from bev2pr.utils.io import write_image_atomic
+from bev2pr.utils.io import file_sha256, write_image_atomic
 
 LINE_LAYERS = {0: ("lane_divider", "road_divider")}
 POLYGON_LAYERS = {1: ("ped_crossing",), 2: ("road_segment", "lane")}
@@ -176,15 +176,6 @@ def rasterize_bev(geometry: MapGeometry, rotation: np.ndarray, translation: np.n
 
 MAP_LAYERS = ("polygon", "line", "node", "canvas_edge", "lane_divider", "road_divider", "ped_crossing",
               "road_segment", "lane")
-
-
-def file_sha256(path: Path) -> str:
-    """Hex sha256 of a file's bytes, read in 4 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_map_geometry(dataroot: Path, location: str) -> MapGeometry:

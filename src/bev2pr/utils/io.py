@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import os
 import re
@@ -320,3 +321,12 @@ def write_image_atomic(path: Path, image: np.ndarray, params: list[int] | None =
     if not ok:
         raise ValueError(f"cannot encode an image of shape {image.shape} as {path.suffix}")
     return write_bytes_atomic(path, buf.tobytes(), strict)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes, read in 4 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()

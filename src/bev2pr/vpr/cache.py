@@ -26,14 +26,20 @@ from bev2pr.utils.io import atomic_output_dir, write_text_atomic
 CACHE_VERSION = 1
 
 
-def tensors_sha256(module: nn.Module) -> str:
-    """sha256 of a module's parameters and buffers (names, shapes, values)."""
+def state_dict_sha256(state_dict: dict) -> str:
+    """sha256 of a state dict's names, shapes, dtypes and values, in name order: the same weights give the same
+    hash whatever file (``last.ckpt``, ``epoch…ckpt``) holds them, and whatever else the file holds."""
     h = hashlib.sha256()
-    for name, t in sorted({**dict(module.named_parameters()), **dict(module.named_buffers())}.items()):
-        h.update(name.encode())
-        h.update(str(tuple(t.shape)).encode())
-        h.update(t.detach().float().cpu().contiguous().numpy().tobytes())
+    for name in sorted(state_dict):
+        t = state_dict[name]
+        h.update(f"{name}:{tuple(t.shape)}:{t.dtype};".encode())
+        h.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
+
+
+def tensors_sha256(module: nn.Module) -> str:
+    """sha256 of a module's weights and persistent buffers (:func:`state_dict_sha256` of its state dict)."""
+    return state_dict_sha256(module.state_dict())
 
 
 def cache_key(parts: dict) -> str:

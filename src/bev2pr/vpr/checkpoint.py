@@ -13,7 +13,6 @@ stores (:meth:`Stage2Checkpoint.transform_params`); the caller makes its ``Resiz
 """
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -26,6 +25,8 @@ from torch import nn
 
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.utils.config import init_args
+from bev2pr.utils.io import file_sha256
+from bev2pr.vpr.cache import state_dict_sha256
 from bev2pr.vpr.module import BEV2PRModule, CheckpointError, load_stage1, stage1_from_hparams
 from bev2pr.vpr.net import BEV2PRNet
 
@@ -36,26 +37,6 @@ STAGE2_FIX = "give a Stage II checkpoint of `bev2pr vpr fit` (runs/<name>/versio
 def _first_line(err: BaseException) -> str:
     text = str(err).strip()
     return f"{type(err).__name__}: {text.splitlines()[0][:300]}" if text else type(err).__name__
-
-
-def state_dict_sha256(state_dict: dict) -> str:
-    """sha256 of a state dict's names, shapes, dtypes and values, in name order: the same weights give the same
-    hash whatever file (``last.ckpt``, ``epoch…ckpt``) holds them, and whatever else the file holds."""
-    h = hashlib.sha256()
-    for name in sorted(state_dict):
-        t = state_dict[name]
-        h.update(f"{name}:{tuple(t.shape)}:{t.dtype};".encode())
-        h.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
-def _file_sha256(path: str | os.PathLike) -> str:
-    """sha256 of a file's bytes (read in 1 MiB chunks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @dataclass
@@ -82,7 +63,7 @@ class Stage2Checkpoint:
     @cached_property
     def file_sha256(self) -> str:
         """sha256 of the checkpoint file's bytes (another file of the same weights has another one)."""
-        return _file_sha256(self.path)
+        return file_sha256(self.path)
 
     @property
     def descriptor_dim(self) -> int:
