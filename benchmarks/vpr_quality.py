@@ -2,11 +2,13 @@
 
     python benchmarks/vpr_quality.py --stage1 runs/bev_synthetic/version_0/checkpoints/last.ckpt
         [--dataroot data/synth --index data/synth-index] [--minutes 4] [--seeds 0 1 2] [--lr 1e-4] [--new-lr 1e-3]
+        [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
 
 Trains, for each seed, Conv-AP without BEV (the visual stream on the frozen Stage I bottom: Table 4 ②,
 since there are no ImageNet weights offline) and with BEV (BEV²PR), each for ``--minutes`` of CPU time from
 cached frozen features; selects the epoch by recall@1 on the validation scenes carved from train; reports
-R@1/5/10 on the test split, whole / easy / semi-hard / hard, and the mean over seeds. The same run computes
+R@1/5/10 on the test split, whole / easy / semi-hard / hard, and the mean over seeds; for the network with
+BEV also each stream's descriptor alone (``f_v``, ``f_s``) and the learned fusion weights. The same run computes
 two reference descriptors on the test split: a floor (the image as a normalised 32×18 grey thumbnail) and
 a ceiling for the structural stream (the ground-truth BEV raster, area-downsampled to 3×10×10, blurred,
 L2). These are the synthetic town's numbers: they say what the structural stream adds where appearance
@@ -15,6 +17,7 @@ fails, not how bev2pr does on real roads.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import tempfile
 import time
@@ -93,7 +96,8 @@ def train_and_test(args, structural: bool, seed: int, workdir: Path) -> tuple[di
                        cache_dir=args.cache, seed=seed)
     module = BEV2PRModule(args.stage1, aggregator="convap", aggregator_kwargs={"s1": 2, "s2": 2},
                           structural=structural, share_bottom=True, lr=args.lr, new_lr=args.new_lr,
-                          feature_cache_dir=f"{args.cache}/vpr")
+                          bev_tap=args.bev_tap, structural_aggregator=args.structural_aggregator,
+                          structural_aggregator_kwargs=args.structural_kwargs, feature_cache_dir=f"{args.cache}/vpr")
     ckpt = ModelCheckpoint(dirpath=workdir / f"{'bev' if structural else 'plain'}-{seed}", monitor="val/recall@1",
                            mode="max", save_top_k=1)
     trainer = L.Trainer(max_epochs=1000, max_time={"minutes": args.minutes}, logger=False, callbacks=[ckpt],
@@ -103,7 +107,28 @@ def train_and_test(args, structural: bool, seed: int, workdir: Path) -> tuple[di
     trainer.fit(module, datamodule=dm)
     train_s = time.perf_counter() - t0
     out = trainer.test(module, datamodule=dm, ckpt_path=ckpt.best_model_path, verbose=False, weights_only=False)[0]
-    return {k.removeprefix("test/"): float(v) for k, v in out.items()}, trainer.current_epoch, train_s
+    res = {k.removeprefix("test/"): float(v) for k, v in out.items()}
+    if structural:  # each stream on its own, and the fusion's learned weights
+        streams = stream_descriptors(module, dm)
+        rows = np.concatenate([b.numpy() for b in streams.pop("id")])
+        gt = RetrievalGroundTruth.from_index(dm.index, split=dm.splits)
+        for name, desc in streams.items():
+            res |= {f"{name}:{k}": v for k, v in recall_of(np.concatenate(desc), rows, gt).items()}
+        res |= {"w_v": float(module.net.w_v), "w_s": float(module.net.w_s)}
+    return res, trainer.current_epoch, train_s
+
+
+@torch.no_grad()
+def stream_descriptors(module: BEV2PRModule, dm: VPRDataModule) -> dict[str, list]:
+    """The visual and structural descriptors of the test split (the module's feature cache is open)."""
+    module.eval()
+    out: dict[str, list] = {"visual": [], "structural": [], "id": []}
+    for batch in dm.test_dataloader():
+        d = module(batch)
+        out["visual"].append(d.visual.float().numpy())
+        out["structural"].append(d.structural.float().numpy())
+        out["id"].append(batch["id"])
+    return out
 
 
 def row(name: str, res: dict[str, float]) -> str:
@@ -123,6 +148,11 @@ def main() -> None:
     ap.add_argument("--new-lr", type=float, default=1e-3, help="learning rate of the randomly initialised parts")
     ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--bev-tap", default="bottleneck", choices=["bottleneck", "splat", "decoder", "map"],
+                    help="the Stage I features the structural stream refines")
+    ap.add_argument("--structural-aggregator", default="gem", help="the structural stream's pooling (paper: gem)")
+    ap.add_argument("--structural-kwargs", type=json.loads, default={},
+                    help='its options as JSON, e.g. \'{"s1": 4, "s2": 4}\'')
     ap.add_argument("--variants", nargs="*", choices=["plain", "bev"], default=["plain", "bev"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -152,6 +182,10 @@ def main() -> None:
                 results[name].append(res)
                 print(f"[seed {seed}] {name}: {epochs} epochs in {secs / 60:.1f} min; " + row("", res).strip(),
                       flush=True)
+                if structural:
+                    print(f"[seed {seed}]   w_v {res['w_v']:.3f}, w_s {res['w_s']:.3f}; "
+                          + "; ".join(f"{n} alone " + row("", {k: res[f'{n}:{k}'] for k, _ in COLUMNS}).strip()
+                                      for n in ("visual", "structural")), flush=True)
 
     n_q = int(refs["floor: 32×18 grey thumbnail"]["queries"])
     print(f"\nSynthetic town (default), test split, {n_q} queries; {len(args.seeds)} seeds, {args.minutes:g} min each "
@@ -166,6 +200,13 @@ def main() -> None:
         print(row(f"{name}, mean", mean))
         for seed, r in zip(args.seeds, runs):
             print(row(f"  seed {seed}", r))
+        for stream in ("visual", "structural"):
+            if f"{stream}:recall@1" in runs[0]:
+                print(row(f"  {stream} stream alone, mean",
+                          {k: float(np.mean([r[f"{stream}:{k}"] for r in runs])) for k, _ in COLUMNS}))
+        if "w_v" in runs[0]:
+            print(f"  learned fusion weights, mean: w_v {np.mean([r['w_v'] for r in runs]):.3f}, "
+                  f"w_s {np.mean([r['w_s'] for r in runs]):.3f}")
     if not all(results.values()):
         return
     hard = [np.mean([r.get("hard/recall@1", np.nan) for r in runs]) for runs in results.values()]

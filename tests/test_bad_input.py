@@ -956,7 +956,10 @@ def test_stage1_checkpoint_errors(tmp_path):
 
 @pytest.mark.parametrize("kwargs,message", [
     ({"miner": "Hardest"}, r"miner 'Hardest' is not a pytorch-metric-learning miner; valid: tuple, .*BatchHardMiner"),
-    ({"bev_tap": "neck"}, r"bev_tap must be one of splat, bottleneck, got 'neck'"),
+    ({"bev_tap": "neck"}, r"bev_tap must be one of splat, bottleneck, decoder, map, got 'neck'"),
+    ({"structural_aggregator": "vlad"}, r"structural_aggregator: unknown aggregator 'vlad'.*convap"),
+    ({"structural_aggregator": "convap", "structural_aggregator_kwargs": {"s1": 3, "s2": 3}},
+     r"structural_aggregator: ConvAP: out_dim=128 is not a multiple of s1\*s2=9"),
     ({"structural_dim": 640}, r"structural_dim must lie in \(0, descriptor_dim=640\), got 640"),
     ({"feature_cache_dtype": "int8"}, r"feature_cache_dtype must be float16 or float32, got 'int8'"),
     ({"reducer": "sum"}, r"reducer must be 'mean' or 'nonzero', got 'sum'"),

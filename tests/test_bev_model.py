@@ -198,8 +198,15 @@ def test_forward_shapes_and_bev_features(bev_dm):
         logits = model(batch["image"], *cams)
         f11 = model.trunk(batch["image"])["block11"]
         feats = model.bev_features(f11, *cams)
+        taps = {t: model.bev_features(f11, *cams, tap=t) for t in ("splat", "decoder", "map")}
     assert logits.shape == (2, 3, 200, 200) and torch.isfinite(logits).all()
     assert feats.shape == (2, 16, 13, 13)
+    assert taps["splat"].shape == (2, 8, 100, 100) and taps["decoder"].shape == (2, 8, 100, 100)
+    # the deeper taps are the model's own forward pass, cut later: the head of "decoder" gives the logits,
+    # and "map" is their probabilities averaged over 4 × 4 cells
+    assert torch.allclose(model.head(taps["decoder"]), logits, atol=1e-5)
+    assert torch.allclose(taps["map"], torch.nn.functional.avg_pool2d(logits.sigmoid(), 4), atol=1e-6)
+    assert torch.allclose(model.encoder.encode(taps["splat"])[-1], feats, atol=1e-5)
 
 
 def test_bf16_autocast_on_cpu(bev_dm):

@@ -60,12 +60,12 @@ def stage1_file(tmp_path_factory):
     return path
 
 
-def write_tiny_stage2(path, stage1_path, structural: bool = True, input_size=SIZE) -> BEV2PRModule:
+def write_tiny_stage2(path, stage1_path, structural: bool = True, input_size=SIZE, **options) -> BEV2PRModule:
     """Save a tiny Stage II checkpoint at ``path`` in Lightning's layout (on the Stage I checkpoint
-    ``stage1_path``), its batch norms calibrated, recording the DataModule's ``transform.size`` = ``input_size``
-    unless that is ``None``; returns the module (eval mode)."""
+    ``stage1_path``, with BEV2PRModule ``options``), its batch norms calibrated, recording the DataModule's
+    ``transform.size`` = ``input_size`` unless that is ``None``; returns the module (eval mode)."""
     torch.manual_seed(1)
-    module = BEV2PRModule(str(stage1_path), structural=structural, **TINY_VPR, pictures=0).eval()
+    module = BEV2PRModule(str(stage1_path), structural=structural, **TINY_VPR, **options, pictures=0).eval()
     _calibrate_batch_norm(module.net, example_inputs(structural, 4, input_size or SIZE, seed=99))
     if structural:
         with torch.no_grad():
@@ -167,6 +167,20 @@ def test_structural_export_equals_eager_at_other_batches(structural_export, stag
     moved[4][:, 2, 3] += 0.5  # the camera 0.5 m higher
     assert (run_export(path, moved) - run_export(path, x)).abs().max() > 1e-3
     assert (run_export(path, moved) - _eager(module, moved)).abs().max() <= TOLERANCE
+
+
+def test_map_tap_with_conv_ap_pooling_exports(stage1_file, tmp_path):
+    """The structural stream on the predicted map with a layout-keeping pooling exports like the default one
+    (ONNX, the stricter of the two formats: sigmoid, area pooling and Conv-AP through torch.export)."""
+    pytest.importorskip("onnxruntime")
+    fmt = "onnx"
+    path = tmp_path / "map.ckpt"
+    module = write_tiny_stage2(path, stage1_file, bev_tap="map", structural_aggregator="convap",
+                               structural_aggregator_kwargs={"s1": 2, "s2": 2})
+    result = export_descriptor_model(path, tmp_path / "out", fmt, progress=False)
+    assert all(c.passed for c in result.checks)
+    x = example_inputs(True, 3, SIZE, seed=7)
+    assert (run_export(result.files[fmt], x) - _eager(module, x)).abs().max() <= TOLERANCE
 
 
 def test_export_json(structural_export, stage2):

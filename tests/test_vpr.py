@@ -107,6 +107,32 @@ def test_descriptors_and_ablations(stage1_ckpt, vpr_data):
         BEV2PRNet(None, structural=True)
 
 
+@pytest.mark.parametrize("tap", ["bottleneck", "splat", "decoder", "map"])
+def test_every_tap_and_a_layout_keeping_structural_pool(stage1_ckpt, vpr_data, tap):
+    """Each Stage I tap refines into ``structural_dim``; Conv-AP as the structural pooling keeps a grid of cells:
+    its descriptor is the 1×1 conv of the refined map, averaged over each of s1×s2 cells, by hand."""
+    from bev2pr.vpr.module import load_stage1
+
+    stage1, _ = load_stage1(str(stage1_ckpt))
+    b = _eval_batch(vpr_data, 2)
+    cams = [b[k] for k in ("intrinsics", "post_rot", "post_tran", "bev_from_camera")]
+    net = BEV2PRNet(stage1, bev_tap=tap, structural_aggregator="convap",
+                    structural_aggregator_kwargs={"s1": 2, "s2": 2}, **TINY_VPR).eval()
+    with torch.no_grad():
+        frozen = net.frozen(b["image"], *cams)
+        out = net.from_frozen(frozen)
+        refined = net.refinement(frozen["bev"])
+    assert frozen["bev"].shape[1] == {"bottleneck": 16, "splat": 8, "decoder": 8, "map": 3}[tap]
+    assert out.structural.shape == (2, 16)
+    conv = torch.nn.functional.conv2d(refined, net.structural_pool.channel_pool.weight,
+                                      net.structural_pool.channel_pool.bias)
+    h, w = conv.shape[-2:]
+    cells = [conv[..., i * h // 2:-(-(i + 1) * h // 2), j * w // 2:-(-(j + 1) * w // 2)].mean((2, 3))
+             for i in range(2) for j in range(2)]
+    by_hand = torch.stack(cells, dim=-1).flatten(1)  # (B, d, s1·s2) in Conv-AP's flatten order
+    assert torch.allclose(out.structural, torch.nn.functional.normalize(by_hand, dim=1), atol=1e-5)
+
+
 def test_gem_closed_form():
     """GeM = (mean clamp(x)^p)^(1/p), L2: values and gradients (x and the learnable p) against pow."""
     gem = GeM(4, p=2.7)

@@ -115,6 +115,10 @@ class BEVHead(nn.Module):
         return F.pixel_shuffle(self.conv(x), self.factor) if self.factor > 1 else self.conv(x)
 
 
+#: The ``"map"`` tap averages the predicted map over this many cells a side (:meth:`CameraToBEV.bev_features`).
+MAP_TAP_POOL = 4
+
+
 class CameraToBEV(nn.Module):
     """Stage I: one front image and its camera → BEV logits of the map classes (module doc).
 
@@ -193,26 +197,40 @@ class CameraToBEV(nn.Module):
         feats = prob.unsqueeze(-1) * context.permute(0, 2, 3, 1).unsqueeze(1)  # (B, D, h, w, C)
         return self.splat(points.reshape(B, -1, 3), feats.reshape(B, -1, feats.shape[-1]))
 
-    BEV_TAPS = ("splat", "bottleneck")
+    BEV_TAPS = ("splat", "bottleneck", "decoder", "map")
 
     def bev_features(self, block11: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
                      bev_from_camera: Tensor, tap: str = "bottleneck") -> Tensor:
         """The BEV features Stage II's structural stream consumes, from the shared block-11 features.
 
         Runs the rest of the frozen Stage I model — its own blocks 12–16, the depth and context head,
-        lift and splat — and, for ``tap="bottleneck"`` (the default), the encoder's three stride-2
-        stages: ``(B, encoder_channels[2], h_s/8, w_s/8)``, 13 × 13 cells of 4 m on the default 50 m
-        grid. The bottleneck is the most semantic BEV map (each cell sees about 40 m of road, trained
-        to predict the map classes) and small, so that refining it costs little; the encoder's up path
-        and the head, which only sharpen the map for drawing, are left out. ``tap="splat"`` returns the
-        splatted features ``(B, context_channels, h_s, w_s)`` instead (cheaper still, but raw).
-        ``benchmarks/bev.py`` measures both against one trunk.
+        lift and splat — and then as much of the BEV encoder and head as ``tap`` asks for:
+
+        - ``"splat"``: the splatted features ``(B, context_channels, h_s, w_s)`` (cheapest, but raw);
+        - ``"bottleneck"`` (default): the encoder's three stride-2 stages, ``(B, encoder_channels[2], h_s/8,
+          w_s/8)``, 13 × 13 cells of 4 m on the default 50 m grid: the most semantic BEV map and small;
+        - ``"decoder"``: the whole encoder, up path included, ``(B, encoder_channels[0], h_s, w_s)``: the
+          features the head reads;
+        - ``"map"``: the predicted map itself, per-class probabilities area-averaged over 4 × 4 cells,
+          ``(B, len(classes), H/4, W/4)`` (1 m cells on the default grid): what Stage I was trained to
+          predict, so the tap least moved by light and weather; the averaging keeps a 0.25 m line as a
+          quarter-strength 1 m one rather than skipping it, and makes refining it as cheap as the bottleneck.
+
+        ``benchmarks/bev.py`` measures the taps' cost against one trunk.
         """
         if tap not in self.BEV_TAPS:
             raise ValueError(f"tap must be one of {', '.join(self.BEV_TAPS)}, got {tap!r}")
         block16 = self.trunk.top(block11)
         bev = self.splat_features(block11, block16, intrinsics, post_rot, post_tran, bev_from_camera)
-        return bev if tap == "splat" else self.encoder.encode(bev)[-1]
+        if tap == "splat":
+            return bev
+        if tap == "bottleneck":
+            return self.encoder.encode(bev)[-1]
+        decoded = self.encoder(bev)
+        if tap == "decoder":
+            return decoded
+        prob = self.head(decoded).sigmoid()
+        return F.adaptive_avg_pool2d(prob, (prob.shape[-2] // MAP_TAP_POOL, prob.shape[-1] // MAP_TAP_POOL))
 
     def forward(self, image: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
                 bev_from_camera: Tensor) -> Tensor:

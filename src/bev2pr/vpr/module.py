@@ -92,8 +92,10 @@ class BEV2PRModule(L.LightningModule):
         visual_weights: weights of the trunk parts the visual stream owns (``none``, ``imagenet``, a file).
         visual_head: keep ``conv_head`` (1280 channels) in the visual stream.
         train_visual_bottom: without sharing, train the visual trunk's bottom too.
-        bev_tap: the Stage I features the structural stream refines (``bottleneck`` or ``splat``).
+        bev_tap: the Stage I features the structural stream refines (``bottleneck``, ``splat``, ``decoder``, ``map``).
         normalize_fused: L2-normalise the fused descriptor (see :mod:`bev2pr.vpr.net`).
+        structural_aggregator: the structural stream's pooling by registry name (paper: ``gem``).
+        structural_aggregator_kwargs: its options, e.g. ``{s1: 4, s2: 4}`` for ``convap``.
         margin: triplet margin (paper: 0.5).
         alpha: weight of the fused head's loss. beta: of the visual head's. gamma: of the structural head's.
         reducer: ``mean`` (over all triplets, the paper's average) or ``nonzero`` (over active triplets).
@@ -118,10 +120,11 @@ class BEV2PRModule(L.LightningModule):
                  aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
                  structural: bool = True, share_bottom: bool = True, visual_weights: str = "none",
                  visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
-                 normalize_fused: bool = True, margin: float = 0.5, alpha: float = 1.0, beta: float = 1.0,
-                 gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple", miner_kwargs: dict | None = None,
-                 lr: float = 1e-5, new_lr: float | None = None, weight_decay: float = 1e-3,
-                 k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
+                 normalize_fused: bool = True, structural_aggregator: str = "gem",
+                 structural_aggregator_kwargs: dict | None = None, margin: float = 0.5, alpha: float = 1.0,
+                 beta: float = 1.0, gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple",
+                 miner_kwargs: dict | None = None, lr: float = 1e-5, new_lr: float | None = None,
+                 weight_decay: float = 1e-3, k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
                  feature_cache_dtype: str = "float16", netvlad_init_samples: int = 500,
                  stage1_hparams: dict | None = None, pictures: int = 4) -> None:
         super().__init__()
@@ -141,7 +144,8 @@ class BEV2PRModule(L.LightningModule):
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
         self.net = BEV2PRNet(stage1, aggregator, aggregator_kwargs, descriptor_dim, structural_dim, structural,
-                             share_bottom, visual_weights, visual_head, train_visual_bottom, bev_tap, normalize_fused)
+                             share_bottom, visual_weights, visual_head, train_visual_bottom, bev_tap, normalize_fused,
+                             structural_aggregator, structural_aggregator_kwargs)
         self.loss = MultiHeadTripletLoss(margin, (alpha, beta, gamma), reducer)
         self.miner = self._make_miner(miner, miner_kwargs or {})
         self.register_buffer("clusters_initialised", torch.zeros((), dtype=torch.bool))

@@ -34,13 +34,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bev2pr.aggregators import GeM, create_aggregator
+from bev2pr.aggregators import create_aggregator
 from bev2pr.backbone import HEAD_CHANNELS, TOP_CHANNELS, EfficientNetTrunk, normalize_images
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.vpr.refinement import MOBILESAL_STAGES, FeatureRefinement
 
 #: Stride of the refinement's first four stages for each Stage I tap (see :class:`FeatureRefinement`).
-REFINEMENT_STRIDES = {"splat": (2, 2, 2, 2), "bottleneck": (1, 1, 2, 1)}
+REFINEMENT_STRIDES = {"splat": (2, 2, 2, 2), "bottleneck": (1, 1, 2, 1), "decoder": (2, 2, 2, 2), "map": (2, 2, 2, 1)}
 
 
 class Descriptors(NamedTuple):
@@ -75,16 +75,21 @@ class BEV2PRNet(nn.Module):
             whole trunk without sharing, else only ``conv_head`` when ``visual_head``.
         visual_head: keep ``conv_head`` (1280 channels) in the visual stream.
         train_visual_bottom: without sharing, also train the visual trunk's bottom (frozen by default).
-        bev_tap: the Stage I features the structural stream refines: ``bottleneck`` or ``splat``
-            (:meth:`bev2pr.bev.CameraToBEV.bev_features`).
+        bev_tap: the Stage I features the structural stream refines: ``bottleneck``, ``splat``, ``decoder`` or
+            ``map`` (:meth:`bev2pr.bev.CameraToBEV.bev_features`).
         normalize_fused: L2-normalise ``f`` (module doc).
+        structural_aggregator: registry name of the structural stream's pooling after the refinement (paper:
+            ``gem``); a layout-keeping one (``convap``) is the documented alternative for maps whose places
+            differ by where things are rather than what is there.
+        structural_aggregator_kwargs: its options (e.g. ``{s1: 4, s2: 4}`` for ``convap``).
     """
 
     def __init__(self, stage1: CameraToBEV | None = None, aggregator: str = "convap",
                  aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
                  structural: bool = True, share_bottom: bool = True, visual_weights: str = "none",
                  visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
-                 normalize_fused: bool = True) -> None:
+                 normalize_fused: bool = True, structural_aggregator: str = "gem",
+                 structural_aggregator_kwargs: dict | None = None) -> None:
         super().__init__()
         if (structural or share_bottom) and stage1 is None:
             raise ValueError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
@@ -113,11 +118,15 @@ class BEV2PRNet(nn.Module):
         self.aggregator = create_aggregator(aggregator, HEAD_CHANNELS if visual_head else TOP_CHANNELS,
                                             out_dim=visual_dim, **(aggregator_kwargs or {}))
         if structural:
-            tap_channels = (stage1.encoder.bottleneck_channels if bev_tap == "bottleneck"
-                            else stage1.image_head.context)
+            tap_channels = {"bottleneck": stage1.encoder.bottleneck_channels, "splat": stage1.image_head.context,
+                            "decoder": stage1.encoder.out_channels, "map": len(stage1.classes)}[bev_tap]
             stages = [(t, c, n, s) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], REFINEMENT_STRIDES[bev_tap])]
             self.refinement = FeatureRefinement(tap_channels, structural_dim, last_stride=1, stages=stages)
-            self.structural_pool = GeM(structural_dim)
+            try:
+                self.structural_pool = create_aggregator(structural_aggregator, structural_dim,
+                                                         out_dim=structural_dim, **(structural_aggregator_kwargs or {}))
+            except (KeyError, TypeError, ValueError) as err:  # say which of the two aggregators is wrong
+                raise type(err)(f"structural_aggregator: {err}") from None
             self.w_v = nn.Parameter(torch.ones(()))
             self.w_s = nn.Parameter(torch.ones(()))
         self.descriptor_dim, self.visual_dim = descriptor_dim, visual_dim
