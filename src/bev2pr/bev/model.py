@@ -216,7 +216,7 @@ class CameraToBEV(nn.Module):
           predict, so the tap least moved by light and weather; the averaging keeps a 0.25 m line as a
           quarter-strength 1 m one rather than skipping it, and makes refining it as cheap as the bottleneck.
 
-        ``benchmarks/bev.py`` measures the taps' cost against one trunk.
+        ``benchmarks/bev.py`` measures the bottleneck and splat taps against one trunk.
         """
         if tap not in self.BEV_TAPS:
             raise ValueError(f"tap must be one of {', '.join(self.BEV_TAPS)}, got {tap!r}")

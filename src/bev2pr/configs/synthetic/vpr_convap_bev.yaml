@@ -22,7 +22,7 @@ model:
   # Two documented deviations from the paper's structural stream (the configs/vpr/ rows keep the paper's):
   # refine Stage I's predicted map (50×50 at 1 m) instead of the 13×13 bottleneck, and pool it with a 4×4
   # Conv-AP instead of GeM, which keeps where the road's lines lie. benchmarks/vpr_quality.py on this town:
-  # hard R@1 +5.1 and whole R@1 +11.3 over Conv-AP without BEV (3 seeds), the paper's stream below it.
+  # hard R@1 +5.1 and whole R@1 +11.3 over Conv-AP without BEV (3 seeds); the paper's stream: −0.7 and +1.9.
   bev_tap: map
   structural_aggregator: convap
   structural_aggregator_kwargs: {s1: 4, s2: 4}
