@@ -89,7 +89,8 @@ def predicted_bev(stage1_path: str, bdm: BEVPretrainDataModule, rows: np.ndarray
     return l2(np.stack(out))
 
 
-def train_and_test(args, structural: bool, seed: int, workdir: Path) -> tuple[dict[str, float], int, float]:
+def train_and_test(args, structural: bool, seed: int, workdir: Path,
+                   gt: RetrievalGroundTruth) -> tuple[dict[str, float], int, float]:
     L.seed_everything(seed, verbose=False)
     dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), batch_size=args.batch,
                        n_negatives=6, val_fraction=0.15, load_images=False, num_workers=0, pin_memory=False,
@@ -111,7 +112,6 @@ def train_and_test(args, structural: bool, seed: int, workdir: Path) -> tuple[di
     if structural:  # each stream on its own, and the fusion's learned weights
         streams = stream_descriptors(module, dm)
         rows = np.concatenate([b.numpy() for b in streams.pop("id")])
-        gt = RetrievalGroundTruth.from_index(dm.index, split=dm.splits)
         for name, desc in streams.items():
             res |= {f"{name}:{k}": v for k, v in recall_of(np.concatenate(desc), rows, gt).items()}
         res |= {"w_v": float(module.net.w_v), "w_s": float(module.net.w_s)}
@@ -178,7 +178,7 @@ def main() -> None:
             for name, structural in zip(results, (False, True)):
                 if ("bev" if structural else "plain") not in args.variants:
                     continue
-                res, epochs, secs = train_and_test(args, structural, seed, Path(tmp))
+                res, epochs, secs = train_and_test(args, structural, seed, Path(tmp), gt)
                 results[name].append(res)
                 print(f"[seed {seed}] {name}: {epochs} epochs in {secs / 60:.1f} min; " + row("", res).strip(),
                       flush=True)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import warnings
@@ -100,7 +101,7 @@ def _run_synth(args: argparse.Namespace) -> int:
         raise SystemExit("bev2pr synth: give --out DIR (the dataroot to write), --preview PNG, or both")
     cfg = WorldConfig(scenes=args.scenes, seed=args.seed, image_size=args.image_size, location=args.location,
                       version=args.version, frames_per_scene=args.frames)
-    try:
+    with _one_line_errors("synth"):
         cfg.validate()
         if args.preview:
             check_preview_path(args.preview, args.overwrite)  # before minutes of rendering, not after
@@ -110,9 +111,16 @@ def _run_synth(args: argparse.Namespace) -> int:
             print(f"wrote {root} (version {cfg.version}, location {cfg.location}, {cfg.scenes} scenes)")
         if args.preview:
             print(f"wrote {render_preview(args.preview, cfg, width=args.preview_width, overwrite=args.overwrite)}")
-    except (ValueError, OSError) as err:
-        raise SystemExit(f"bev2pr synth: {_oserror(err)}") from None
     return 0
+
+
+@contextlib.contextmanager
+def _one_line_errors(command: str):
+    """Turn a ``ValueError`` or ``OSError`` inside into one line, ``bev2pr COMMAND: what is wrong`` (exit status 1)."""
+    try:
+        yield
+    except (ValueError, OSError) as err:
+        raise SystemExit(f"bev2pr {command}: {_oserror(err)}") from None
 
 
 def _oserror(err: Exception) -> str:
@@ -160,7 +168,7 @@ def _run_index(args: argparse.Namespace) -> int:
 
     cfg = IndexConfig(dist_m=args.dist, angle_deg=args.angle, ahead_m=args.ahead, seed=args.seed,
                       test_fraction=args.test_fraction)
-    try:
+    with _one_line_errors("index"):
         cfg.validate()
         check_output_dir(args.out, "index", args.overwrite)  # before reading the whole dataroot
         samples = read_front_camera(args.dataroot, args.version, strict_conditions=args.strict_conditions)
@@ -168,8 +176,6 @@ def _run_index(args: argparse.Namespace) -> int:
             samples.check_images()
         index = build_index(samples, cfg)
         out = index.save(args.out, overwrite=args.overwrite)
-    except (ValueError, OSError) as err:
-        raise SystemExit(f"bev2pr index: {_oserror(err)}") from None
     print(index.table2())
     print(f"wrote {out}/samples.csv, positives.csv, meta.json ({len(index)} samples, "
           f"{index.meta['positive_pairs']} positive pairs)")
@@ -199,7 +205,7 @@ def _add_configs(sub) -> None:
 def _run_configs(args: argparse.Namespace) -> int:
     from bev2pr.config_files import copy_configs, list_configs
 
-    try:
+    with _one_line_errors("configs"):
         if args.action == "list":
             configs = list_configs()
             width = max(len(c.name) for c in configs)
@@ -208,8 +214,6 @@ def _run_configs(args: argparse.Namespace) -> int:
             return 0
         for path in copy_configs(args.names, args.out, overwrite=args.overwrite):
             print(f"wrote {path}")
-    except (ValueError, OSError) as err:
-        raise SystemExit(f"bev2pr configs: {_oserror(err)}") from None
     return 0
 
 
@@ -241,14 +245,12 @@ def _run_report(args: argparse.Namespace) -> int:
     from bev2pr.report import default_out, find_run, load_runs, results_table, write_report
     from bev2pr.utils.io import check_output_dir
 
-    try:
+    with _one_line_errors("report"):
         first = find_run(args.runs[0])
         out = args.out or str(default_out(first))
         check_output_dir(out, "report", args.overwrite)  # before reading every run
         runs = load_runs(args.runs, args.names)
         write_report(runs, out, stage1=args.stage1, overwrite=args.overwrite, n_queries=args.queries)
-    except (ValueError, OSError) as err:
-        raise SystemExit(f"bev2pr report: {_oserror(err)}") from None
     print(results_table(runs))
     if args.stage1 is None:
         print("BEV predictions: skipped (no --stage1 run given)")
@@ -290,15 +292,15 @@ def _add_export(sub) -> None:
 def _run_export(args: argparse.Namespace) -> int:
     from bev2pr.export import ExportCheckError, export_descriptor_model
 
-    try:
-        result = export_descriptor_model(args.checkpoint, args.out, args.fmt, input_size=args.input_size,
-                                         batch=args.batch, overwrite=args.overwrite, progress=not args.no_progress)
-    except ExportCheckError as err:
-        for check in err.checks:
-            print(check.line())
-        raise SystemExit(f"bev2pr export: {err}") from None
-    except (ValueError, OSError) as err:
-        raise SystemExit(f"bev2pr export: {_oserror(err)}") from None
+    with _one_line_errors("export"):
+        try:
+            result = export_descriptor_model(args.checkpoint, args.out, args.fmt, input_size=args.input_size,
+                                             batch=args.batch, overwrite=args.overwrite,
+                                             progress=not args.no_progress)
+        except ExportCheckError as err:
+            for check in err.checks:
+                print(check.line())
+            raise SystemExit(f"bev2pr export: {err}") from None
     for check in result.checks:
         print(check.line())
     print(f"wrote {result.out}/{', '.join(p.name for p in result.files.values())}, export.json "
@@ -390,7 +392,7 @@ def _run_place(args: argparse.Namespace) -> int:
 
     from bev2pr.place import PlaceDatabase
 
-    try:
+    with _one_line_errors(f"place {args.action}"):
         if args.action == "info":
             db = PlaceDatabase.load(args.db)
             print(json.dumps(db.manifest, indent=1) if args.json else db.summary())
@@ -408,8 +410,6 @@ def _run_place(args: argparse.Namespace) -> int:
                                         args.workers, args.device, progress=not args.no_progress)
             print(f"added {added} places to {db.folder} ({len(db)} in all)" if added else
                   f"nothing new to add; {db.folder} is unchanged ({len(db)} places)")
-    except (ValueError, OSError) as err:
-        raise SystemExit(f"bev2pr place {args.action}: {_oserror(err)}") from None
     return 0
 
 
@@ -450,7 +450,7 @@ def _run_query(args: argparse.Namespace) -> int:
     from bev2pr.place import PlaceDatabase
     from bev2pr.place_build import format_results, query_database, query_picture, results_json
 
-    try:
+    with _one_line_errors("query"):
         if args.camera and args.camera_from:
             raise ValueError("give --camera-from TOKEN or --camera JSON, not both")
         if args.picture and Path(args.picture).exists() and not args.overwrite:
@@ -464,8 +464,6 @@ def _run_query(args: argparse.Namespace) -> int:
             query_picture(results, args.picture)
             if not args.json:
                 print(f"wrote {args.picture}")
-    except (ValueError, OSError) as err:
-        raise SystemExit(f"bev2pr query: {_oserror(err)}") from None
     return 0
 
 

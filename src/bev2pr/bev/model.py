@@ -199,6 +199,16 @@ class CameraToBEV(nn.Module):
 
     BEV_TAPS = ("splat", "bottleneck", "decoder", "map")
 
+    def _check_tap(self, tap: str) -> None:
+        if tap not in self.BEV_TAPS:
+            raise ValueError(f"tap must be one of {', '.join(self.BEV_TAPS)}, got {tap!r}")
+
+    def tap_channels(self, tap: str) -> int:
+        """Channels of :meth:`bev_features` at ``tap``."""
+        self._check_tap(tap)
+        return {"splat": self.image_head.context, "bottleneck": self.encoder.bottleneck_channels,
+                "decoder": self.encoder.out_channels, "map": len(self.classes)}[tap]
+
     def bev_features(self, block11: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
                      bev_from_camera: Tensor, tap: str = "bottleneck") -> Tensor:
         """The BEV features Stage II's structural stream consumes, from the shared block-11 features.
@@ -218,8 +228,7 @@ class CameraToBEV(nn.Module):
 
         ``benchmarks/bev.py`` measures the bottleneck and splat taps against one trunk.
         """
-        if tap not in self.BEV_TAPS:
-            raise ValueError(f"tap must be one of {', '.join(self.BEV_TAPS)}, got {tap!r}")
+        self._check_tap(tap)
         block16 = self.trunk.top(block11)
         bev = self.splat_features(block11, block16, intrinsics, post_rot, post_tran, bev_from_camera)
         if tap == "splat":

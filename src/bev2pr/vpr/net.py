@@ -118,8 +118,7 @@ class BEV2PRNet(nn.Module):
         self.aggregator = create_aggregator(aggregator, HEAD_CHANNELS if visual_head else TOP_CHANNELS,
                                             out_dim=visual_dim, **(aggregator_kwargs or {}))
         if structural:
-            tap_channels = {"bottleneck": stage1.encoder.bottleneck_channels, "splat": stage1.image_head.context,
-                            "decoder": stage1.encoder.out_channels, "map": len(stage1.classes)}[bev_tap]
+            tap_channels = stage1.tap_channels(bev_tap)
             stages = [(t, c, n, s) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], REFINEMENT_STRIDES[bev_tap])]
             self.refinement = FeatureRefinement(tap_channels, structural_dim, last_stride=1, stages=stages)
             try:
