@@ -1,8 +1,10 @@
 """Stage II quality on the default synthetic town: Conv-AP without and with BEV, against a floor and a ceiling.
 
     python benchmarks/vpr_quality.py --stage1 runs/bev_synthetic/version_0/checkpoints/last.ckpt
-        [--dataroot data/synth --index data/synth-index] [--minutes 4] [--seeds 0 1 2] [--lr 1e-4] [--new-lr 1e-3]
+        [--dataroot data/synth --index data/synth-index] [--minutes 4] [--epochs N] [--seeds 0 1 2]
+        [--val-fraction 0.25] [--lr 1e-4] [--new-lr 1e-3]
         [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
+        [--normalize-bev] [--bev-augment JSON] [--hard-positives 0.5] [--miner NAME --miner-kwargs JSON]
 
 Trains, for each seed, Conv-AP without BEV (the visual stream on the frozen Stage I bottom: Table 4 ②,
 since there are no ImageNet weights offline) and with BEV (BEV²PR), each for ``--minutes`` of CPU time from
@@ -89,24 +91,45 @@ def predicted_bev(stage1_path: str, bdm: BEVPretrainDataModule, rows: np.ndarray
     return l2(np.stack(out))
 
 
+class ValidationHistory(L.Callback):
+    """Validation R@1, whole and hard, after every epoch: where the selected epoch lies in the run."""
+
+    def __init__(self) -> None:
+        self.whole: list[float] = []
+        self.hard: list[float] = []
+
+    def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:  # after validation
+        m = trainer.callback_metrics
+        self.whole.append(float(m.get("val/recall@1", np.nan)))
+        self.hard.append(float(m.get("val/hard/recall@1", np.nan)))
+
+    def line(self) -> str:
+        return ("val R@1 by epoch " + " ".join(f"{v:.0f}" for v in self.whole)
+                + "; val hard R@1 " + " ".join(f"{v:.0f}" for v in self.hard))
+
+
 def train_and_test(args, structural: bool, seed: int, workdir: Path,
                    gt: RetrievalGroundTruth) -> tuple[dict[str, float], int, float]:
     L.seed_everything(seed, verbose=False)
     dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), batch_size=args.batch,
-                       n_negatives=6, val_fraction=0.15, load_images=False, num_workers=0, pin_memory=False,
-                       cache_dir=args.cache, seed=seed)
+                       n_negatives=6, val_fraction=args.val_fraction, load_images=False, num_workers=0,
+                       pin_memory=False, cache_dir=args.cache, seed=seed, hard_positive_fraction=args.hard_positives)
     module = BEV2PRModule(args.stage1, aggregator="convap", aggregator_kwargs={"s1": 2, "s2": 2},
                           structural=structural, share_bottom=True, lr=args.lr, new_lr=args.new_lr,
                           bev_tap=args.bev_tap, structural_aggregator=args.structural_aggregator,
-                          structural_aggregator_kwargs=args.structural_kwargs, feature_cache_dir=f"{args.cache}/vpr")
+                          structural_aggregator_kwargs=args.structural_kwargs, normalize_bev=args.normalize_bev,
+                          bev_augment=args.bev_augment if structural else None, miner=args.miner,
+                          miner_kwargs=args.miner_kwargs, feature_cache_dir=f"{args.cache}/vpr")
     ckpt = ModelCheckpoint(dirpath=workdir / f"{'bev' if structural else 'plain'}-{seed}", monitor="val/recall@1",
                            mode="max", save_top_k=1)
-    trainer = L.Trainer(max_epochs=1000, max_time={"minutes": args.minutes}, logger=False, callbacks=[ckpt],
-                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
-                        log_every_n_steps=10)
+    history = ValidationHistory()
+    trainer = L.Trainer(max_epochs=args.epochs or 1000, max_time={"minutes": args.minutes}, logger=False,
+                        callbacks=[ckpt, history], enable_progress_bar=False, enable_model_summary=False,
+                        num_sanity_val_steps=0, log_every_n_steps=10)
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm)
     train_s = time.perf_counter() - t0
+    print(f"[seed {seed}] {'with' if structural else 'without'} BEV: {history.line()}", flush=True)
     out = trainer.test(module, datamodule=dm, ckpt_path=ckpt.best_model_path, verbose=False, weights_only=False)[0]
     res = {k.removeprefix("test/"): float(v) for k, v in out.items()}
     if structural:  # each stream on its own, and the fusion's learned weights
@@ -114,7 +137,7 @@ def train_and_test(args, structural: bool, seed: int, workdir: Path,
         rows = np.concatenate([b.numpy() for b in streams.pop("id")])
         for name, desc in streams.items():
             res |= {f"{name}:{k}": v for k, v in recall_of(np.concatenate(desc), rows, gt).items()}
-        res |= {"w_v": float(module.net.w_v), "w_s": float(module.net.w_s)}
+        res |= {"w_v": module.net.w_v.item(), "w_s": module.net.w_s.item()}
     return res, trainer.current_epoch, train_s
 
 
@@ -143,6 +166,9 @@ def main() -> None:
     ap.add_argument("--cache", default="data/cache")
     ap.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(352, 128))
     ap.add_argument("--minutes", type=float, default=4.0, help="training budget of each run")
+    ap.add_argument("--val-fraction", type=float, default=0.25,
+                    help="training scenes carved off for epoch selection (0.15 leaves 9 validation queries here)")
+    ap.add_argument("--epochs", type=int, help="also stop after this many epochs (same work on any machine)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--new-lr", type=float, default=1e-3, help="learning rate of the randomly initialised parts")
@@ -153,6 +179,13 @@ def main() -> None:
     ap.add_argument("--structural-aggregator", default="gem", help="the structural stream's pooling (paper: gem)")
     ap.add_argument("--structural-kwargs", type=json.loads, default={},
                     help='its options as JSON, e.g. \'{"s1": 4, "s2": 4}\'')
+    ap.add_argument("--bev-augment", type=json.loads, default=None,
+                    help='random camera motion of the BEV features in training, e.g. \'{"shift_m": 2, "yaw_deg": 10}\'')
+    ap.add_argument("--normalize-bev", action="store_true", help="the BEV features by their mean magnitude")
+    ap.add_argument("--hard-positives", type=float, default=0.0,
+                    help="chance that a tuple's positive is an other-light one (hard_positive_fraction)")
+    ap.add_argument("--miner", default="tuple", help="tuple (the data's tuples) or a pytorch-metric-learning miner")
+    ap.add_argument("--miner-kwargs", type=json.loads, default={}, help="its options as JSON")
     ap.add_argument("--variants", nargs="*", choices=["plain", "bev"], default=["plain", "bev"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -161,7 +194,7 @@ def main() -> None:
                          "(bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml)")
 
     dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), num_workers=0,
-                       val_fraction=0.15, cache_dir=args.cache)
+                       val_fraction=args.val_fraction, cache_dir=args.cache)
     dm.setup("test")
     rows = dm.rows("test")
     gt = RetrievalGroundTruth.from_index(dm.index, split=dm.splits)

@@ -194,6 +194,30 @@ def test_negative_min_distance(vpr_dm):
         assert len(cand) <= len(dm.train_set.candidates(k))
 
 
+def test_hard_positive_fraction_draws_other_light_positives(vpr_dm):
+    from bev2pr.data.datasets import VPRTupleDataset
+    from bev2pr.protocol import pair_difficulty
+
+    dm = vpr_dm
+    cond = np.asarray(dm.index["condition"]).astype(str)
+    always = VPRTupleDataset(dm.index, dm.images, n_negatives=3, hard_positive_fraction=1.0)
+    never = VPRTupleDataset(dm.index, dm.images, n_negatives=3, hard_positive_fraction=0.0)
+    with_hard = 0
+    for k in range(len(always)):
+        q = always.queries[k]
+        kinds = {pair_difficulty(cond[q], cond[p]) for p in always._pos[k]}
+        for epoch in range(3):
+            kind = pair_difficulty(cond[q], cond[always.draw(k, epoch)[1]])
+            if "hard" in kinds:  # a query with an other-light positive always gets one
+                assert kind == "hard"
+                with_hard += 1
+        # 0 is the paper's draw, exactly the tuples of the default dataset
+        assert np.array_equal(never.draw(k, 1), dm.train_set.draw(k, 1))
+    assert with_hard > 0
+    with pytest.raises(ValueError, match=r"hard_positive_fraction must lie in \[0, 1\], got 1.5"):
+        VPRDataModule(str(dm.dataroot), hard_positive_fraction=1.5)
+
+
 def test_crop_bottom_checked():
     with pytest.raises(ValueError, match=r"crop_bottom=500 does not fit.*0 ≤ crop_bottom ≤ 140"):
         ResizeCrop((704, 256), crop_bottom=500).matrices(1600, 900)

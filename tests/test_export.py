@@ -170,15 +170,17 @@ def test_structural_export_equals_eager_at_other_batches(structural_export, stag
 
 
 def test_map_tap_with_conv_ap_pooling_exports(stage1_file, tmp_path):
-    """The structural stream on the predicted map with a layout-keeping pooling exports like the default one
-    (ONNX, the stricter of the two formats: sigmoid, area pooling and Conv-AP through torch.export)."""
+    """The structural stream of the synthetic config (predicted map, normalised, layout-keeping pooling) exports like
+    the default one (ONNX, the stricter of the two formats: sigmoid, area pooling, the map's normalisation and
+    Conv-AP through torch.export)."""
     pytest.importorskip("onnxruntime")
     fmt = "onnx"
     path = tmp_path / "map.ckpt"
     module = write_tiny_stage2(path, stage1_file, bev_tap="map", structural_aggregator="convap",
-                               structural_aggregator_kwargs={"s1": 2, "s2": 2})
+                               structural_aggregator_kwargs={"s1": 2, "s2": 2}, normalize_bev=True)
     result = export_descriptor_model(path, tmp_path / "out", fmt, progress=False)
     assert all(c.passed for c in result.checks)
+    assert json.loads((tmp_path / "out" / "export.json").read_text())["model"]["normalize_bev"] is True
     x = example_inputs(True, 3, SIZE, seed=7)
     assert (run_export(result.files[fmt], x) - _eager(module, x)).abs().max() <= TOLERANCE
 

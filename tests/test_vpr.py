@@ -107,6 +107,27 @@ def test_descriptors_and_ablations(stage1_ckpt, vpr_data):
         BEV2PRNet(None, structural=True)
 
 
+def test_normalize_bev_makes_the_structural_descriptor_blind_to_map_strength(stage1_ckpt, vpr_data):
+    """``normalize_bev``: a fainter (or stronger) BEV input, the same map times a gain, gives the same ``f_s``."""
+    from bev2pr.vpr.module import load_stage1
+
+    stage1, _ = load_stage1(str(stage1_ckpt))
+    b = _eval_batch(vpr_data, 2)
+    cams = [b[k] for k in ("intrinsics", "post_rot", "post_tran", "bev_from_camera")]
+    torch.manual_seed(0)
+    net = BEV2PRNet(stage1, bev_tap="map", normalize_bev=True, **TINY_VPR).eval()
+    with torch.no_grad():
+        frozen = net.frozen(b["image"], *cams)
+        base = net.from_frozen(frozen).structural
+        for gain in (0.3, 4.0):
+            scaled = net.from_frozen({**frozen, "bev": frozen["bev"] * gain}).structural
+            assert torch.allclose(scaled, base, atol=1e-5)
+        mean = frozen["bev"].abs().mean(dim=(1, 2, 3), keepdim=True)
+        plain = BEV2PRNet(stage1, bev_tap="map", **TINY_VPR).eval()
+        plain.load_state_dict(net.state_dict())
+        assert torch.allclose(plain.from_frozen({**frozen, "bev": frozen["bev"] / mean}).structural, base, atol=1e-5)
+
+
 @pytest.mark.parametrize("tap", ["bottleneck", "splat", "decoder", "map"])
 def test_every_tap_and_a_layout_keeping_structural_pool(stage1_ckpt, vpr_data, tap):
     """Each Stage I tap refines into ``structural_dim``; Conv-AP as the structural pooling keeps a grid of cells:
@@ -221,6 +242,25 @@ def test_frozen_parts_do_not_move(stage1_ckpt, vpr_data, tmp_path):
     assert not module.net.stage1.training and module.net.training
 
 
+def test_bev_augment_moves_the_training_maps_only(stage1_ckpt, vpr_data, tmp_path, monkeypatch):
+    """``bev_augment`` resamples the structural stream's input in training steps, never in evaluation."""
+    torch.manual_seed(0)
+    module = BEV2PRModule(str(stage1_ckpt), bev_augment={"shift_m": 3.0, "yaw_deg": 15.0}, **TINY_VPR)
+    assert not any("bev_augment" in k for k in module.state_dict())  # no weights: old checkpoints still load
+    _trainer(tmp_path, max_steps=1, limit_val_batches=0).fit(module, datamodule=vpr_data)
+    seen = []
+    forward = module.net.from_frozen
+    monkeypatch.setattr(module.net, "from_frozen", lambda frozen: seen.append(frozen["bev"]) or forward(frozen))
+    batch = next(iter(vpr_data.train_dataloader()))
+    with torch.no_grad():
+        module.eval()
+        module.losses(batch)
+        module.train()
+        module.losses(batch)
+    raw = module._frozen(batch, single=False)["bev"]
+    assert torch.equal(seen[0], raw) and seen[1].shape == raw.shape and not torch.allclose(seen[1], raw)
+
+
 def test_new_lr_groups_the_randomly_initialised_parts(stage1_ckpt):
     module = BEV2PRModule(str(stage1_ckpt), lr=1e-5, new_lr=1e-3, **TINY_VPR)
     groups = module.configure_optimizers().param_groups
@@ -289,6 +329,7 @@ def _cli_args(tiny_root, vpr_data, stage1_ckpt, structural=True, cache=None):
             "--data.val_fraction=0",
             f"--model.stage1_checkpoint={stage1_ckpt}", "--model.descriptor_dim=48", "--model.structural_dim=16",
             "--model.aggregator_kwargs={s1: 1, s2: 2}", f"--model.structural={str(structural).lower()}",
+            *([] if structural else ["--model.bev_augment=null"]),
             "--trainer.limit_train_batches=2", "--trainer.num_sanity_val_steps=0",
             "--trainer.max_time=null", "--trainer.enable_model_summary=false", "--trainer.enable_progress_bar=false"]
 

@@ -485,7 +485,7 @@ def export_metadata(ckpt: DescriptorCheckpoint, input_size: tuple[int, int], siz
                                                                                      or not net.structural)},
         "model": {k: hp.get(k) for k in ("aggregator", "aggregator_kwargs", "structural", "share_bottom",
                                          "visual_head", "bev_tap", "structural_aggregator",
-                                         "structural_aggregator_kwargs", "normalize_fused")},
+                                         "structural_aggregator_kwargs", "normalize_bev", "normalize_fused")},
         "source_checkpoint": {"path": str(ckpt.path.absolute()), "sha256": ckpt.sha256},
         "check": {"reference": "BEV2PRNet.embed, eager, float32, CPU; onnx in onnxruntime (CPU)",
                   "inputs": "example_inputs: random uint8 images, front cameras 1.5 m above a flat road",

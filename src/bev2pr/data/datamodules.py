@@ -218,6 +218,8 @@ class VPRDataModule(_NuScenesData):
         seed: seed of the tuple draws (with the epoch and the item).
         negative_min_dist_m: also keep samples closer than this to the query out of its negatives
             (0: the paper's rule).
+        hard_positive_fraction: chance that a tuple's positive is one of the query's other-light (hard,
+            Table 1) positives when it has any (0: uniform over its positives, the paper's draw).
         val_fraction: share of each condition's training scenes moved to the validation split (0: none;
             then validation runs on the test split).
         load_images: put the images in the batches (``False`` when the model reads cached features).
@@ -231,7 +233,8 @@ class VPRDataModule(_NuScenesData):
                  num_workers: int | None = None, pin_memory: bool | None = None, cache_dir: str | None = None,
                  strict_conditions: bool = False, n_positives: int = 1, n_negatives: int = 6,
                  eval_batch_size: int | None = None, seed: int = 0, negative_min_dist_m: float = 0.0,
-                 val_fraction: float = 0.15, load_images: bool = True, predict_split: str = "test") -> None:
+                 val_fraction: float = 0.15, load_images: bool = True, predict_split: str = "test",
+                 hard_positive_fraction: float = 0.0) -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
                          cache_dir, strict_conditions)
         _check_int("n_positives", n_positives, 1)
@@ -242,11 +245,13 @@ class VPRDataModule(_NuScenesData):
             raise ValueError(f"negative_min_dist_m must be a finite number ≥ 0, got {negative_min_dist_m!r}")
         if not (math.isfinite(val_fraction) and 0 <= val_fraction < 1):
             raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
+        if not (math.isfinite(hard_positive_fraction) and 0 <= hard_positive_fraction <= 1):
+            raise ValueError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
         if predict_split not in self.PREDICT_SPLITS:
             raise ValueError(f"predict_split must be one of {', '.join(self.PREDICT_SPLITS)}, got {predict_split!r}")
         self.predict_split = predict_split
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
-        self.negative_min_dist_m = negative_min_dist_m
+        self.negative_min_dist_m, self.hard_positive_fraction = negative_min_dist_m, hard_positive_fraction
         self.eval_batch_size = eval_batch_size
         self.val_fraction, self.load_images = val_fraction, load_images
         args = locals()
@@ -257,7 +262,8 @@ class VPRDataModule(_NuScenesData):
         self.splits = carve_validation(self.index, self.val_fraction, self.index_config.seed)
         train_rows = np.nonzero(self.splits == "train")[0]
         self.train_set = VPRTupleDataset(self.index, self.images, train_rows, self.n_positives, self.n_negatives,
-                                         self.seed, self.negative_min_dist_m, self.load_images, split_name="train")
+                                         self.seed, self.negative_min_dist_m, self.load_images, split_name="train",
+                                         hard_positive_fraction=self.hard_positive_fraction)
         self.val_set = EvalImages(self.rows("val" if self.val_fraction > 0 else "test"), self.images,
                                   self.load_images)
         self.test_set = EvalImages(self.rows("test"), self.images, self.load_images)

@@ -174,6 +174,9 @@ class VPRTupleDataset(Dataset):
     :meth:`FrontCameraImages.item`. ``images.samples`` row ``i`` is index row ``i``. ``rows`` are the
     samples tuples are drawn from (default: the ``train`` split; ``split_name`` names them in errors);
     positives leaving them are dropped.
+    ``hard_positive_fraction`` is the chance that a tuple's positives come from the query's *hard* pairs
+    (other light, paper Table 1: night against day) when it has any, instead of from all its positives
+    (0: the paper's uniform draw); the hard set asks for exactly those matches.
     Draws depend on ``(seed, epoch, item)`` only; index with ``(item, epoch)`` (see :class:`EpochSampler`)
     or with ``item`` and :meth:`set_epoch`.
 
@@ -185,9 +188,14 @@ class VPRTupleDataset(Dataset):
 
     def __init__(self, index: VPRIndex, images: FrontCameraImages, rows: np.ndarray | None = None,
                  n_positives: int = 1, n_negatives: int = 6, seed: int = 0, negative_min_dist_m: float = 0.0,
-                 load_images: bool = True, split_name: str | None = None) -> None:
+                 load_images: bool = True, split_name: str | None = None,
+                 hard_positive_fraction: float = 0.0) -> None:
         if n_positives < 1 or n_negatives < 1:
             raise ValueError(f"need n_positives ≥ 1 and n_negatives ≥ 1, got {n_positives}, {n_negatives}")
+        if not 0 <= hard_positive_fraction <= 1:
+            raise ValueError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
+        self.hard_positive_fraction = float(hard_positive_fraction)
+        self.night = np.char.startswith(np.asarray(index["condition"]).astype(str), "night")
         self.index, self.images, self.load_images = index, images, load_images
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m = float(negative_min_dist_m)
@@ -236,6 +244,10 @@ class VPRTupleDataset(Dataset):
         """Rows of the tuple of query ``k``: query, positives, negatives."""
         rng = np.random.default_rng([self.seed, self.epoch if epoch is None else int(epoch), int(k)])
         pos = self._pos[k]
+        if self.hard_positive_fraction > 0:  # an extra draw only then: the paper's tuples stay as they were
+            hard = pos[self.night[pos] != self.night[self.queries[k]]]
+            if len(hard) and rng.random() < self.hard_positive_fraction:
+                pos = hard
         p = rng.choice(pos, size=self.n_positives, replace=len(pos) < self.n_positives)
         cand = self.candidates(k)
         if not len(cand):

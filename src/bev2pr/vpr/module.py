@@ -35,6 +35,7 @@ from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.recall import group_table
 from bev2pr.utils.config import init_args, plain
 from bev2pr.utils.io import write_image_atomic, write_text_atomic
+from bev2pr.vpr.augment import BEVMotionAugment
 from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
 from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
 from bev2pr.vpr.net import BEV2PRNet, Descriptors
@@ -96,6 +97,11 @@ class BEV2PRModule(L.LightningModule):
         normalize_fused: L2-normalise the fused descriptor (see :mod:`bev2pr.vpr.net`).
         structural_aggregator: the structural stream's pooling by registry name (paper: ``gem``).
         structural_aggregator_kwargs: its options, e.g. ``{s1: 4, s2: 4}`` for ``convap``.
+        normalize_bev: divide each image's BEV features by their mean magnitude before the refinement
+            (:class:`~bev2pr.vpr.BEV2PRNet`; ``False``: the paper's stream).
+        bev_augment: random camera motion of the structural stream's BEV features while training,
+            ``{shift_m: …, yaw_deg: …}`` (:class:`~bev2pr.vpr.augment.BEVMotionAugment`; ``None``: none, the
+            paper's setting).
         margin: triplet margin (paper: 0.5).
         alpha: weight of the fused head's loss. beta: of the visual head's. gamma: of the structural head's.
         reducer: ``mean`` (over all triplets, the paper's average) or ``nonzero`` (over active triplets).
@@ -121,7 +127,9 @@ class BEV2PRModule(L.LightningModule):
                  structural: bool = True, share_bottom: bool = True, visual_weights: str = "none",
                  visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
-                 structural_aggregator_kwargs: dict | None = None, margin: float = 0.5, alpha: float = 1.0,
+                 structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False,
+                 bev_augment: dict | None = None,
+                 margin: float = 0.5, alpha: float = 1.0,
                  beta: float = 1.0, gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple",
                  miner_kwargs: dict | None = None, lr: float = 1e-5, new_lr: float | None = None,
                  weight_decay: float = 1e-3, k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
@@ -145,12 +153,25 @@ class BEV2PRModule(L.LightningModule):
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
         self.net = BEV2PRNet(stage1, aggregator, aggregator_kwargs, descriptor_dim, structural_dim, structural,
                              share_bottom, visual_weights, visual_head, train_visual_bottom, bev_tap, normalize_fused,
-                             structural_aggregator, structural_aggregator_kwargs)
+                             structural_aggregator, structural_aggregator_kwargs, normalize_bev)
+        self.bev_augment = self._make_bev_augment(bev_augment, stage1 if structural else None)
         self.loss = MultiHeadTripletLoss(margin, (alpha, beta, gamma), reducer)
         self.miner = self._make_miner(miner, miner_kwargs or {})
         self.register_buffer("clusters_initialised", torch.zeros((), dtype=torch.bool))
         self.cache: FrozenFeatureCache | None = None
         self.triplet_filter: TripletFilter | None = None
+
+    @staticmethod
+    def _make_bev_augment(options: dict | None, stage1: CameraToBEV | None) -> BEVMotionAugment | None:
+        if not options:
+            return None
+        if stage1 is None:
+            raise ValueError("bev_augment moves the structural stream's BEV features: it needs structural=True")
+        valid = ("shift_m", "yaw_deg")
+        unknown = sorted(set(options) - set(valid))
+        if unknown:
+            raise ValueError(f"bev_augment: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
+        return BEVMotionAugment(stage1.grid, **options)
 
     @staticmethod
     def _make_miner(name: str, kwargs: dict):
@@ -267,7 +288,10 @@ class BEV2PRModule(L.LightningModule):
         ``active`` (triplets with a positive hinge) and ``triplets`` (after the index's rules)."""
         ids = batch["ids"]
         B, T = ids.shape
-        desc = self.net.from_frozen(self._frozen(batch, single=False))
+        frozen = self._frozen(batch, single=False)
+        if self.bev_augment is not None and self.training:
+            frozen = {**frozen, "bev": self.bev_augment(frozen["bev"])}
+        desc = self.net.from_frozen(frozen)
         P = self.trainer.datamodule.n_positives if self._trainer is not None else 1
         labels = tuple_labels(B, T, P, device=ids.device)
         if isinstance(self.miner, TupleMiner):

@@ -82,6 +82,9 @@ class BEV2PRNet(nn.Module):
             ``gem``); a layout-keeping one (``convap``) is the documented alternative for maps whose places
             differ by where things are rather than what is there.
         structural_aggregator_kwargs: its options (e.g. ``{s1: 4, s2: 4}`` for ``convap``).
+        normalize_bev: divide each image's BEV features by their mean magnitude (over channels and cells)
+            before the refinement, so that the structural stream sees where things lie rather than how sure
+            Stage I is of them: at night and in rain its maps are fainter, not elsewhere.
     """
 
     def __init__(self, stage1: CameraToBEV | None = None, aggregator: str = "convap",
@@ -89,7 +92,7 @@ class BEV2PRNet(nn.Module):
                  structural: bool = True, share_bottom: bool = True, visual_weights: str = "none",
                  visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
-                 structural_aggregator_kwargs: dict | None = None) -> None:
+                 structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False) -> None:
         super().__init__()
         if (structural or share_bottom) and stage1 is None:
             raise ValueError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
@@ -99,7 +102,7 @@ class BEV2PRNet(nn.Module):
         if structural and not 0 < structural_dim < descriptor_dim:
             raise ValueError(f"structural_dim must lie in (0, descriptor_dim={descriptor_dim}), got {structural_dim}")
         self.structural, self.share_bottom, self.bev_tap = structural, share_bottom, bev_tap
-        self.normalize_fused = normalize_fused
+        self.normalize_fused, self.normalize_bev = normalize_fused, normalize_bev
         self.stage1 = _freeze(stage1) if stage1 is not None else None
         own = None if share_bottom and not visual_head else EfficientNetTrunk(visual_weights, with_head=visual_head)
         if share_bottom:
@@ -180,7 +183,10 @@ class BEV2PRNet(nn.Module):
         f_v = self.aggregator(fmap)
         if not self.structural:
             return Descriptors(f_v, f_v, None)
-        f_s = self.structural_pool(self.refinement(frozen["bev"].to(fmap.dtype)))
+        bev = frozen["bev"].to(fmap.dtype)
+        if self.normalize_bev:
+            bev = bev / bev.abs().mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
+        f_s = self.structural_pool(self.refinement(bev))
         fused = torch.cat([self.w_v * f_v, self.w_s * f_s], dim=1)
         if self.normalize_fused:
             fused = F.normalize(fused, dim=1)

@@ -19,11 +19,14 @@ model:
   aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 128·4 = 512-d + 128-d structural
   structural: true
   share_bottom: true
-  # Two documented deviations from the paper's structural stream (the configs/vpr/ rows keep the paper's):
-  # refine Stage I's predicted map (50×50 at 1 m) instead of the 13×13 bottleneck, and pool it with a 4×4
-  # Conv-AP instead of GeM, which keeps where the road's lines lie. benchmarks/vpr_quality.py on this town:
-  # hard R@1 +5.1 and whole R@1 +11.3 over Conv-AP without BEV (3 seeds); the paper's stream: −0.7 and +1.9.
+  # Documented deviations from the paper's structural stream (the configs/vpr/ rows keep the paper's):
+  # refine Stage I's predicted map (50×50 at 1 m) instead of the 13×13 bottleneck, divided by its own mean
+  # strength (night and rain maps are fainter, not elsewhere), moved by a random camera motion while training
+  # (positives lie up to 10 m and 30° apart), and pooled with a 4×4 Conv-AP instead of GeM, which keeps where
+  # the road's lines lie. benchmarks/vpr_quality.py on this town: see README, "Stage II".
   bev_tap: map
+  normalize_bev: true
+  bev_augment: {shift_m: 2.0, yaw_deg: 10.0}
   structural_aggregator: convap
   structural_aggregator_kwargs: {s1: 4, s2: 4}
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes

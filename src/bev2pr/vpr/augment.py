@@ -1,0 +1,75 @@
+"""``BEVMotionAugment``: random camera motion applied to BEV feature maps while Stage II trains.
+
+A positive of VPR-NuScenes lies up to 10 m and 30° from its query, so the structural stream has to
+recognise a layout seen from a slightly different pose. Moving the camera in the BEV frame is exact
+geometry there (unlike in the image): the map of a camera shifted by ``t = (t_x, t_y)`` metres (forward,
+left) and turned by ``ψ`` shows at its BEV point ``p`` what the original map shows at ``R(ψ)·p + t``. The
+augmentation draws ``t`` and ``ψ`` uniformly per map and resamples (bilinear; cells that come from outside
+the original grid read zero, i.e. "nothing seen"). It acts on the Stage I features the structural stream
+refines, whatever the tap, since every tap is a raster of the same BEV extent; with a feature cache it runs
+on the cached maps, so it costs one ``grid_sample`` per step.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from bev2pr.geometry import BEVGrid
+
+
+class BEVMotionAugment(nn.Module):
+    """Random rigid motion of the camera on ``(B, C, H, W)`` BEV maps in the BEV frame of ``grid`` (module doc).
+
+    Args:
+        grid: the extent of the maps (any resolution: only ``x_min``, ``x_max``, ``y_half`` are read).
+        shift_m: largest shift along each of x (forward) and y (left), metres.
+        yaw_deg: largest turn, degrees (about the camera's ground point, the BEV origin).
+    """
+
+    def __init__(self, grid: BEVGrid = BEVGrid(), shift_m: float = 2.0, yaw_deg: float = 10.0) -> None:
+        super().__init__()
+        for name, value in (("shift_m", shift_m), ("yaw_deg", yaw_deg)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < 1e6:
+                raise ValueError(f"bev_augment: {name} must be a number ≥ 0, got {value!r}")
+        if yaw_deg > 180:
+            raise ValueError(f"bev_augment: yaw_deg must lie in [0, 180], got {yaw_deg}")
+        self.shift_m, self.yaw_deg = float(shift_m), float(yaw_deg)
+        hx, hy = (grid.x_max - grid.x_min) / 2, grid.y_half
+        # BEV metres p = S·n + c for grid_sample's normalised n = (u, v): u along columns (+y_half → −1),
+        # v along rows (x_max → −1).
+        self.register_buffer("S", torch.tensor([[0.0, -hx], [-hy, 0.0]]), persistent=False)
+        self.register_buffer("c", torch.tensor([grid.centre_x, 0.0]), persistent=False)
+
+    def theta(self, shift: Tensor, yaw: Tensor) -> Tensor:
+        """``(B, 2, 3)`` ``affine_grid`` matrices for shifts ``(B, 2)`` (m; x, y) and turns ``(B,)`` (radians):
+        ``n_in = S⁻¹·(R·(S·n + c) + t − c)``."""
+        cos, sin = torch.cos(yaw), torch.sin(yaw)
+        R = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # (B, 2, 2)
+        S = self.S.to(shift.dtype)
+        S_inv = torch.linalg.inv(S)
+        c = self.c.to(shift.dtype)
+        linear = S_inv @ R @ S
+        offset = (S_inv @ ((R @ c) + shift - c).unsqueeze(-1)).squeeze(-1)
+        return torch.cat([linear, offset.unsqueeze(-1)], dim=-1)
+
+    def apply(self, bev: Tensor, shift: Tensor, yaw: Tensor) -> Tensor:
+        """``bev`` ``(B, C, H, W)`` as seen by cameras moved by ``shift`` ``(B, 2)`` m and turned by ``yaw`` ``(B,)``
+        radians."""
+        theta = self.theta(shift.to(torch.float32), yaw.to(torch.float32))
+        grid = F.affine_grid(theta, list(bev.shape), align_corners=False)
+        return F.grid_sample(bev.float(), grid, mode="bilinear", padding_mode="zeros",
+                             align_corners=False).to(bev.dtype)
+
+    def forward(self, bev: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """``bev`` with an independent random motion per map (shift and yaw uniform in their ranges)."""
+        if self.shift_m == 0 and self.yaw_deg == 0:
+            return bev
+        B = bev.shape[0]
+        u = (torch.rand(B, 3, generator=generator) * 2 - 1).to(bev.device)
+        return self.apply(bev, u[:, :2] * self.shift_m, u[:, 2] * math.radians(self.yaw_deg))
+
+    def extra_repr(self) -> str:
+        return f"shift_m={self.shift_m:g}, yaw_deg={self.yaw_deg:g}"
