@@ -290,7 +290,10 @@ class BEV2PRModule(L.LightningModule):
         B, T = ids.shape
         frozen = self._frozen(batch, single=False)
         if self.bev_augment is not None and self.training:
-            frozen = {**frozen, "bev": self.bev_augment(frozen["bev"])}
+            # Motions drawn from (run seed, step), not the global generator: a resumed run moves the same maps.
+            step = self.trainer.global_step if self._trainer is not None else 0
+            generator = torch.Generator().manual_seed((torch.initial_seed() * 1_000_003 + step) % 2**63)
+            frozen = {**frozen, "bev": self.bev_augment(frozen["bev"], generator=generator)}
         desc = self.net.from_frozen(frozen)
         P = self.trainer.datamodule.n_positives if self._trainer is not None else 1
         labels = tuple_labels(B, T, P, device=ids.device)
