@@ -70,12 +70,17 @@ def query_difficulty(query_condition: str, positive_conditions: Sequence[str]) -
     return "none"
 
 
+def is_night(conditions) -> np.ndarray:
+    """Elementwise whether conditions (any array-like of :data:`CONDITIONS`) are at night: Table 1's light."""
+    return np.char.startswith(np.asarray(conditions).astype(str), "night")
+
+
 def difficulties_from_pairs(n: int, cond: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """``(n,)`` query difficulty of every sample from its positive pairs (either order; Table 1 + precedence)."""
     out = np.full(n, "none", dtype="<U9")
     if len(pairs) == 0:
         return out
-    night = np.char.startswith(cond.astype(str), "night")
+    night = is_night(cond)
     rain = np.char.endswith(cond.astype(str), "rain")
     q = np.concatenate([pairs[:, 0], pairs[:, 1]])
     p = np.concatenate([pairs[:, 1], pairs[:, 0]])

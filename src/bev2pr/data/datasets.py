@@ -17,6 +17,7 @@ from bev2pr.data.index import VPRIndex
 from bev2pr.data.reading import FrontCameraSamples
 from bev2pr.data.transforms import ResizeCrop, to_tensor
 from bev2pr.geometry import bev_from_camera
+from bev2pr.protocol import is_night
 from bev2pr.utils.io import write_bytes_atomic
 
 NegativeSampler = Callable[[int, np.ndarray, int, np.random.Generator], np.ndarray]
@@ -195,7 +196,7 @@ class VPRTupleDataset(Dataset):
         if not 0 <= hard_positive_fraction <= 1:
             raise ValueError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
         self.hard_positive_fraction = float(hard_positive_fraction)
-        self.night = np.char.startswith(np.asarray(index["condition"]).astype(str), "night")
+        self.night = is_night(index["condition"])
         self.index, self.images, self.load_images = index, images, load_images
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m = float(negative_min_dist_m)

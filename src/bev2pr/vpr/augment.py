@@ -40,7 +40,9 @@ class BEVMotionAugment(nn.Module):
         hx, hy = (grid.x_max - grid.x_min) / 2, grid.y_half
         # BEV metres p = S·n + c for grid_sample's normalised n = (u, v): u along columns (+y_half → −1),
         # v along rows (x_max → −1).
-        self.register_buffer("S", torch.tensor([[0.0, -hx], [-hy, 0.0]]), persistent=False)
+        S = torch.tensor([[0.0, -hx], [-hy, 0.0]], dtype=torch.float64)
+        self.register_buffer("S", S.float(), persistent=False)
+        self.register_buffer("S_inv", torch.linalg.inv(S).float(), persistent=False)
         self.register_buffer("c", torch.tensor([grid.centre_x, 0.0]), persistent=False)
 
     def theta(self, shift: Tensor, yaw: Tensor) -> Tensor:
@@ -48,9 +50,7 @@ class BEVMotionAugment(nn.Module):
         ``n_in = S⁻¹·(R·(S·n + c) + t − c)``."""
         cos, sin = torch.cos(yaw), torch.sin(yaw)
         R = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # (B, 2, 2)
-        S = self.S.to(shift.dtype)
-        S_inv = torch.linalg.inv(S)
-        c = self.c.to(shift.dtype)
+        S, S_inv, c = (m.to(shift.dtype) for m in (self.S, self.S_inv, self.c))
         linear = S_inv @ R @ S
         offset = (S_inv @ ((R @ c) + shift - c).unsqueeze(-1)).squeeze(-1)
         return torch.cat([linear, offset.unsqueeze(-1)], dim=-1)
