@@ -1,4 +1,5 @@
-"""BEVMotionAugment: a moved camera's map, checked against the BEV grid's own geometry."""
+"""BEVMotionAugment and BEVRangeCut: a moved or short-sighted camera's map, checked against the BEV grid's own
+geometry."""
 import math
 
 import numpy as np
@@ -6,7 +7,7 @@ import pytest
 import torch
 
 from bev2pr.geometry import BEVGrid
-from bev2pr.vpr import BEV2PRModule, BEVMotionAugment
+from bev2pr.vpr import BEV2PRModule, BEVAugment, BEVMotionAugment, BEVRangeCut
 
 
 def _dot_map(grid: BEVGrid, xy: tuple[float, float]) -> torch.Tensor:
@@ -55,9 +56,45 @@ def test_random_motions_stay_in_their_ranges_and_differ_per_map():
     assert len({tuple(m) for m in moved}) > 10
 
 
-@pytest.mark.parametrize("options,message", [({"shift": 2}, "unknown option shift; valid: shift_m, yaw_deg"),
-                                             ({"shift_m": -1}, "shift_m must be a number ≥ 0"),
-                                             ({"yaw_deg": 270}, "yaw_deg must lie in")])
+@pytest.mark.parametrize("grid", [BEVGrid(resolution=1.0), BEVGrid.ahead(25.0, 40.0, 0.5)])
+def test_a_cut_map_keeps_exactly_the_cells_within_reach(grid):
+    bev = torch.rand(3, 2, *grid.shape) + 0.1
+    reach = torch.tensor([12.0, 30.5, 1e3])
+    out = BEVRangeCut(grid).apply(bev, reach)
+    dist = np.linalg.norm(grid.cell_centres(), axis=-1)  # camera ground point to each cell centre, m
+    for b, r in enumerate(reach.tolist()):
+        seen = torch.from_numpy(dist <= r)
+        assert torch.equal(out[b][:, seen], bev[b][:, seen]) and torch.all(out[b][:, ~seen] == 0)
+    assert torch.equal(out[2], bev[2])
+
+
+def test_random_cuts_follow_their_range_and_probability():
+    grid = BEVGrid(resolution=1.0)
+    bev = torch.ones(400, 1, *grid.shape)
+    dist = np.linalg.norm(grid.cell_centres(), axis=-1)
+    out = BEVRangeCut(grid, range_m=10.0, p=0.5)(bev, generator=torch.Generator().manual_seed(0))
+    cut = (out == 0).flatten(1).any(1).numpy()
+    assert 0.4 < cut.mean() < 0.6
+    reach = np.array([dist[m[0].numpy() > 0].max() for m in out[torch.from_numpy(cut)]])  # farthest cell kept
+    assert reach.min() >= 10.0 - 1 and reach.max() <= dist.max()
+    assert torch.equal(BEVRangeCut(grid, p=0.0)(bev[:2]), bev[:2])
+
+
+def test_augment_without_a_cut_draws_the_motions_alone():
+    grid = BEVGrid(resolution=1.0)
+    bev = torch.rand(4, 3, *grid.shape)
+    a = BEVAugment(grid, 2.0, 10.0)(bev, generator=torch.Generator().manual_seed(3))
+    b = BEVMotionAugment(grid, 2.0, 10.0)(bev, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)  # configs without range_m train exactly as before
+    cut = BEVAugment(grid, 2.0, 10.0, range_m=5.0, range_p=1.0)(bev, generator=torch.Generator().manual_seed(3))
+    assert torch.all(cut <= a + 1e-6) and (cut == 0).sum() > (a == 0).sum()
+
+
+@pytest.mark.parametrize("options,message", [
+    ({"shift": 2}, "unknown option shift; valid: shift_m, yaw_deg, range_m, range_p"),
+    ({"shift_m": -1}, "shift_m must be a number ≥ 0"), ({"yaw_deg": 270}, "yaw_deg must lie in"),
+    ({"range_m": -5}, "range_m must be a number ≥ 0"),
+    ({"range_m": 10, "range_p": 2}, r"range_p must lie in \[0, 1\]"), ({"range_p": 0.5}, "needs range_m")])
 def test_bad_options_name_what_is_wrong(options, message):
     with pytest.raises(ValueError, match=message):
         BEV2PRModule._make_bev_augment(options, type("Stage1", (), {"grid": BEVGrid()})())

@@ -245,7 +245,8 @@ def test_frozen_parts_do_not_move(stage1_ckpt, vpr_data, tmp_path):
 def test_bev_augment_moves_the_training_maps_only(stage1_ckpt, vpr_data, tmp_path, monkeypatch):
     """``bev_augment`` resamples the structural stream's input in training steps, never in evaluation."""
     torch.manual_seed(0)
-    module = BEV2PRModule(str(stage1_ckpt), bev_augment={"shift_m": 3.0, "yaw_deg": 15.0}, **TINY_VPR)
+    options = {"shift_m": 3.0, "yaw_deg": 15.0, "range_m": 5.0, "range_p": 1.0}
+    module = BEV2PRModule(str(stage1_ckpt), bev_augment=options, **TINY_VPR)
     assert not any("bev_augment" in k for k in module.state_dict())  # no weights: old checkpoints still load
     _trainer(tmp_path, max_steps=1, limit_val_batches=0).fit(module, datamodule=vpr_data)
     seen = []

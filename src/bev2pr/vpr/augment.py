@@ -1,4 +1,5 @@
-"""``BEVMotionAugment``: random camera motion applied to BEV feature maps while Stage II trains.
+"""BEV feature augmentations of Stage II's structural stream: ``BEVMotionAugment`` (random camera motion),
+``BEVRangeCut`` (random visibility limit) and ``BEVAugment``, the two in a row (``BEV2PRModule(bev_augment=…)``).
 
 A positive of VPR-NuScenes lies up to 10 m and 30° from its query, so the structural stream has to
 recognise a layout seen from a slightly different pose. Moving the camera in the BEV frame is exact
@@ -73,3 +74,81 @@ class BEVMotionAugment(nn.Module):
 
     def extra_repr(self) -> str:
         return f"shift_m={self.shift_m:g}, yaw_deg={self.yaw_deg:g}"
+
+
+class BEVRangeCut(nn.Module):
+    """Random visibility limit on ``(B, C, H, W)`` BEV maps: cells farther than a range ``r`` from the camera
+    read zero ("nothing seen").
+
+    At night a front camera sees a shorter way: Stage I's maps of such frames hold the near
+    lines and lose the far ones, while the training frames' maps (of images Stage I was trained on) show
+    everything. Cutting the training maps at a random range teaches the structural stream to match a
+    layout from its near part. ``r`` is uniform in ``[range_m, √(x_max² + y_half²)]`` (the farthest cell),
+    applied to each map with probability ``p``; the distance is the camera's ground point to the cell
+    centre, in the BEV frame.
+
+    Args:
+        grid: the extent of the maps (any resolution).
+        range_m: the shortest visible range drawn, metres.
+        p: chance that a map is cut.
+    """
+
+    def __init__(self, grid: BEVGrid = BEVGrid(), range_m: float = 15.0, p: float = 0.5) -> None:
+        super().__init__()
+        if isinstance(range_m, bool) or not isinstance(range_m, (int, float)) or not 0 <= range_m < 1e6:
+            raise ValueError(f"bev_augment: range_m must be a number ≥ 0, got {range_m!r}")
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p <= 1:
+            raise ValueError(f"bev_augment: range_p must lie in [0, 1], got {p!r}")
+        self.grid, self.range_m, self.p = grid, float(range_m), float(p)
+        self.far_m = math.hypot(max(abs(grid.x_max), abs(grid.x_min)), grid.y_half)
+
+    def distance(self, shape: tuple[int, int], device=None) -> Tensor:
+        """``(H, W)`` distance of every cell centre of a map of ``shape`` from the camera, m."""
+        H, W = shape
+        rows = (torch.arange(H, device=device) + 0.5) / H
+        cols = (torch.arange(W, device=device) + 0.5) / W
+        x = self.grid.x_max - rows * (self.grid.x_max - self.grid.x_min)
+        y = self.grid.y_half - cols * 2 * self.grid.y_half
+        return torch.hypot(x[:, None], y[None, :])
+
+    def apply(self, bev: Tensor, reach: Tensor) -> Tensor:
+        """``bev`` with the cells beyond ``reach`` ``(B,)`` metres zeroed."""
+        seen = self.distance(bev.shape[-2:], bev.device) <= reach.to(bev.device)[:, None, None]
+        return bev * seen[:, None].to(bev.dtype)
+
+    def forward(self, bev: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """``bev`` with each map cut, with probability ``p``, at a random range."""
+        if self.p == 0:
+            return bev
+        u = torch.rand(bev.shape[0], 2, generator=generator)
+        reach = self.range_m + u[:, 0] * max(self.far_m - self.range_m, 0.0)
+        return self.apply(bev, torch.where(u[:, 1] < self.p, reach, torch.full_like(reach, math.inf)))
+
+    def extra_repr(self) -> str:
+        return f"range_m={self.range_m:g}, p={self.p:g}"
+
+
+class BEVAugment(nn.Module):
+    """The structural stream's training augmentation (``BEV2PRModule(bev_augment=…)``): a random camera motion
+    (:class:`BEVMotionAugment`), then, with ``range_m``, a random visibility limit (:class:`BEVRangeCut`).
+
+    Args:
+        grid: the extent of the maps.
+        shift_m, yaw_deg: the motion's ranges.
+        range_m: the shortest visible range of the cut, metres (``None``: no cut).
+        range_p: chance that a map is cut (default 0.5; only with ``range_m``).
+    """
+
+    def __init__(self, grid: BEVGrid = BEVGrid(), shift_m: float = 2.0, yaw_deg: float = 10.0,
+                 range_m: float | None = None, range_p: float | None = None) -> None:
+        super().__init__()
+        if range_m is None and range_p is not None:
+            raise ValueError("bev_augment: range_p is the chance of the range cut, which needs range_m (the "
+                             "shortest visible range, e.g. 10)")
+        self.motion = BEVMotionAugment(grid, shift_m, yaw_deg)
+        self.cut = BEVRangeCut(grid, range_m, 0.5 if range_p is None else range_p) if range_m is not None else None
+
+    def forward(self, bev: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """``(B, C, H, W)`` → the same shape, each map moved (and cut) at random."""
+        bev = self.motion(bev, generator=generator)
+        return self.cut(bev, generator=generator) if self.cut is not None else bev

@@ -35,7 +35,7 @@ from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.recall import group_table
 from bev2pr.utils.config import init_args, plain
 from bev2pr.utils.io import write_image_atomic, write_text_atomic
-from bev2pr.vpr.augment import BEVMotionAugment
+from bev2pr.vpr.augment import BEVAugment
 from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
 from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
 from bev2pr.vpr.net import BEV2PRNet, Descriptors
@@ -100,8 +100,8 @@ class BEV2PRModule(L.LightningModule):
         normalize_bev: divide each image's BEV features by their mean magnitude before the refinement
             (:class:`~bev2pr.vpr.BEV2PRNet`; ``False``: the paper's stream).
         bev_augment: random camera motion of the structural stream's BEV features while training,
-            ``{shift_m: …, yaw_deg: …}`` (:class:`~bev2pr.vpr.augment.BEVMotionAugment`; ``None``: none, the
-            paper's setting).
+            ``{shift_m: …, yaw_deg: …}``, and with ``range_m`` (``range_p``) a random visibility limit
+            (:class:`~bev2pr.vpr.augment.BEVAugment`; ``None``: none, the paper's setting).
         margin: triplet margin (paper: 0.5).
         alpha: weight of the fused head's loss. beta: of the visual head's. gamma: of the structural head's.
         reducer: ``mean`` (over all triplets, the paper's average) or ``nonzero`` (over active triplets).
@@ -162,16 +162,16 @@ class BEV2PRModule(L.LightningModule):
         self.triplet_filter: TripletFilter | None = None
 
     @staticmethod
-    def _make_bev_augment(options: dict | None, stage1: CameraToBEV | None) -> BEVMotionAugment | None:
+    def _make_bev_augment(options: dict | None, stage1: CameraToBEV | None) -> BEVAugment | None:
         if not options:
             return None
         if stage1 is None:
-            raise ValueError("bev_augment moves the structural stream's BEV features: it needs structural=True")
-        valid = ("shift_m", "yaw_deg")
+            raise ValueError("bev_augment changes the structural stream's BEV features: it needs structural=True")
+        valid = ("shift_m", "yaw_deg", "range_m", "range_p")
         unknown = sorted(set(options) - set(valid))
         if unknown:
             raise ValueError(f"bev_augment: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
-        return BEVMotionAugment(stage1.grid, **options)
+        return BEVAugment(stage1.grid, **options)
 
     @staticmethod
     def _make_miner(name: str, kwargs: dict):
