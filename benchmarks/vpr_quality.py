@@ -5,6 +5,7 @@
         [--val-fraction 0.25] [--lr 1e-4] [--new-lr 1e-3]
         [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
         [--normalize-bev] [--bev-augment JSON] [--hard-positives 0.5] [--miner NAME --miner-kwargs JSON]
+        [--save-descriptors DIR]
 
 Trains, for each seed, Conv-AP without BEV (the visual stream on the frozen Stage I bottom: Table 4 ②,
 since there are no ImageNet weights offline) and with BEV (BEV²PR), each for ``--minutes`` of CPU time from
@@ -138,6 +139,11 @@ def train_and_test(args, structural: bool, seed: int, workdir: Path,
         for name, desc in streams.items():
             res |= {f"{name}:{k}": v for k, v in recall_of(np.concatenate(desc), rows, gt).items()}
         res |= {"w_v": module.net.w_v.item(), "w_s": module.net.w_s.item()}
+        if args.save_descriptors:  # each stream's test descriptors, for fusion studies after the run
+            out_dir = Path(args.save_descriptors)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            np.savez(out_dir / f"bev-seed{seed}.npz", rows=rows, w_v=res["w_v"], w_s=res["w_s"],
+                     **{name: np.concatenate(desc) for name, desc in streams.items()})
     return res, trainer.current_epoch, train_s
 
 
@@ -186,6 +192,7 @@ def main() -> None:
                     help="chance that a tuple's positive is an other-light one (hard_positive_fraction)")
     ap.add_argument("--miner", default="tuple", help="tuple (the data's tuples) or a pytorch-metric-learning miner")
     ap.add_argument("--miner-kwargs", type=json.loads, default={}, help="its options as JSON")
+    ap.add_argument("--save-descriptors", help="folder for each BEV run's test descriptors (visual, structural)")
     ap.add_argument("--variants", nargs="*", choices=["plain", "bev"], default=["plain", "bev"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
