@@ -32,6 +32,7 @@ data:
   batch_size: 8
   n_negatives: 6
   val_fraction: 0.15
+  hard_positive_fraction: 0.5           # the same tuples as vpr_convap_bev.yaml (deviation)
   load_images: false                    # the model reads the cache
   num_workers: 0
   pin_memory: false
