@@ -23,8 +23,9 @@ model:
   # refine Stage I's predicted map (50×50 at 1 m) instead of the 13×13 bottleneck, divided by its own mean
   # strength (night and rain maps are fainter, not elsewhere), moved by a random camera motion while training
   # (positives lie up to 10 m and 30° apart) and, half of the time, cut at a random range of at least 10 m
-  # (at night Stage I sees the near lines only, while its maps of its own training images show all), and pooled with a 4×4 Conv-AP instead of GeM, which keeps where
-  # the road's lines lie. benchmarks/vpr_quality.py on this town: see README, "Stage II".
+  # (at night Stage I sees the near lines only, while its maps of its own training images show all), and
+  # pooled with a 4×4 Conv-AP instead of GeM, which keeps where the road's lines lie.
+  # benchmarks/vpr_quality.py on this town: see README, "Stage II".
   bev_tap: map
   normalize_bev: true
   bev_augment: {shift_m: 2.0, yaw_deg: 10.0, range_m: 10.0, range_p: 0.5}
