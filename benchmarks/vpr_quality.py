@@ -136,14 +136,15 @@ def train_and_test(args, structural: bool, seed: int, workdir: Path,
     if structural:  # each stream on its own, and the fusion's learned weights
         streams = stream_descriptors(module, dm)
         rows = np.concatenate([b.numpy() for b in streams.pop("id")])
+        streams = {name: np.concatenate(desc) for name, desc in streams.items()}
         for name, desc in streams.items():
-            res |= {f"{name}:{k}": v for k, v in recall_of(np.concatenate(desc), rows, gt).items()}
+            res |= {f"{name}:{k}": v for k, v in recall_of(desc, rows, gt).items()}
         res |= {"w_v": module.net.w_v.item(), "w_s": module.net.w_s.item()}
         if args.save_descriptors:  # each stream's test descriptors, for fusion studies after the run
             out_dir = Path(args.save_descriptors)
             out_dir.mkdir(parents=True, exist_ok=True)
             np.savez(out_dir / f"bev-seed{seed}.npz", rows=rows, w_v=res["w_v"], w_s=res["w_s"],
-                     **{name: np.concatenate(desc) for name, desc in streams.items()})
+                     **streams)
     return res, trainer.current_epoch, train_s
 
 

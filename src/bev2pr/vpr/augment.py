@@ -21,6 +21,11 @@ from torch import Tensor, nn
 from bev2pr.geometry import BEVGrid
 
 
+def _check_metres(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < 1e6:
+        raise ValueError(f"bev_augment: {name} must be a number ≥ 0, got {value!r}")
+
+
 class BEVMotionAugment(nn.Module):
     """Random rigid motion of the camera on ``(B, C, H, W)`` BEV maps in the BEV frame of ``grid`` (module doc).
 
@@ -32,9 +37,8 @@ class BEVMotionAugment(nn.Module):
 
     def __init__(self, grid: BEVGrid = BEVGrid(), shift_m: float = 2.0, yaw_deg: float = 10.0) -> None:
         super().__init__()
-        for name, value in (("shift_m", shift_m), ("yaw_deg", yaw_deg)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < 1e6:
-                raise ValueError(f"bev_augment: {name} must be a number ≥ 0, got {value!r}")
+        _check_metres("shift_m", shift_m)
+        _check_metres("yaw_deg", yaw_deg)
         if yaw_deg > 180:
             raise ValueError(f"bev_augment: yaw_deg must lie in [0, 180], got {yaw_deg}")
         self.shift_m, self.yaw_deg = float(shift_m), float(yaw_deg)
@@ -95,25 +99,28 @@ class BEVRangeCut(nn.Module):
 
     def __init__(self, grid: BEVGrid = BEVGrid(), range_m: float = 15.0, p: float = 0.5) -> None:
         super().__init__()
-        if isinstance(range_m, bool) or not isinstance(range_m, (int, float)) or not 0 <= range_m < 1e6:
-            raise ValueError(f"bev_augment: range_m must be a number ≥ 0, got {range_m!r}")
+        _check_metres("range_m", range_m)
         if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p <= 1:
             raise ValueError(f"bev_augment: range_p must lie in [0, 1], got {p!r}")
         self.grid, self.range_m, self.p = grid, float(range_m), float(p)
         self.far_m = math.hypot(max(abs(grid.x_max), abs(grid.x_min)), grid.y_half)
+        self._distances: dict[tuple, Tensor] = {}  # per map shape and device: the same every step
 
     def distance(self, shape: tuple[int, int], device=None) -> Tensor:
         """``(H, W)`` distance of every cell centre of a map of ``shape`` from the camera, m."""
-        H, W = shape
-        rows = (torch.arange(H, device=device) + 0.5) / H
-        cols = (torch.arange(W, device=device) + 0.5) / W
-        x = self.grid.x_max - rows * (self.grid.x_max - self.grid.x_min)
-        y = self.grid.y_half - cols * 2 * self.grid.y_half
-        return torch.hypot(x[:, None], y[None, :])
+        key = (*shape, str(device))
+        if key not in self._distances:
+            H, W = shape
+            rows = (torch.arange(H, device=device) + 0.5) / H
+            cols = (torch.arange(W, device=device) + 0.5) / W
+            x = self.grid.x_max - rows * (self.grid.x_max - self.grid.x_min)
+            y = self.grid.y_half - cols * 2 * self.grid.y_half
+            self._distances[key] = torch.hypot(x[:, None], y[None, :])
+        return self._distances[key]
 
     def apply(self, bev: Tensor, reach: Tensor) -> Tensor:
         """``bev`` with the cells beyond ``reach`` ``(B,)`` metres zeroed."""
-        seen = self.distance(bev.shape[-2:], bev.device) <= reach.to(bev.device)[:, None, None]
+        seen = self.distance(tuple(bev.shape[-2:]), bev.device) <= reach.to(bev.device)[:, None, None]
         return bev * seen[:, None].to(bev.dtype)
 
     def forward(self, bev: Tensor, generator: torch.Generator | None = None) -> Tensor:

@@ -167,7 +167,7 @@ class BEV2PRModule(L.LightningModule):
             return None
         if stage1 is None:
             raise ValueError("bev_augment changes the structural stream's BEV features: it needs structural=True")
-        valid = ("shift_m", "yaw_deg", "range_m", "range_p")
+        valid = init_args(BEVAugment)[1:]  # its options, after the grid
         unknown = sorted(set(options) - set(valid))
         if unknown:
             raise ValueError(f"bev_augment: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
