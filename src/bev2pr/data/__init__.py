@@ -23,6 +23,7 @@ _EXPORTS = {
     "ConditionWarning": "reading",
     "FrontCameraSamples": "reading",
     "read_front_camera": "reading",
+    "ImageAugment": "transforms",
     "ResizeCrop": "transforms",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
@@ -34,6 +35,7 @@ __all__ = [
     "KITTIOdometryDataModule",
     "DatasetError",
     "FrontCameraSamples",
+    "ImageAugment",
     "IndexConfig",
     "MapGeometry",
     "RasterConfig",

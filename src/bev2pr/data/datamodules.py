@@ -30,7 +30,7 @@ from bev2pr.data.errors import DatasetError
 from bev2pr.data.ground_truth import BEVGroundTruth, RasterConfig
 from bev2pr.data.index import IndexConfig, VPRIndex, build_index, carve_validation
 from bev2pr.data.reading import FrontCameraSamples, check_dataroot, read_front_camera, tables_hash
-from bev2pr.data.transforms import ResizeCrop
+from bev2pr.data.transforms import ImageAugment, ResizeCrop
 from bev2pr.geometry import BEVGrid
 from bev2pr.utils.config import as_config, init_args, plain
 from bev2pr.utils.io import check_output_dir
@@ -118,6 +118,11 @@ class _NuScenesData(L.LightningDataModule):
                 h.update(f"{self.samples.image[i]}:missing;".encode())
         return h.hexdigest()
 
+    def _epoch_sampler(self, n: int) -> EpochSampler:
+        """A fresh order each epoch, fixed by ``seed`` and the trainer's epoch (so a resumed run draws alike)."""
+        trainer = self.trainer
+        return EpochSampler(n, self.seed, epoch_fn=(lambda: trainer.current_epoch) if trainer is not None else None)
+
     def _loader(self, ds, shuffle: bool, batch_size: int | None = None, sampler=None,
                 persistent: bool = True) -> DataLoader:
         return DataLoader(ds, batch_size=batch_size or self.batch_size, shuffle=shuffle if sampler is None else None,
@@ -145,15 +150,22 @@ class BEVPretrainDataModule(_NuScenesData):
         pin_memory: pin batches in page-locked memory, for faster copies to a GPU (``None``: when CUDA is there).
         cache_dir: keeps resized images and ground truth on disk between runs (``None``: no cache).
         strict_conditions: fail on scene descriptions that name no condition (index building only).
+        augment: random augmentation of the training images (``None``: none, the paper's reading);
+            validation, test and prediction images are never augmented.
+        seed: seed of the training order and of the augmentation draws (with the epoch and the item).
     """
 
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(),
                  raster: RasterConfig = RasterConfig(), batch_size: int = 8, num_workers: int | None = None,
-                 pin_memory: bool | None = None, cache_dir: str | None = None, strict_conditions: bool = False) -> None:
+                 pin_memory: bool | None = None, cache_dir: str | None = None, strict_conditions: bool = False,
+                 augment: ImageAugment | None = None, seed: int = 0) -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
                          cache_dir, strict_conditions)
         self.raster = as_config(RasterConfig, raster, "raster")
+        self.augment = as_config(ImageAugment, augment, "augment") if augment is not None else None
+        _check_int("seed", seed, 0)
+        self.seed = seed
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
 
@@ -167,14 +179,15 @@ class BEVPretrainDataModule(_NuScenesData):
         cache = self.samples.cache_root(self.cache_dir) if self.cache_dir is not None else None
         gt = BEVGroundTruth(self.dataroot, cache, self.bev_grid, self.raster.line_width_m)
         gt.prepare(self.samples.location)  # a missing or broken map fails here, not in a worker
-        self.train_set = BEVPretrainDataset(self.index.rows(["train", "bev_only"]), self.images, gt)
+        self.train_set = BEVPretrainDataset(self.index.rows(["train", "bev_only"]), self.images, gt, self.augment,
+                                            self.seed)
         self.val_set = BEVPretrainDataset(self.index.rows("test"), self.images, gt)
         if not len(self.train_set) or not len(self.val_set):
             raise DatasetError(f"the index of {self.dataroot} has {len(self.train_set)} train + bev_only and "
                                f"{len(self.val_set)} test samples; Stage I needs both")
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, shuffle=True)
+        return self._loader(self.train_set, shuffle=True, sampler=self._epoch_sampler(len(self.train_set)))
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, shuffle=False)
@@ -278,10 +291,8 @@ class VPRDataModule(_NuScenesData):
                             batch_size=batch_size or self.eval_batch_size)
 
     def train_dataloader(self) -> DataLoader:
-        trainer = self.trainer
-        sampler = EpochSampler(len(self.train_set), self.seed,
-                               epoch_fn=(lambda: trainer.current_epoch) if trainer is not None else None)
-        return self._loader(self.train_set, shuffle=True, sampler=sampler, persistent=False)
+        return self._loader(self.train_set, shuffle=True, sampler=self._epoch_sampler(len(self.train_set)),
+                            persistent=False)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, shuffle=False, batch_size=self.eval_batch_size)

@@ -15,7 +15,7 @@ from bev2pr.data.errors import DatasetError
 from bev2pr.data.ground_truth import BEVGroundTruth
 from bev2pr.data.index import VPRIndex
 from bev2pr.data.reading import FrontCameraSamples
-from bev2pr.data.transforms import ResizeCrop, to_tensor
+from bev2pr.data.transforms import ImageAugment, ResizeCrop, to_tensor
 from bev2pr.geometry import bev_from_camera
 from bev2pr.protocol import is_night
 from bev2pr.utils.io import write_bytes_atomic
@@ -120,22 +120,35 @@ class BEVPretrainDataset(Dataset):
     """Stage I samples: image, camera, image transform, camera → BEV transform, ground truth.
 
     ``images.samples`` row ``i`` is index row ``i``. Item: ``image`` (3, H, W) uint8; ``intrinsics``
-    (3, 3) of the original image; ``post_rot`` (3, 3), ``post_tran`` (3,) its resize + crop;
-    ``bev_from_camera`` (4, 4) camera frame → BEV frame; ``gt`` (3, H_bev, W_bev) uint8 in {0, 1}, all
-    three classes; ``id`` the index row; ``token`` the sample_data token.
+    (3, 3) of the original image; ``post_rot`` (3, 3), ``post_tran`` (3,) its resize + crop (and
+    augmentation); ``bev_from_camera`` (4, 4) camera frame → BEV frame; ``gt`` (3, H_bev, W_bev) uint8
+    in {0, 1}, all three classes; ``id`` the index row; ``token`` the sample_data token. With ``augment``
+    the image is augmented with draws fixed by ``(seed, epoch, k)``: key items ``(k, epoch)`` as
+    :class:`EpochSampler` hands them out (a plain ``k`` is epoch 0).
     """
 
-    def __init__(self, rows: np.ndarray, images: FrontCameraImages, gt: BEVGroundTruth) -> None:
+    def __init__(self, rows: np.ndarray, images: FrontCameraImages, gt: BEVGroundTruth,
+                 augment: ImageAugment | None = None, seed: int = 0) -> None:
         self.rows, self.images, self.gt = np.asarray(rows), images, gt
+        self.augment, self.seed = augment, seed
 
     def __len__(self) -> int:
         return len(self.rows)
 
-    def __getitem__(self, k: int) -> dict:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        k, epoch = key if isinstance(key, tuple) else (key, 0)
         i = int(self.rows[k])
         s = self.images.samples
         gt = self.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i])
-        return {**self.images.item(i), "gt": torch.from_numpy(gt), "id": torch.tensor(i), "token": str(s.token[i])}
+        item = self.images.item(i)
+        if self.augment is not None:
+            rng = np.random.default_rng([self.seed, int(epoch), int(k)])
+            img, post_rot, post_tran = self.augment(item["image"].permute(1, 2, 0).numpy(),
+                                                    item["post_rot"].double().numpy(),
+                                                    item["post_tran"].double().numpy(), rng)
+            item.update(image=to_tensor(img), post_rot=torch.from_numpy(post_rot).float(),
+                        post_tran=torch.from_numpy(post_tran).float())
+        return {**item, "gt": torch.from_numpy(gt), "id": torch.tensor(i), "token": str(s.token[i])}
 
 
 class EpochSampler(Sampler):

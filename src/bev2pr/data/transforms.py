@@ -76,3 +76,85 @@ class ResizeCrop:
 def to_tensor(image: np.ndarray) -> torch.Tensor:
     """``(H, W, 3)`` uint8 RGB → ``(3, H, W)`` uint8 tensor (4× smaller to collate and move than float)."""
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()
+
+
+def _check_range(name: str, value, low: float, high: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+        raise ValueError(f"{name} must be a number in [{low:g}, {high:g}], got {value!r}")
+
+
+@dataclass(frozen=True)
+class ImageAugment:
+    """Random augmentation of a *training* image after :class:`ResizeCrop`, in the manner of Lift-Splat.
+
+    The geometric part — mirror, zoom and roll about the image centre, then a shift — is one affine map
+    of pixel coordinates, composed into ``post_rot`` / ``post_tran``: lifting still finds each pixel's
+    true ray, so the BEV ground truth stays as it is. Pixels that come from outside the image are black.
+    The photometric part (brightness, contrast, saturation, in that order, as torchvision's
+    ``ColorJitter`` defines them) leaves the geometry alone. All defaults change nothing.
+
+    Args:
+        scale: ``(low, high)`` zoom factor, drawn uniformly (``> 1`` enlarges).
+        rotate_deg: roll drawn uniformly in ``±rotate_deg`` degrees.
+        shift: shift drawn uniformly in ``±shift`` of the width (horizontally) and of the height.
+        flip: probability of a left–right mirror.
+        brightness: factor drawn in ``[1 − brightness, 1 + brightness]`` (dark images: night-like light).
+        contrast: blend with the image's mean grey, factor drawn in ``[1 − contrast, 1 + contrast]``.
+        saturation: blend with the grey image, factor drawn in ``[1 − saturation, 1 + saturation]``.
+    """
+
+    scale: tuple[float, float] = (1.0, 1.0)
+    rotate_deg: float = 0.0
+    shift: float = 0.0
+    flip: float = 0.0
+    brightness: float = 0.0
+    contrast: float = 0.0
+    saturation: float = 0.0
+
+    def __post_init__(self) -> None:
+        scale = tuple(self.scale) if isinstance(self.scale, (tuple, list)) else ()
+        if len(scale) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in scale) \
+                or not 0 < scale[0] <= scale[1] < float("inf"):
+            raise ValueError(f"augment scale must be (low, high) with 0 < low ≤ high, e.g. (0.9, 1.1); "
+                             f"got {self.scale!r}")
+        object.__setattr__(self, "scale", (float(scale[0]), float(scale[1])))
+        _check_range("augment rotate_deg", self.rotate_deg, 0, 180)
+        _check_range("augment shift", self.shift, 0, 1)
+        _check_range("augment flip", self.flip, 0, 1)
+        for name in ("brightness", "contrast", "saturation"):
+            _check_range(f"augment {name}", getattr(self, name), 0, 1)
+
+    def draw(self, width: int, height: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """One random draw for a ``width × height`` image: the ``(2, 3)`` affine map of its pixel coordinates
+        (centres at integers) and the ``(3,)`` brightness, contrast and saturation factors."""
+        lin = np.diag([-1.0, 1.0]) if rng.random() < self.flip else np.eye(2)
+        s = rng.uniform(*self.scale)
+        a = np.deg2rad(rng.uniform(-self.rotate_deg, self.rotate_deg))
+        lin = s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ lin
+        centre = np.array([(width - 1) / 2, (height - 1) / 2])
+        t = centre - lin @ centre + rng.uniform(-self.shift, self.shift, 2) * (width, height)
+        jitter = np.array([self.brightness, self.contrast, self.saturation])
+        return np.concatenate([lin, t[:, None]], axis=1), rng.uniform(1 - jitter, 1 + jitter)
+
+    def __call__(self, image: np.ndarray, post_rot: np.ndarray, post_tran: np.ndarray,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(H, W, 3)`` uint8 RGB image and its ``post_rot`` (3, 3), ``post_tran`` (3,) → the augmented three."""
+        h, w = image.shape[:2]
+        m, factors = self.draw(w, h, rng)
+        if not np.allclose(m, [[1, 0, 0], [0, 1, 0]]):
+            image = cv2.warpAffine(image, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            lin = np.eye(3)
+            lin[:2, :2] = m[:, :2]
+            post_rot, post_tran = lin @ post_rot, lin @ post_tran + np.array([m[0, 2], m[1, 2], 0.0])
+        if (factors != 1).any():
+            image = _jitter(image, *factors)
+        return np.ascontiguousarray(image), post_rot, post_tran
+
+
+def _jitter(image: np.ndarray, brightness: float, contrast: float, saturation: float) -> np.ndarray:
+    """torchvision's ``adjust_brightness`` → ``adjust_contrast`` → ``adjust_saturation`` on uint8 RGB."""
+    grey_weights = np.array([0.299, 0.587, 0.114], np.float32)  # ITU-R 601-2, as torchvision
+    x = np.clip(image.astype(np.float32) * brightness, 0, 255)
+    x = np.clip(contrast * x + (1 - contrast) * float((x @ grey_weights).mean()), 0, 255)
+    x = np.clip(saturation * x + (1 - saturation) * (x @ grey_weights)[..., None], 0, 255)
+    return x.round().astype(np.uint8)
