@@ -2,6 +2,7 @@
 
     python benchmarks/bev_quality.py [--dataroot data/synth --index data/synth-index] [--minutes 20]
                                      [--size 352x128] [--no-ground-prior] [--seed 0] [--save CKPT] [--resume CKPT]
+                                     [--augment JSON]
 
 Without the town it is generated first (``bev2pr synth``, about two minutes). Next to the model's IoU the
 same run reports the floor any model must beat: the mean ground-truth map of the training samples,
@@ -11,6 +12,7 @@ say that Stage I learns, not how it does on real roads.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 from pathlib import Path
@@ -23,6 +25,7 @@ import torch  # noqa: E402
 
 from bev2pr.bev import BEVPretrainModule, DepthBins  # noqa: E402
 from bev2pr.data import BEVPretrainDataModule, IndexConfig, ResizeCrop  # noqa: E402
+from bev2pr.data.datasets import BEVPretrainDataset  # noqa: E402
 from bev2pr.geometry import CLASSES  # noqa: E402
 
 
@@ -62,6 +65,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--depth-step", type=float, default=1.0, help="spacing of the depth bins, m")
     ap.add_argument("--channels-last", action="store_true", help="run the convolutions in NHWC (faster on CPU)")
+    ap.add_argument("--augment", type=json.loads, help="training image augmentation, ImageAugment fields as JSON, "
+                    "e.g. '{\"scale\": [0.9, 1.1], \"flip\": 0.5, \"brightness\": 0.5}'")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--save", help="write the trained module's checkpoint here")
@@ -77,7 +82,7 @@ def main() -> None:
     w, h = (int(v) for v in args.size.split("x"))
     dm = BEVPretrainDataModule(args.dataroot, index_dir=args.index, index=IndexConfig(), transform=ResizeCrop((w, h)),
                                batch_size=args.batch, num_workers=args.workers, pin_memory=False,
-                               cache_dir=args.cache)
+                               cache_dir=args.cache, augment=args.augment, seed=args.seed)
     dm.setup("fit")
     L.seed_everything(args.seed, verbose=False)
     module = BEVPretrainModule(dm.bev_grid, ground_prior=not args.no_ground_prior, context_channels=args.context,
@@ -92,6 +97,11 @@ def main() -> None:
     seen = trainer.global_step * args.batch
     res = trainer.validate(module, datamodule=dm, verbose=False)[0]
     model_iou = np.array([res[f"val/iou/{c}"] for c in CLASSES])
+    # The same model on the images it trained on, not augmented: how much of the test gap is memory.
+    seen_set = BEVPretrainDataset(dm.train_set.rows, dm.images, dm.train_set.gt)
+    res = trainer.validate(module, dataloaders=torch.utils.data.DataLoader(seen_set, batch_size=args.batch),
+                           verbose=False)[0]
+    train_iou = np.array([res[f"val/iou/{c}"] for c in CLASSES])
     if args.save:
         trainer.save_checkpoint(args.save)
     if args.pictures:
@@ -114,6 +124,8 @@ def main() -> None:
     print(f"{'':<28}" + "".join(f"{c:>16}" for c in CLASSES) + f"{'mean':>10}")
     print(f"{'floor (mean training map)':<28}" + "".join(f"{v:>16.3f}" for v in floor) + f"{floor.mean():>10.3f}")
     print(f"{'CameraToBEV':<28}" + "".join(f"{v:>16.3f}" for v in model_iou) + f"{model_iou.mean():>10.3f}")
+    print(f"{'  on its training samples':<28}" + "".join(f"{v:>16.3f}" for v in train_iou)
+          + f"{train_iou.mean():>10.3f}")
 
 
 if __name__ == "__main__":
