@@ -23,3 +23,9 @@ data:
   num_workers: 2
   pin_memory: false
   cache_dir: data/cache
+  # Lift-Splat-style augmentation of the training images (the paper says none). Stage II trains on the
+  # same images; augmented, Stage I remembers them less (40 min: train / test mIoU 0.470 / 0.386,
+  # without 0.547 / 0.376), so Stage II sees maps like those of new frames.
+  augment: {scale: [0.9, 1.1], rotate_deg: 5.4, shift: 0.05, flip: 0.5, brightness: 0.5, contrast: 0.3,
+            saturation: 0.3}
+  seed: 0
