@@ -32,6 +32,9 @@ DEMO ?= runs/demo
 BEV2PR := $(VENV)/bin/bev2pr
 DEMO_STAGE1_TIME ?= 00:00:07:00
 DEMO_STAGE2_TIME ?= 00:00:03:30
+# Augmented images pay off on the config's 40 minutes, not on the demo's 7 (val mIoU 0.002 after 3 epochs,
+# 0.11 without): the short demo trains Stage I without them. DEMO_STAGE1_AUGMENT= keeps the config's.
+DEMO_STAGE1_AUGMENT ?= --data.augment=null
 DEMO_RUN := --trainer.logger.init_args.save_dir=$(DEMO) --trainer.logger.init_args.version=0
 STAGE1 := $(DEMO)/bev_synthetic/version_0/checkpoints/last.ckpt
 DONE := $(DEMO)/.done
@@ -47,7 +50,7 @@ data/synth-index/.bev2pr-output.json: data/synth/.bev2pr-output.json
 
 $(DONE)/stage1: data/synth-index/.bev2pr-output.json
 	@echo "== 3/5 Stage I, camera to BEV ($(DEMO_STAGE1_TIME)), then its BEV maps of the test split"
-	$(BEV2PR) bev fit --config configs/synthetic/bev_pretrain.yaml $(DEMO_RUN) \
+	$(BEV2PR) bev fit --config configs/synthetic/bev_pretrain.yaml $(DEMO_RUN) $(DEMO_STAGE1_AUGMENT) \
 		--trainer.max_time=$(DEMO_STAGE1_TIME) $$(test -f $(STAGE1) && echo --ckpt_path=$(STAGE1))
 	$(BEV2PR) bev predict --config configs/synthetic/bev_pretrain.yaml $(DEMO_RUN) --ckpt_path=$(STAGE1)
 	@mkdir -p $(DONE) && touch $@

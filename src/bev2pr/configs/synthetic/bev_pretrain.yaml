@@ -1,10 +1,10 @@
-# Stage I on the default synthetic town, sized for a CPU (2 cores, about 20 minutes).
+# Stage I on the default synthetic town, sized for a CPU (2 cores, about 40 minutes).
 #   bev2pr synth --out data/synth && bev2pr index --dataroot data/synth --out data/synth-index
 #   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml
 # Numbers measured on this town say the pipeline works, not how bev2pr does on real roads.
 seed_everything: 0
 trainer:
-  max_time: "00:00:20:00"
+  max_time: "00:00:40:00"
   max_epochs: 100
   precision: 32-true
   log_every_n_steps: 10
