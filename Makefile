@@ -32,8 +32,8 @@ DEMO ?= runs/demo
 BEV2PR := $(VENV)/bin/bev2pr
 DEMO_STAGE1_TIME ?= 00:00:07:00
 DEMO_STAGE2_TIME ?= 00:00:03:30
-# Augmented images pay off on the config's 40 minutes, not on the demo's 7 (val mIoU 0.002 after 3 epochs,
-# 0.11 without): the short demo trains Stage I without them. DEMO_STAGE1_AUGMENT= keeps the config's.
+# Augmented images pay off over the config's 40 minutes, not the demo's 7 (val mIoU 0.002 after 3 epochs,
+# 0.085 without): the short demo trains Stage I without them. DEMO_STAGE1_AUGMENT= keeps the config's.
 DEMO_STAGE1_AUGMENT ?= --data.augment=null
 DEMO_RUN := --trainer.logger.init_args.save_dir=$(DEMO) --trainer.logger.init_args.version=0
 STAGE1 := $(DEMO)/bev_synthetic/version_0/checkpoints/last.ckpt
