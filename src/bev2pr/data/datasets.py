@@ -89,13 +89,16 @@ class FrontCameraImages:
         """``(3, H, W)`` uint8 RGB transformed image of sample ``i``."""
         return to_tensor(self.load(i)[0])
 
-    def item(self, i: int, image: bool = True) -> dict[str, torch.Tensor]:
+    def item(self, i: int, image: bool = True, augment: ImageAugment | None = None,
+             rng: np.random.Generator | None = None) -> dict[str, torch.Tensor]:
         """Sample ``i`` for a model: ``image`` (3, H, W) uint8 (unless ``image=False``), ``intrinsics`` (3, 3)
-        of the original image, ``post_rot`` (3, 3) and ``post_tran`` (3,) of its resize + crop,
-        ``bev_from_camera`` (4, 4) camera frame → BEV frame."""
+        of the original image, ``post_rot`` (3, 3) and ``post_tran`` (3,) of its resize + crop (then of
+        ``augment``, drawn from ``rng``, when given), ``bev_from_camera`` (4, 4) camera frame → BEV frame."""
         s = self.samples
         if image:
             img, post_rot, post_tran = self.load(i)
+            if augment is not None:
+                img, post_rot, post_tran = augment(img, post_rot, post_tran, rng)
         else:
             post_rot, post_tran = self.transform.matrices(int(s.width[i]), int(s.height[i]))
         out = {"image": to_tensor(img)} if image else {}
@@ -140,15 +143,9 @@ class BEVPretrainDataset(Dataset):
         i = int(self.rows[k])
         s = self.images.samples
         gt = self.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i])
-        item = self.images.item(i)
-        if self.augment is not None:
-            rng = np.random.default_rng([self.seed, int(epoch), int(k)])
-            img, post_rot, post_tran = self.augment(item["image"].permute(1, 2, 0).numpy(),
-                                                    item["post_rot"].double().numpy(),
-                                                    item["post_tran"].double().numpy(), rng)
-            item.update(image=to_tensor(img), post_rot=torch.from_numpy(post_rot).float(),
-                        post_tran=torch.from_numpy(post_tran).float())
-        return {**item, "gt": torch.from_numpy(gt), "id": torch.tensor(i), "token": str(s.token[i])}
+        rng = np.random.default_rng([self.seed, int(epoch), int(k)]) if self.augment is not None else None
+        return {**self.images.item(i, augment=self.augment, rng=rng), "gt": torch.from_numpy(gt),
+                "id": torch.tensor(i), "token": str(s.token[i])}
 
 
 class EpochSampler(Sampler):
