@@ -8,8 +8,10 @@ on the same batch, with ratios (target: two-stream ≤ 2.0× single-stream, stre
 output size of every part; (3) peak memory of extraction and of a training step for both networks, each in
 a fresh process (CUDA: allocator peak; CPU: peak resident set above the resident set before the step);
 (4) a training step (tuples of 1 query + 1 positive + 6 negatives) two-stream against single-stream,
-from images and from cached frozen features; (5) GeM (learnable p) against SPoC and against ``pow``.
-Random weights: cost does not depend on them.
+from images and from cached frozen features; (5) hard-negative mining (``negative_mining``): re-describing
+the training samples from cached features and ranking each query's pool, as a share of an epoch trained from
+cached features (``--train-rows`` samples, ``--queries`` tuples; default: the synthetic town's 480 and 337);
+(6) GeM (learnable p) against SPoC and against ``pow``. Random weights: cost does not depend on them.
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import sys
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -28,7 +31,7 @@ from bev import batch, cost_arguments, macs, proc_status_kib, timed  # noqa: E40
 
 from bev2pr.aggregators import PAPER_640, create_aggregator  # noqa: E402
 from bev2pr.bev import CameraToBEV  # noqa: E402
-from bev2pr.vpr import BEV2PRNet, MultiHeadTripletLoss, TupleMiner, tuple_labels  # noqa: E402
+from bev2pr.vpr import BEV2PRNet, HardNegativeSampler, MultiHeadTripletLoss, TupleMiner, tuple_labels  # noqa: E402
 
 TUPLE = 8  # query, positive, six negatives
 
@@ -46,7 +49,8 @@ def train_step(net: BEV2PRNet, b: dict, n_tuples: int, frozen: dict | None, opt)
     net.train()
     out = net.from_frozen(frozen) if frozen is not None else net(b["image"], *b["cams"])
     labels = tuple_labels(n_tuples, TUPLE, 1, device=out.fused.device)
-    loss = loss_fn(list(out), labels, miner(out.fused, labels))["loss"]
+    heads = list(out) if net.structural else [out.fused, None, None]  # one loss for one descriptor, as BEV2PRModule
+    loss = loss_fn(heads, labels, miner(out.fused, labels))["loss"]
     opt.zero_grad()
     loss.backward()
     opt.step()
@@ -75,6 +79,9 @@ def peak_memory_child(args) -> None:
 def main() -> None:
     ap = cost_arguments(__doc__)
     ap.add_argument("--tuples", type=int, default=2, help="tuples (of 8 images) per training batch")
+    ap.add_argument("--train-rows", type=int, default=480, help="training samples that mining re-describes")
+    ap.add_argument("--queries", type=int, default=337, help="training tuples of an epoch (one per query)")
+    ap.add_argument("--pool", type=int, default=1000, help="negative_mining.pool")
     ap.add_argument("--net", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.mode:
@@ -154,7 +161,20 @@ def main() -> None:
         label = f"{name}, {'cached features' if cached else 'images'}"
         print(f"{label:<40}{1e3 * t:>10.1f}{t / times['single-stream', False]:>22.2f}")
 
-    # GeM (learnable p) against SPoC.
+    # Hard-negative mining: describe every training sample (eval, from cached features), rank each query's pool.
+    print(f"\n{'hard-negative mining, per epoch':<40}{'s':>10}{'share of an epoch':>20}")
+    for name, net in nets.items():
+        epoch_s = times[name, True] * args.queries / args.tuples
+        with torch.no_grad():
+            fro = {k: v.float()[:B] for k, v in net.frozen(bt["image"], *bt["cams"]).items()}
+            net.eval()
+            describe_s = timed(lambda net=net, fro=fro: net.from_frozen(fro), dev, reps=3) * args.train_rows / B
+        desc = torch.randn(args.train_rows + args.pool, net.descriptor_dim).numpy()
+        sampler, cand = HardNegativeSampler(desc, args.pool), torch.arange(1, len(desc)).numpy()
+        rng = np.random.default_rng(0)
+        rank_s = timed(lambda s=sampler, c=cand, r=rng: s(0, c, 6, r), "cpu", reps=20) * args.queries
+        print(f"{name + ', describe + rank':<40}{describe_s + rank_s:>10.2f}{(describe_s + rank_s) / epoch_s:>20.2f}")
+
     x = torch.rand(32, 320, 8, 22, device=dev, requires_grad=True)
     print(f"\n{'aggregator, 32 × 320 × 8 × 22':<34}{'fwd+bwd ms':>12}{'÷ SPoC':>8}")
     aggs = {"spoc": create_aggregator("spoc", 320, out_dim=640).to(dev),

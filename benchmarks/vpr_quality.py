@@ -1,21 +1,24 @@
-"""Stage II quality on the default synthetic town: Conv-AP without and with BEV, against a floor and a ceiling.
+"""Stage II quality on the default synthetic town: the paper's Table 4 rows, against a floor, a ceiling and the
+untrained pooling of Stage I's own maps.
 
     python benchmarks/vpr_quality.py --stage1 runs/bev_synthetic/version_0/checkpoints/last.ckpt
-        [--dataroot data/synth --index data/synth-index] [--minutes 4] [--epochs N] [--seeds 0 1 2]
-        [--val-fraction 0.25] [--lr 1e-4] [--new-lr 1e-3]
+        [--epochs 8] [--seeds 0 1 2] [--variants t4-2 t4-4] [--val-fraction 0.15]
+        [--lr 1e-4] [--new-lr 1e-3] [--no-visual-head] [--mining '{"pool": 1000}']
         [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
-        [--normalize-bev] [--bev-augment JSON] [--hard-positives 0.5] [--miner NAME --miner-kwargs JSON]
-        [--save-descriptors DIR]
+        [--structural-head 512] [--w-s-init 1] [--warmup 0] [--normalize-bev] [--bev-augment JSON]
+        [--hard-positives 0.5] [--json out.json]
 
-Trains, for each seed, Conv-AP without BEV (the visual stream on the frozen Stage I bottom: Table 4 ②,
-since there are no ImageNet weights offline) and with BEV (BEV²PR), each for ``--minutes`` of CPU time from
-cached frozen features; selects the epoch by recall@1 on the validation scenes carved from train; reports
-R@1/5/10 on the test split, whole / easy / semi-hard / hard, and the mean over seeds; for the network with
-BEV also each stream's descriptor alone (``f_v``, ``f_s``) and the learned fusion weights. The same run computes
-two reference descriptors on the test split: a floor (the image as a normalised 32×18 grey thumbnail) and
-a ceiling for the structural stream (the ground-truth BEV raster, area-downsampled to 3×10×10, blurred,
-L2). These are the synthetic town's numbers: they say what the structural stream adds where appearance
-fails, not how bev2pr does on real roads.
+Trains, for each seed, each asked row of the paper's Table 4 — ② the visual stream on the frozen Stage I
+bottom without the structural stream, ④ BEV²PR; ① and ③ on a trunk Stage I never trained (random init
+offline) — for a fixed number of epochs from cached frozen features, on the same tuples for every row of a
+seed. The epoch is chosen on the validation scenes carved from train (the scenes Stage I left out), by
+``--monitor`` (default: the mean of the easy, semi-hard and hard R@1). Reports R@1/5/10 on the test split,
+whole / easy / semi-hard / hard, as mean ± std over the seeds and per seed, the per-seed difference of each
+pair (④ − ②: the structural stream's own effect on the same bottom; ④ − ①: Table 3's pair), and for the
+rows with BEV each stream's descriptor alone and the learned fusion weights. References on the test split:
+a floor (the image as a normalised 32×18 grey thumbnail), Stage I's predicted maps pooled to 3×10×10 without
+any training, and a ceiling (the ground-truth raster pooled alike). These are the synthetic town's numbers:
+they say what the structural stream adds where appearance fails, not how bev2pr does on real roads.
 """
 from __future__ import annotations
 
@@ -93,46 +96,54 @@ def predicted_bev(stage1_path: str, bdm: BEVPretrainDataModule, rows: np.ndarray
 
 
 class ValidationHistory(L.Callback):
-    """Validation R@1, whole and hard, after every epoch: where the selected epoch lies in the run."""
+    """Validation R@1 after every epoch (balanced, whole, hard): where the selected epoch lies in the run."""
 
     def __init__(self) -> None:
-        self.whole: list[float] = []
-        self.hard: list[float] = []
+        self.rows: list[tuple[float, float, float]] = []
 
     def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:  # after validation
         m = trainer.callback_metrics
-        self.whole.append(float(m.get("val/recall@1", np.nan)))
-        self.hard.append(float(m.get("val/hard/recall@1", np.nan)))
+        self.rows.append(tuple(float(m.get(f"val/{k}", np.nan)) for k in
+                               ("balanced/recall@1", "recall@1", "hard/recall@1")))
 
     def line(self) -> str:
-        return ("val R@1 by epoch " + " ".join(f"{v:.0f}" for v in self.whole)
-                + "; val hard R@1 " + " ".join(f"{v:.0f}" for v in self.hard))
+        return "val balanced / whole / hard R@1 by epoch: " + " ".join("/".join(f"{v:.0f}" for v in r)
+                                                                         for r in self.rows)
 
 
-def train_and_test(args, structural: bool, seed: int, workdir: Path,
+#: Paper Table 4: (structural stream, shared Stage I bottom). ① is also Table 3's "without BEV" (its trunk never
+#: saw Stage I: random init here, ImageNet where a weights file exists), ④ is BEV²PR.
+VARIANTS = {"t4-1": (False, False), "t4-2": (False, True), "t4-3": (True, False), "t4-4": (True, True)}
+NAMES = {"t4-1": "① own trunk, no BEV (Table 3 w/o)", "t4-2": "② Stage I bottom, no BEV",
+         "t4-3": "③ own trunk + BEV stream", "t4-4": "④ BEV²PR (shared + BEV)"}
+
+
+def train_and_test(args, variant: str, seed: int, workdir: Path,
                    gt: RetrievalGroundTruth) -> tuple[dict[str, float], int, float]:
+    structural, share = VARIANTS[variant]
     L.seed_everything(seed, verbose=False)
     dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), batch_size=args.batch,
                        n_negatives=6, val_fraction=args.val_fraction, load_images=False, num_workers=0,
                        pin_memory=False, cache_dir=args.cache, seed=seed, hard_positive_fraction=args.hard_positives)
+    bev_only = dict(bev_tap=args.bev_tap, structural_aggregator=args.structural_aggregator,
+                    structural_aggregator_kwargs=args.structural_kwargs, normalize_bev=args.normalize_bev,
+                    bev_augment=args.bev_augment, structural_head=args.structural_head, w_s_init=args.w_s_init,
+                    structural_warmup_epochs=args.warmup) if structural else {"bev_tap": args.bev_tap}
     module = BEV2PRModule(args.stage1, aggregator="convap", aggregator_kwargs={"s1": 2, "s2": 2},
-                          structural=structural, share_bottom=True, lr=args.lr, new_lr=args.new_lr,
-                          bev_tap=args.bev_tap, structural_aggregator=args.structural_aggregator,
-                          structural_aggregator_kwargs=args.structural_kwargs, normalize_bev=args.normalize_bev,
-                          bev_augment=args.bev_augment if structural else None, miner=args.miner,
-                          miner_kwargs=args.miner_kwargs, feature_cache_dir=f"{args.cache}/vpr")
-    ckpt = ModelCheckpoint(dirpath=workdir / f"{'bev' if structural else 'plain'}-{seed}", monitor="val/recall@1",
-                           mode="max", save_top_k=1)
+                          structural=structural, share_bottom=share, visual_head=args.visual_head, lr=args.lr,
+                          new_lr=args.new_lr, miner=args.miner, miner_kwargs=args.miner_kwargs,
+                          negative_mining=args.mining, feature_cache_dir=f"{args.cache}/vpr", pictures=0, **bev_only)
+    ckpt = ModelCheckpoint(dirpath=workdir / f"{variant}-{seed}", monitor=args.monitor, mode="max", save_top_k=1)
     history = ValidationHistory()
-    trainer = L.Trainer(max_epochs=args.epochs or 1000, max_time={"minutes": args.minutes}, logger=False,
-                        callbacks=[ckpt, history], enable_progress_bar=False, enable_model_summary=False,
-                        num_sanity_val_steps=0, log_every_n_steps=10)
+    trainer = L.Trainer(max_epochs=args.epochs, logger=False, callbacks=[ckpt, history], enable_progress_bar=False,
+                        enable_model_summary=False, num_sanity_val_steps=0, log_every_n_steps=10)
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm)
     train_s = time.perf_counter() - t0
-    print(f"[seed {seed}] {'with' if structural else 'without'} BEV: {history.line()}", flush=True)
+    print(f"[seed {seed}] {variant}: {history.line()}", flush=True)
     out = trainer.test(module, datamodule=dm, ckpt_path=ckpt.best_model_path, verbose=False, weights_only=False)[0]
     res = {k.removeprefix("test/"): float(v) for k, v in out.items()}
+    res["epoch"] = float(torch.load(ckpt.best_model_path, map_location="cpu", weights_only=False)["epoch"])
     if structural:  # each stream on its own, and the fusion's learned weights
         streams = stream_descriptors(module, dm)
         rows = np.concatenate([b.numpy() for b in streams.pop("id")])
@@ -143,8 +154,7 @@ def train_and_test(args, structural: bool, seed: int, workdir: Path,
         if args.save_descriptors:  # each stream's test descriptors, for fusion studies after the run
             out_dir = Path(args.save_descriptors)
             out_dir.mkdir(parents=True, exist_ok=True)
-            np.savez(out_dir / f"bev-seed{seed}.npz", rows=rows, w_v=res["w_v"], w_s=res["w_s"],
-                     **streams)
+            np.savez(out_dir / f"{variant}-seed{seed}.npz", rows=rows, w_v=res["w_v"], w_s=res["w_s"], **streams)
     return res, trainer.current_epoch, train_s
 
 
@@ -162,7 +172,15 @@ def stream_descriptors(module: BEV2PRModule, dm: VPRDataModule) -> dict[str, lis
 
 
 def row(name: str, res: dict[str, float]) -> str:
-    return f"{name:<34}" + "".join(f"{res.get(k, float('nan')):>7.1f}" for k, _ in COLUMNS)
+    return f"{name:<40}" + "".join(f"{res.get(k, float('nan')):>7.1f}" for k, _ in COLUMNS)
+
+
+def mean_std_row(name: str, runs: list[dict[str, float]], prefix: str = "") -> str:
+    cells = []
+    for k, _ in COLUMNS:
+        v = np.array([r.get(prefix + k, np.nan) for r in runs])
+        cells.append(f"{np.mean(v):5.1f}±{np.std(v):<4.1f}" if len(v) > 1 else f"{v[0]:>10.1f}")
+    return f"{name:<40}" + "".join(f"{c:>11}" for c in cells)
 
 
 def main() -> None:
@@ -172,20 +190,29 @@ def main() -> None:
     ap.add_argument("--index", default="data/synth-index")
     ap.add_argument("--cache", default="data/cache")
     ap.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(352, 128))
-    ap.add_argument("--minutes", type=float, default=4.0, help="training budget of each run")
-    ap.add_argument("--val-fraction", type=float, default=0.25,
-                    help="training scenes carved off for epoch selection (0.15 leaves 9 validation queries here)")
-    ap.add_argument("--epochs", type=int, help="also stop after this many epochs (same work on any machine)")
+    ap.add_argument("--epochs", type=int, default=8, help="epochs of each run: the same work on any machine")
+    ap.add_argument("--val-fraction", type=float, default=0.15,
+                    help="training scenes carved off for epoch selection (Stage I must have left the same out)")
+    ap.add_argument("--monitor", default="val/balanced/recall@1", help="the validation score that selects the epoch")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["t4-2", "t4-4"],
+                    help="paper Table 4 rows: t4-2 against t4-4 is the structural stream's own effect, t4-1 "
+                         "against t4-4 is Table 3's pair")
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--new-lr", type=float, default=1e-3, help="learning rate of the randomly initialised parts")
     ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--visual-head", action=argparse.BooleanOptionalAction, default=True,
+                    help="the visual stream ends at conv_head (paper §IV-B; --no-visual-head: block 16)")
     ap.add_argument("--bev-tap", default="bottleneck", choices=["bottleneck", "splat", "decoder", "map"],
                     help="the Stage I features the structural stream refines")
     ap.add_argument("--structural-aggregator", default="gem", help="the structural stream's pooling (paper: gem)")
     ap.add_argument("--structural-kwargs", type=json.loads, default={},
                     help='its options as JSON, e.g. \'{"s1": 4, "s2": 4}\'')
+    ap.add_argument("--structural-head", type=int, default=0,
+                    help="channels of an expansion (1×1 conv, BN, SiLU) before the structural pooling (0: none)")
+    ap.add_argument("--w-s-init", type=float, default=1.0, help="initial fusion weight w_s")
+    ap.add_argument("--warmup", type=int, default=0, help="epochs of the structural loss alone before the joint one")
     ap.add_argument("--bev-augment", type=json.loads, default=None,
                     help='random camera motion of the BEV features in training, e.g. \'{"shift_m": 2, "yaw_deg": 10}\'')
     ap.add_argument("--normalize-bev", action="store_true", help="the BEV features by their mean magnitude")
@@ -193,8 +220,11 @@ def main() -> None:
                     help="chance that a tuple's positive is an other-light one (hard_positive_fraction)")
     ap.add_argument("--miner", default="tuple", help="tuple (the data's tuples) or a pytorch-metric-learning miner")
     ap.add_argument("--miner-kwargs", type=json.loads, default={}, help="its options as JSON")
+    ap.add_argument("--mining", type=json.loads, default=None,
+                    help='hard negatives, e.g. \'{"pool": 1000, "refresh_every": 1}\' (negative_mining)')
+    ap.add_argument("--no-references", action="store_true", help="skip the floor, ceiling and untrained pooling")
     ap.add_argument("--save-descriptors", help="folder for each BEV run's test descriptors (visual, structural)")
-    ap.add_argument("--variants", nargs="*", choices=["plain", "bev"], default=["plain", "bev"])
+    ap.add_argument("--json", help="write every run's numbers here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if not Path(args.stage1).is_file():
@@ -205,55 +235,56 @@ def main() -> None:
                        val_fraction=args.val_fraction, cache_dir=args.cache)
     dm.setup("test")
     rows = dm.rows("test")
-    gt = RetrievalGroundTruth.from_index(dm.index, split=dm.splits)
-    bdm = BEVPretrainDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), num_workers=0,
-                                cache_dir=args.cache)
-    bdm.setup("test")
-    refs = {"floor: 32×18 grey thumbnail": recall_of(thumbnails(dm, rows), rows, gt),
-            "Stage I's predicted BEV 3×10×10": recall_of(predicted_bev(args.stage1, bdm, rows), rows, gt),
-            "ceiling: ground-truth BEV 3×10×10": recall_of(bev_rasters(bdm, rows), rows, gt)}
+    gt = dm.retrieval_ground_truth()
+    refs: dict[str, dict[str, float]] = {}
+    if not args.no_references:
+        bdm = BEVPretrainDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size),
+                                    num_workers=0, cache_dir=args.cache, val_fraction=args.val_fraction)
+        bdm.setup("test")
+        refs = {"floor: 32×18 grey thumbnail": recall_of(thumbnails(dm, rows), rows, gt),
+                "Stage I's predicted BEV 3×10×10 (untrained)": recall_of(predicted_bev(args.stage1, bdm, rows),
+                                                                           rows, gt),
+                "ceiling: ground-truth BEV 3×10×10": recall_of(bev_rasters(bdm, rows), rows, gt)}
 
-    results: dict[str, list[dict[str, float]]] = {"Conv-AP without BEV": [], "Conv-AP with BEV (BEV²PR)": []}
+    results: dict[str, list[dict[str, float]]] = {v: [] for v in args.variants}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:
-            for name, structural in zip(results, (False, True)):
-                if ("bev" if structural else "plain") not in args.variants:
-                    continue
-                res, epochs, secs = train_and_test(args, structural, seed, Path(tmp), gt)
-                results[name].append(res)
-                print(f"[seed {seed}] {name}: {epochs} epochs in {secs / 60:.1f} min; " + row("", res).strip(),
-                      flush=True)
-                if structural:
+            for variant in args.variants:
+                res, epochs, secs = train_and_test(args, variant, seed, Path(tmp), gt)
+                results[variant].append(res)
+                print(f"[seed {seed}] {variant}: {epochs} epochs in {secs / 60:.1f} min, best epoch "
+                      f"{res['epoch']:.0f}; " + row("", res).strip(), flush=True)
+                if "w_v" in res:
                     print(f"[seed {seed}]   w_v {res['w_v']:.3f}, w_s {res['w_s']:.3f}; "
                           + "; ".join(f"{n} alone " + row("", {k: res[f'{n}:{k}'] for k, _ in COLUMNS}).strip()
                                       for n in ("visual", "structural")), flush=True)
 
-    n_q = int(refs["floor: 32×18 grey thumbnail"]["queries"])
-    print(f"\nSynthetic town (default), test split, {n_q} queries; {len(args.seeds)} seeds, {args.minutes:g} min each "
-          f"({args.threads} threads). The synthetic town's numbers, not the paper's.")
-    print(f"{'descriptor':<34}" + "".join(f"{h:>7}" for _, h in COLUMNS))
+    n_q = len(rows) if not refs else int(next(iter(refs.values()))["queries"])
+    print(f"\nSynthetic town (default), test split ({n_q} queries); seeds {args.seeds}, {args.epochs} epochs each "
+          f"({args.threads} threads), epoch chosen by {args.monitor} on the validation scenes. The synthetic "
+          f"town's numbers, not the paper's.")
+    print(f"{'descriptor':<40}" + "".join(f"{h:>11}" for _, h in COLUMNS))
     for name, res in refs.items():
-        print(row(name, res))
-    for name, runs in results.items():
-        if not runs:
-            continue
-        mean = {k: float(np.mean([r.get(k, np.nan) for r in runs])) for k, _ in COLUMNS}
-        print(row(f"{name}, mean", mean))
+        print(f"{name:<40}" + "".join(f"{res.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
+    for variant, runs in results.items():
+        print(mean_std_row(f"{NAMES[variant]}, mean±std", runs))
         for seed, r in zip(args.seeds, runs):
-            print(row(f"  seed {seed}", r))
+            print(f"{'  seed ' + str(seed):<40}" + "".join(f"{r.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
         for stream in ("visual", "structural"):
             if f"{stream}:recall@1" in runs[0]:
-                print(row(f"  {stream} stream alone, mean",
-                          {k: float(np.mean([r[f"{stream}:{k}"] for r in runs])) for k, _ in COLUMNS}))
+                print(mean_std_row(f"  {stream} stream alone", runs, prefix=f"{stream}:"))
         if "w_v" in runs[0]:
             print(f"  learned fusion weights, mean: w_v {np.mean([r['w_v'] for r in runs]):.3f}, "
                   f"w_s {np.mean([r['w_s'] for r in runs]):.3f}")
-    if not all(results.values()):
-        return
-    hard = [np.mean([r.get("hard/recall@1", np.nan) for r in runs]) for runs in results.values()]
-    whole = [np.mean([r.get("recall@1", np.nan) for r in runs]) for runs in results.values()]
-    print(f"\nhard R@1: {hard[1]:.1f} with BEV vs {hard[0]:.1f} without ({hard[1] - hard[0]:+.1f}; target ≥ +10); "
-          f"whole R@1: {whole[1]:.1f} vs {whole[0]:.1f} ({whole[1] - whole[0]:+.1f}; target ≥ 0)")
+    for without, with_ in (("t4-2", "t4-4"), ("t4-1", "t4-4"), ("t4-1", "t4-3")):
+        if without in results and with_ in results:
+            for key, label in (("hard/recall@1", "hard R@1"), ("recall@1", "whole R@1")):
+                d = [b[key] - a[key] for a, b in zip(results[without], results[with_])]
+                print(f"{with_} − {without}, {label}: mean {np.mean(d):+.1f} ± {np.std(d):.1f}; per seed "
+                      + " ".join(f"{v:+.1f}" for v in d))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": {k: v for k, v in vars(args).items()}, "references": refs,
+                                               "results": results}, indent=1, default=str))
 
 
 if __name__ == "__main__":

@@ -698,7 +698,6 @@ def test_datamodule_arguments(kwargs, message, tiny_root):
 @pytest.mark.parametrize("kwargs,message", [
     ({"transform": ResizeCrop((176, 64), crop_bottom=1000)}, r"crop_bottom=1000 does not fit"),
     ({"negative_min_dist_m": 1e6}, r"negative_min_dist_m = 1e\+06 m exceeds the \d+ m that the train split spans"),
-    ({"val_fraction": 0.15}, r"val_fraction = 0.15 carves no validation scene: no condition has two connected "),
 ])
 def test_datamodule_settings_fail_at_setup(kwargs, message, tiny_root, tmp_path):
     from bev2pr.data import VPRDataModule
@@ -706,6 +705,25 @@ def test_datamodule_settings_fail_at_setup(kwargs, message, tiny_root, tmp_path)
     dm = VPRDataModule(str(tiny_root), num_workers=0, **{"val_fraction": 0.0, **kwargs})
     with pytest.raises(ValueError, match=message):
         dm.setup("fit")
+
+
+def test_val_fraction_that_carves_nothing(tiny_root):
+    """One connected training scene per light (day, night): no scene can move to validation."""
+    import dataclasses
+
+    from bev2pr.data.index import build_index, carve_validation
+    from bev2pr.data.reading import read_front_camera
+
+    index = build_index(read_front_camera(str(tiny_root), "v1.0-trainval"))
+    split = np.asarray(index["split"]).astype("<U8").copy()
+    night = np.char.startswith(np.asarray(index["condition"]).astype(str), "night")
+    for light in (night, ~night):  # keep the first training scene of each light in train
+        scenes = list(dict.fromkeys(index["scene_name"][(split == "train") & light]))
+        split[np.isin(index["scene_name"], scenes[1:])] = "bev_only"
+    one_each = dataclasses.replace(index, columns={**index.columns, "split": split})
+    with pytest.raises(ValueError, match=r"val_fraction = 0.15 carves no validation scene: no light \(day, night\) "
+                                         r"has two connected training scenes"):
+        carve_validation(one_each, 0.15)
 
 
 def test_index_dir_that_is_not_an_index(tiny_root, tmp_path, monkeypatch):
@@ -931,7 +949,8 @@ def stage1_file(tmp_path_factory) -> Path:
     module = BEVPretrainModule(BEVGrid(), context_channels=8, encoder_channels=(8, 8, 16), depth=DepthBins(4, 45, 4),
                                pictures=0)
     path = tmp_path_factory.mktemp("s1") / "stage1.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": {"val_fraction": 0.0}}, path)
     return path
 
 

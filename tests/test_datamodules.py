@@ -127,12 +127,29 @@ def test_validation_split_is_carved_from_train(default_poses_root, tmp_path):
     assert (splits[idx["split"] == "test"] == "test").all()  # test untouched: the paper's protocol
     assert set(idx["scene_name"][splits == "val"]).isdisjoint(idx["scene_name"][splits == "train"])
     assert np.array_equal(carve_validation(idx, dm.val_fraction, 0), splits)  # deterministic
-    assert set(dm.val_set.rows.tolist()) == set(np.nonzero(splits == "val")[0].tolist())
-    gt = RetrievalGroundTruth.from_index(idx, split=splits)
-    pos = idx.positives
-    val_q = {q for q, p in pos.tolist() if splits[q] == "val" and splits[p] == "val"}
-    assert val_q, "the validation split must hold queries"
+    # Validation describes the val samples (the queries) and the train samples (their database).
+    assert set(dm.val_set.rows.tolist()) == set(np.nonzero(np.isin(splits, ["val", "train"]))[0].tolist())
+    gt = dm.retrieval_ground_truth()
     assert len(gt) == len(idx)
+    # The carve holds queries of every difficulty of Table 1 (the default town has them all), each found by a
+    # descriptor that knows the place; train samples are candidates, never queries.
+    metric = RecallAtK(gt)
+    xy = torch.from_numpy(np.stack([idx["x"], idx["y"]], 1)).float()
+    rows = torch.from_numpy(dm.val_set.rows)
+    metric.update(xy[rows], rows)
+    out = metric.compute()
+    assert all(out[f"{d}/queries"] > 0 for d in ("easy", "semi_hard", "hard")), out
+    assert out["queries"] <= (splits == "val").sum()
+    assert out["recall@1"] > 80 and out["balanced/recall@1"] == pytest.approx(
+        np.mean([out[f"{d}/recall@1"] for d in ("easy", "semi_hard", "hard")]))
+    # Stage I carves the same scenes and trains on none of them, nor on test.
+    bdm = BEVPretrainDataModule(str(default_poses_root), index_dir=str(tmp_path / "index"),
+                                transform=ResizeCrop((96, 48)), num_workers=0, val_fraction=0.15)
+    bdm.setup("fit")
+    assert np.array_equal(bdm.splits, splits)
+    assert set(bdm.val_set.rows.tolist()) == set(np.nonzero(splits == "val")[0].tolist())
+    assert not np.isin(bdm.train_set.rows, np.nonzero(np.isin(splits, ["val", "test"]))[0]).any()
+    assert set(bdm.test_set.rows.tolist()) == set(np.nonzero(splits == "test")[0].tolist())
 
 
 def test_index_settings_checked(vpr_dm, tiny_root):
@@ -143,7 +160,7 @@ def test_index_settings_checked(vpr_dm, tiny_root):
 
 def test_bev_pretrain_batches(tiny_root, tmp_path):
     dm = BEVPretrainDataModule(str(tiny_root), transform=ResizeCrop((176, 64)), batch_size=3, num_workers=0,
-                               pin_memory=False, cache_dir=str(tmp_path / "cache"))
+                               pin_memory=False, cache_dir=str(tmp_path / "cache"), val_fraction=0.0)
     dm.setup("fit")
     rows_train = set(dm.train_set.rows.tolist())
     assert rows_train == set(dm.index.rows(["train", "bev_only"]).tolist())

@@ -56,7 +56,8 @@ def stage1_file(tmp_path_factory):
     torch.manual_seed(0)
     module = BEVPretrainModule(BEVGrid(), **TINY_MODEL, pictures=0)
     path = tmp_path_factory.mktemp("stage1") / "stage1.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": {"val_fraction": 0.0}}, path)
     return path
 
 

@@ -86,5 +86,5 @@ def test_cli_fit_step_with_the_plugin(tiny_root, vpr_data, stage1_ckpt, plugin_s
     hp = ckpt["hyper_parameters"]
     assert hp["aggregator"] == NAME and hp["aggregator_kwargs"] == {"whiten": True}
     assert ckpt["global_step"] == 1
-    # descriptor_dim 48 − structural_dim 16 = a 32-d visual descriptor from the 320-channel block-16 map
-    assert ckpt["state_dict"]["net.aggregator.whiten.weight"].shape == (32, 320)
+    # descriptor_dim 48 − structural_dim 16 = a 32-d visual descriptor from the 1280-channel conv_head map
+    assert ckpt["state_dict"]["net.aggregator.whiten.weight"].shape == (32, 1280)

@@ -47,7 +47,8 @@ def workdir(default_poses_root, tmp_path_factory):
     module = BEVPretrainModule(RasterConfig().grid(index.config.ahead_m), **TINY_MODEL, pictures=0)
     ckpt = work / "runs" / "bev_synthetic" / "version_0" / "checkpoints" / "last.ckpt"
     ckpt.parent.mkdir(parents=True)
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": {"val_fraction": 0.15}}, ckpt)
     # A tiny Stage II run where the README's export command reads it, and its export where its snippet does.
     from bev2pr.export import export_descriptor_model
     from test_export import write_tiny_stage2

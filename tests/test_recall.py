@@ -34,6 +34,9 @@ def reference(desc, ids, gt: RetrievalGroundTruth, ks=(1, 5, 10)):
         out[f"{sub}/queries"] = float(len(rs))
         for j, k in enumerate(ks):
             out[f"{sub}/recall@{k}"] = 100.0 * np.mean([r[1][j] for r in rs]) if rs else float("nan")
+    for k in ks:  # the unweighted mean over the subsets that have queries
+        out[f"balanced/recall@{k}"] = float(np.mean([out[f"{sub}/recall@{k}"] for sub in ("easy", "semi_hard", "hard")
+                                                     if out[f"{sub}/queries"] > 0]))
     return out
 
 

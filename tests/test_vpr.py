@@ -37,7 +37,8 @@ def stage1_ckpt(vpr_data, tmp_path_factory):
     torch.manual_seed(0)
     module = BEVPretrainModule(RasterConfig().grid(vpr_data.index.config.ahead_m), **TINY_MODEL, pictures=0)
     path = tmp_path_factory.mktemp("stage1") / "stage1.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": {"val_fraction": 0.0}}, path)
     return path
 
 
@@ -344,7 +345,7 @@ def test_cli_fit_step(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch, s
     run = tmp_path / "runs" / "vpr_convap_bev" / "version_0"
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
     assert any(k.startswith("net.refinement.") for k in ckpt["state_dict"]) == structural
-    assert "val/recall@1" in str(ckpt["callbacks"])
+    assert "val/balanced/recall@1" in str(ckpt["callbacks"])
     pic = cv2.imread(str(run / "pictures" / "epoch000_retrievals.png"))  # hard queries and their top 5
     assert pic is not None and pic.shape[0] >= 4 * 96
 
@@ -389,7 +390,7 @@ def test_cli_resume_reproduces_an_uninterrupted_run(tiny_root, vpr_data, stage1_
     assert a["epoch"] == b["epoch"] == 1
     for k in a["state_dict"]:
         assert torch.allclose(a["state_dict"][k].float(), b["state_dict"][k].float(), atol=1e-6), k
-    score = [next(v["best_model_score"] for k, v in r["callbacks"].items() if "'monitor': 'val/recall@1'" in k)
+    score = [next(v["best_model_score"] for k, v in r["callbacks"].items() if "'monitor': 'val/balanced/recall@1'" in k)
              for r in (a, b)]
     assert float(score[0]) == pytest.approx(float(score[1]))
 

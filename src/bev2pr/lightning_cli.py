@@ -162,10 +162,10 @@ class BEVCLI(BEV2PRCLI):
 
 
 class VPRCLI(BEV2PRCLI):
-    """Stage II (``bev2pr vpr``): checkpoints by ``val/recall@1``; ``predict`` writes descriptors
-    (:class:`DescriptorWriter`)."""
+    """Stage II (``bev2pr vpr``): checkpoints by ``val/balanced/recall@1`` (the mean of the easy, semi-hard and
+    hard R@1, so that the choice sees the hard queries); ``predict`` writes descriptors (:class:`DescriptorWriter`)."""
 
-    monitor = "val/recall@1"
+    monitor = "val/balanced/recall@1"
     prediction_writer = DescriptorWriter
 
 

@@ -31,6 +31,7 @@ from bev2pr.data.ground_truth import BEVGroundTruth, RasterConfig
 from bev2pr.data.index import IndexConfig, VPRIndex, build_index, carve_validation
 from bev2pr.data.reading import FrontCameraSamples, check_dataroot, read_front_camera, tables_hash
 from bev2pr.data.transforms import ImageAugment, ResizeCrop
+from bev2pr.eval.recall import RetrievalGroundTruth
 from bev2pr.geometry import BEVGrid
 from bev2pr.utils.config import as_config, init_args, plain
 from bev2pr.utils.io import check_output_dir
@@ -56,9 +57,12 @@ class _NuScenesData(L.LightningDataModule):
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(), batch_size: int = 8,
                  num_workers: int | None = None, pin_memory: bool | None = None, cache_dir: str | None = None,
-                 strict_conditions: bool = False) -> None:
+                 strict_conditions: bool = False, val_fraction: float = 0.15) -> None:
         super().__init__()
         _check_int("batch_size", batch_size, 1)
+        if not (isinstance(val_fraction, (int, float)) and math.isfinite(val_fraction) and 0 <= val_fraction < 1):
+            raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
+        self.val_fraction = float(val_fraction)
         if num_workers is None:
             num_workers = default_num_workers()
         _check_int("num_workers", num_workers, 0)
@@ -100,6 +104,8 @@ class _NuScenesData(L.LightningDataModule):
         if self.index is None:
             self.index = self._load_index()
             self.samples = self.index.samples(self.dataroot)
+        # One carve for both stages: the same index, fraction and seed give the same validation scenes.
+        self.splits = carve_validation(self.index, self.val_fraction, self.index_config.seed)
         for w, h in sorted(set(zip(self.samples.width.tolist(), self.samples.height.tolist()))):
             self.transform.params(w, h)  # a crop that does not fit fails here, not in a worker
         self.images = FrontCameraImages(self.samples, self.transform, self.cache_dir)
@@ -118,6 +124,10 @@ class _NuScenesData(L.LightningDataModule):
                 h.update(f"{self.samples.image[i]}:missing;".encode())
         return h.hexdigest()
 
+    def rows(self, split: str) -> np.ndarray:
+        """Index rows of ``train``, ``val``, ``test`` or ``bev_only`` (after carving the validation split)."""
+        return np.nonzero(self.splits == split)[0]
+
     def _epoch_sampler(self, n: int) -> EpochSampler:
         """A fresh order each epoch, fixed by ``seed`` and the trainer's epoch (so a resumed run draws alike)."""
         trainer = self.trainer
@@ -131,10 +141,12 @@ class _NuScenesData(L.LightningDataModule):
 
 
 class BEVPretrainDataModule(_NuScenesData):
-    """Stage I data: trains on the ``train`` and ``bev_only`` scenes, validates and tests on ``test``.
+    """Stage I data: trains on the ``train`` and ``bev_only`` scenes less the validation scenes, validates on
+    those (carved from train exactly as :class:`VPRDataModule` carves them: ``val_fraction``), tests on ``test``.
 
-    Batches are dicts of :class:`~bev2pr.data.datasets.BEVPretrainDataset` items stacked on dim 0
-    (``token`` a list). Predictions run over the ``test`` split.
+    No checkpoint choice reads a test sample, and Stage II's validation scenes are maps of scenes Stage I never
+    trained on, as its test scenes are. Batches are dicts of :class:`~bev2pr.data.datasets.BEVPretrainDataset`
+    items stacked on dim 0 (``token`` a list). Predictions run over the ``test`` split.
 
     Args:
         dataroot: nuScenes dataroot, real or from ``bev2pr synth``.
@@ -153,15 +165,17 @@ class BEVPretrainDataModule(_NuScenesData):
         augment: random augmentation of the training images (``None``: none, the paper's reading);
             validation, test and prediction images are never augmented.
         seed: seed of the training order and of the augmentation draws (with the epoch and the item).
+        val_fraction: share of each condition's training scenes moved to the validation split and left out of
+            training; give Stage II the same value (0: none; then validation runs on the test split).
     """
 
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(),
                  raster: RasterConfig = RasterConfig(), batch_size: int = 8, num_workers: int | None = None,
                  pin_memory: bool | None = None, cache_dir: str | None = None, strict_conditions: bool = False,
-                 augment: ImageAugment | None = None, seed: int = 0) -> None:
+                 augment: ImageAugment | None = None, seed: int = 0, val_fraction: float = 0.15) -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
-                         cache_dir, strict_conditions)
+                         cache_dir, strict_conditions, val_fraction)
         self.raster = as_config(RasterConfig, raster, "raster")
         self.augment = as_config(ImageAugment, augment, "augment") if augment is not None else None
         _check_int("seed", seed, 0)
@@ -179,12 +193,14 @@ class BEVPretrainDataModule(_NuScenesData):
         cache = self.samples.cache_root(self.cache_dir) if self.cache_dir is not None else None
         gt = BEVGroundTruth(self.dataroot, cache, self.bev_grid, self.raster.line_width_m)
         gt.prepare(self.samples.location)  # a missing or broken map fails here, not in a worker
-        self.train_set = BEVPretrainDataset(self.index.rows(["train", "bev_only"]), self.images, gt, self.augment,
-                                            self.seed)
-        self.val_set = BEVPretrainDataset(self.index.rows("test"), self.images, gt)
-        if not len(self.train_set) or not len(self.val_set):
-            raise DatasetError(f"the index of {self.dataroot} has {len(self.train_set)} train + bev_only and "
-                               f"{len(self.val_set)} test samples; Stage I needs both")
+        train = np.sort(np.concatenate([self.rows("train"), self.rows("bev_only")]))
+        self.train_set = BEVPretrainDataset(train, self.images, gt, self.augment, self.seed)
+        self.val_set = BEVPretrainDataset(self.rows("val" if self.val_fraction > 0 else "test"), self.images, gt)
+        self.test_set = BEVPretrainDataset(self.rows("test"), self.images, gt)
+        if not len(self.train_set) or not len(self.val_set) or not len(self.test_set):
+            raise DatasetError(f"the index of {self.dataroot} has {len(self.train_set)} train + bev_only, "
+                               f"{len(self.val_set)} validation and {len(self.test_set)} test samples; Stage I "
+                               f"needs all three")
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, shuffle=True, sampler=self._epoch_sampler(len(self.train_set)))
@@ -193,10 +209,10 @@ class BEVPretrainDataModule(_NuScenesData):
         return self._loader(self.val_set, shuffle=False)
 
     def test_dataloader(self) -> DataLoader:
-        return self.val_dataloader()
+        return self._loader(self.test_set, shuffle=False)
 
     def predict_dataloader(self) -> DataLoader:
-        return self.val_dataloader()
+        return self.test_dataloader()
 
 
 class VPRDataModule(_NuScenesData):
@@ -234,9 +250,12 @@ class VPRDataModule(_NuScenesData):
         hard_positive_fraction: chance that a tuple's positive is one of the query's other-light (hard,
             Table 1) positives when it has any (0: uniform over its positives, the paper's draw).
         val_fraction: share of each condition's training scenes moved to the validation split (0: none;
-            then validation runs on the test split).
+            then validation runs on the test split); Stage I's DataModule must carve the same.
         load_images: put the images in the batches (``False`` when the model reads cached features).
         predict_split: the samples ``predict`` describes: ``train``, ``val``, ``test``, ``bev_only`` or ``all``.
+        val_against_train: validation queries (the ``val`` samples) search the ``train`` samples too, as a
+            database of mapped runs (``False``: the ``val`` samples alone, which on a small world hold few
+            queries); see :meth:`retrieval_ground_truth`.
     """
 
     PREDICT_SPLITS = ("train", "val", "test", "bev_only", "all")
@@ -247,17 +266,15 @@ class VPRDataModule(_NuScenesData):
                  strict_conditions: bool = False, n_positives: int = 1, n_negatives: int = 6,
                  eval_batch_size: int | None = None, seed: int = 0, negative_min_dist_m: float = 0.0,
                  val_fraction: float = 0.15, load_images: bool = True, predict_split: str = "test",
-                 hard_positive_fraction: float = 0.0) -> None:
+                 hard_positive_fraction: float = 0.0, val_against_train: bool = True) -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
-                         cache_dir, strict_conditions)
+                         cache_dir, strict_conditions, val_fraction)
         _check_int("n_positives", n_positives, 1)
         _check_int("n_negatives", n_negatives, 1)
         if eval_batch_size is not None:
             _check_int("eval_batch_size", eval_batch_size, 1)
         if not (math.isfinite(negative_min_dist_m) and negative_min_dist_m >= 0):
             raise ValueError(f"negative_min_dist_m must be a finite number ≥ 0, got {negative_min_dist_m!r}")
-        if not (math.isfinite(val_fraction) and 0 <= val_fraction < 1):
-            raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
         if not (math.isfinite(hard_positive_fraction) and 0 <= hard_positive_fraction <= 1):
             raise ValueError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
         if predict_split not in self.PREDICT_SPLITS:
@@ -266,24 +283,33 @@ class VPRDataModule(_NuScenesData):
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m, self.hard_positive_fraction = negative_min_dist_m, hard_positive_fraction
         self.eval_batch_size = eval_batch_size
-        self.val_fraction, self.load_images = val_fraction, load_images
+        self.load_images, self.val_against_train = load_images, val_against_train
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
 
     def setup(self, stage: str | None = None) -> None:
         super().setup(stage)
-        self.splits = carve_validation(self.index, self.val_fraction, self.index_config.seed)
         train_rows = np.nonzero(self.splits == "train")[0]
         self.train_set = VPRTupleDataset(self.index, self.images, train_rows, self.n_positives, self.n_negatives,
                                          self.seed, self.negative_min_dist_m, self.load_images, split_name="train",
                                          hard_positive_fraction=self.hard_positive_fraction)
-        self.val_set = EvalImages(self.rows("val" if self.val_fraction > 0 else "test"), self.images,
-                                  self.load_images)
+        if self.val_fraction == 0:
+            val_rows = self.rows("test")
+        elif self.val_against_train:
+            val_rows = np.sort(np.concatenate([self.rows("val"), train_rows]))
+        else:
+            val_rows = self.rows("val")
+        self.val_set = EvalImages(val_rows, self.images, self.load_images)
         self.test_set = EvalImages(self.rows("test"), self.images, self.load_images)
 
-    def rows(self, split: str) -> np.ndarray:
-        """Index rows of ``train``, ``val``, ``test`` or ``bev_only`` (after carving the validation split)."""
-        return np.nonzero(self.splits == split)[0]
+    def retrieval_ground_truth(self) -> RetrievalGroundTruth:
+        """The protocol of validation and test, over index rows: a test query ranks the other test samples;
+        a validation query (a ``val`` sample) ranks the ``val`` and, with ``val_against_train``, the ``train``
+        samples, which are candidates only. Frames of the query's scene are never ranked."""
+        split = self.splits.copy()
+        if self.val_against_train:
+            split[split == "val"] = "train"  # one pool; only the val samples ask
+        return RetrievalGroundTruth.from_index(self.index, split=split, queries=self.splits != "train")
 
     def image_loader(self, rows: np.ndarray, batch_size: int | None = None) -> DataLoader:
         """Images and cameras of any index rows (e.g. to precompute a model's frozen features)."""

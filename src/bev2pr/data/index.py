@@ -29,7 +29,7 @@ from pyquaternion import Quaternion
 from bev2pr.data.errors import DatasetError
 from bev2pr.data.reading import FrontCameraSamples
 from bev2pr.geometry import camera_heading, image_position
-from bev2pr.protocol import CONDITIONS, DIFFICULTIES, SPLITS, difficulties_from_pairs
+from bev2pr.protocol import CONDITIONS, DIFFICULTIES, SPLITS, difficulties_from_pairs, is_night
 from bev2pr.utils.io import atomic_output_dir
 
 INDEX_FILES = ("samples.csv", "positives.csv", "meta.json")
@@ -123,12 +123,15 @@ def _split_score(split_of_scene, scene_ids, cond, pairs) -> tuple:
 
 
 def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.ndarray, cond: np.ndarray,
-                 pairs: np.ndarray, test_fraction: float, seed: int, candidates: int = 64) -> np.ndarray:
+                 pairs: np.ndarray, test_fraction: float, seed: int, candidates: int = 64,
+                 per_light: bool = False) -> np.ndarray:
     """Split of each scene (``train`` / ``test`` / ``bev_only``), deterministic for ``seed``.
 
     Connected scenes of each condition go to test in the proportion ``test_fraction`` (at least one
-    per condition when it has two or more scenes, never all). Among ``candidates`` random draws the one
-    keeping the most query kinds in test, then the most conditions, then the most positives wins.
+    per condition when it has two or more scenes, never all). ``per_light`` also moves at least one scene
+    of each light (day, night: Table 1's hard pairs) that has two or more, when its conditions moved none.
+    Among ``candidates`` random draws the one keeping the most query kinds in test, then the most
+    conditions, then the most positives wins.
     """
     rng = np.random.default_rng(seed)
     n = len(scene_cond)
@@ -141,6 +144,12 @@ def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.nd
                 continue
             k = int(np.clip(round(test_fraction * len(members)), 1, len(members) - 1))
             split[rng.permutation(members)[:k]] = "test"
+        if per_light:
+            night = is_night(scene_cond)
+            for light in (~night, night):
+                members = np.nonzero(connected & light)[0]
+                if len(members) >= 2 and not (split[members] == "test").any():
+                    split[rng.choice(members)] = "test"
         score = _split_score(split, scene_ids, cond, pairs)
         if best_score is None or score > best_score:
             best, best_score = split, score
@@ -152,9 +161,13 @@ def carve_validation(index: VPRIndex, fraction: float, seed: int = 0) -> np.ndar
     """``(N,)`` split of every row with whole ``train`` scenes moved to ``val``, for checkpoint selection.
 
     The same rule as the train/test split, applied inside ``train``: each condition's connected scenes go
-    to ``val`` in the proportion ``fraction`` (at least one per condition that has two), deterministic for
-    ``seed``. Test is untouched, so it stays the paper's protocol. ``fraction = 0`` changes nothing; a
-    ``fraction > 0`` that moves no scene (no condition has two) raises :class:`DatasetError`.
+    to ``val`` in the proportion ``fraction`` (at least one per condition that has two), and at least one
+    scene of each light (day, night) that has two, so that validation holds hard queries (other light) where
+    the town has them; among random draws the one with the most query kinds (easy, semi-hard, hard) in
+    ``val`` wins (:func:`split_scenes`), deterministic for ``seed``. Test is untouched, so it stays the
+    paper's protocol. Stage I and Stage II carve alike and leave ``val`` out of their training.
+    ``fraction = 0`` changes nothing; a ``fraction > 0`` that moves no scene (no light has two connected
+    training scenes) raises :class:`DatasetError`.
     """
     split = np.asarray(index["split"]).astype("<U8").copy()
     if not 0 <= fraction < 1:
@@ -173,11 +186,11 @@ def carve_validation(index: VPRIndex, fraction: float, seed: int = 0) -> np.ndar
     sim = scene_graph(pos, sid, n_scenes)
     connected = (sim.sum(axis=1) > 0) | (sim.sum(axis=0) > 0)
     _, first = np.unique(sid, return_index=True)
-    of_scene = split_scenes(cond[first], connected, sid, cond, pos, fraction, seed)
+    of_scene = split_scenes(cond[first], connected, sid, cond, pos, fraction, seed, per_light=True)
     moved = of_scene[sid] == "test"
     if not moved.any():
-        raise DatasetError(f"val_fraction = {fraction:g} carves no validation scene: no condition has two "
-                           "connected training scenes; use a larger world, or val_fraction = 0 to validate on test")
+        raise DatasetError(f"val_fraction = {fraction:g} carves no validation scene: no light (day, night) has "
+                           "two connected training scenes; use a larger world, or val_fraction = 0 to validate on test")
     split[rows[moved]] = "val"
     return split
 

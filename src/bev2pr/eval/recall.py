@@ -29,6 +29,9 @@ class RetrievalGroundTruth:
             query ranks only the database samples of its split, and only samples outside the database
             can be queries; every positive must then pair a non-database query with a database sample.
             ``None``: every evaluated sample is a candidate of every other (VPR-NuScenes).
+        query: optional ``(N,)`` bool: only these samples may be queries; the others are ranked as candidates
+            of their split but never ask (e.g. validation queries searching the training samples too).
+            ``None``: every sample with an evaluated positive asks.
         group: optional ``(N,)`` str, e.g. the KITTI sequence (``seq00``): recall is also reported per
             group (``<group>/recall@k``) and as the unweighted mean over the groups (``mean/recall@k``).
             A group name holds no ``/`` and is none of ``mean``, ``easy``, ``semi_hard``, ``hard``.
@@ -45,10 +48,11 @@ class RetrievalGroundTruth:
     condition: np.ndarray | None = None
     database: np.ndarray | None = None
     group: np.ndarray | None = None
+    query: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.scene)
-        for name in ("split", "difficulty", "condition", "database", "group"):
+        for name in ("split", "difficulty", "condition", "database", "group", "query"):
             v = getattr(self, name)
             if v is not None and len(v) != n:
                 raise ValueError(f"RetrievalGroundTruth.{name} has {len(v)} entries but scene has {n}: one per sample")
@@ -74,6 +78,9 @@ class RetrievalGroundTruth:
                 bad = pos[np.argmax(~db[pos[:, 1]] | db[pos[:, 0]])]
                 raise ValueError(f"RetrievalGroundTruth.positives must pair a query outside the database with a "
                                  f"database sample; ({bad[0]}, {bad[1]}) does not")
+        if self.query is not None and np.asarray(self.query).dtype != bool:
+            raise ValueError(f"RetrievalGroundTruth.query must be a (N,) bool mask (True: may be a query), got "
+                             f"{np.asarray(self.query).dtype}")
         if self.group is not None:
             names = sorted(set(np.asarray(self.group).astype(str)))
             bad = [g for g in names if "/" in g or not g or g in ("mean", *DIFFICULTIES)]
@@ -89,16 +96,18 @@ class RetrievalGroundTruth:
                                  f"positive could never be found")
 
     @classmethod
-    def from_index(cls, index, split: np.ndarray | None = None) -> RetrievalGroundTruth:
+    def from_index(cls, index, split: np.ndarray | None = None,
+                   queries: np.ndarray | None = None) -> RetrievalGroundTruth:
         """From a :class:`bev2pr.data.index.VPRIndex` (ids = its row numbers).
 
         ``split``: ``(N,)`` split labels to use instead of the index's (e.g. with a validation split carved
-        from train); a query ranks only the samples of its own split.
+        from train); a query ranks only the samples of its own split. ``queries``: the ``query`` mask.
         """
         _, split = np.unique(index["split"] if split is None else split, return_inverse=True)
         return cls(index.scene_ids(), split.astype(np.int64), np.asarray(index["difficulty"]).astype(str),
                    np.asarray(index.positives, dtype=np.int64).reshape(-1, 2),
-                   np.asarray(index["condition"]).astype(str))
+                   np.asarray(index["condition"]).astype(str),
+                   query=None if queries is None else np.asarray(queries, bool))
 
     def __len__(self) -> int:
         return len(self.scene)
@@ -150,8 +159,10 @@ class RecallAtK(Metric):
     positive are not counted (they still serve as database entries). Under DDP the states are
     gathered with ``cat``; ids seen twice (sampler padding) count once.
 
-    Returns ``{"recall@k": …, "<subset>/recall@k": …, "queries": …, "<subset>/queries": …}``; a subset
-    without queries gives NaN. Raises ``ValueError`` if no evaluated sample has a positive.
+    Returns ``{"recall@k": …, "<subset>/recall@k": …, "balanced/recall@k": …, "queries": …,
+    "<subset>/queries": …}``; a subset without queries gives NaN; ``balanced`` (with the subsets) is the
+    unweighted mean over the subsets that have queries: a model-selection score that sees the hard queries
+    however few they are. Raises ``ValueError`` if no evaluated sample has a positive.
 
     With a ``database`` mask in the ground truth a query ranks only the evaluated database samples of its
     split, and ``left_out`` counts the samples outside the database that were no query; with ``group``,
@@ -259,6 +270,8 @@ class RecallAtK(Metric):
         pos = np.asarray(gt.positives, dtype=np.int64).reshape(-1, 2)
         pos = pos[evaluated[pos[:, 0]] & evaluated[pos[:, 1]] & (gt.split[pos[:, 0]] == gt.split[pos[:, 1]])]
         database = None if gt.database is None else np.asarray(gt.database, bool)
+        if gt.query is not None:
+            pos = pos[np.asarray(gt.query, bool)[pos[:, 0]]]
         has_pos = np.zeros(len(gt), bool)
         has_pos[pos[:, 0]] = True
         if gt.condition is not None:
@@ -314,6 +327,9 @@ class RecallAtK(Metric):
                 out[f"{sub}/queries"] = float(m.sum())
                 for k in self.k:
                     out[f"{sub}/recall@{k}"] = 100.0 * float(found[m, col[k]].mean()) if m.any() else float("nan")
+            for k in self.k:
+                per = [out[f"{sub}/recall@{k}"] for sub in DIFFICULTIES if out[f"{sub}/queries"] > 0]
+                out[f"balanced/recall@{k}"] = float(np.mean(per))
         # left_out: the samples outside the database that did not count as queries (no evaluated positive,
         # or not evaluated at all), so that kept + left out = every query candidate of the protocol.
         not_db = None if gt.database is None else ~np.asarray(gt.database, bool)

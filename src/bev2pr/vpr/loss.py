@@ -123,10 +123,14 @@ class MultiHeadTripletLoss(nn.Module):
 
     def forward(self, descriptors: Sequence[Tensor | None], labels: Tensor,
                 triplets: tuple[Tensor, Tensor, Tensor]) -> dict[str, Tensor]:
-        """``descriptors``: fused, visual, structural ``(n, D)`` (structural may be ``None``). Returns the
-        total ``loss``, each head's loss and ``active`` (triplets with a positive hinge on the fused head)."""
+        """``descriptors``: fused, visual, structural ``(n, D)``; a ``None`` head is left out of the loss. Returns
+        the total ``loss``, each head's loss and ``active`` (triplets with a positive hinge on the first head
+        given, the fused one unless it is left out)."""
         out: dict[str, Tensor] = {}
-        total = descriptors[0].new_zeros(())
+        given = [d for d in descriptors if d is not None]
+        if not given:
+            raise ValueError("MultiHeadTripletLoss needs at least one descriptor (fused, visual or structural)")
+        total = given[0].new_zeros(())
         for name, emb, weight, fn in zip(self.HEADS, descriptors, self.weights, self.losses):
             if emb is None:
                 continue
@@ -134,7 +138,7 @@ class MultiHeadTripletLoss(nn.Module):
             out[name] = value
             total = total + weight * value
         a, p, n = triplets
-        f = descriptors[0].float()
+        f = given[0].float()
         hinge = (f[a] - f[p]).norm(dim=1) - (f[a] - f[n]).norm(dim=1) + self.margin
         out["active"] = (hinge > 0).sum()
         out["loss"] = total

@@ -38,6 +38,7 @@ from bev2pr.utils.io import write_image_atomic, write_text_atomic
 from bev2pr.vpr.augment import BEVAugment
 from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
 from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
+from bev2pr.vpr.mining import HardNegativeSampler, mining_options
 from bev2pr.vpr.net import BEV2PRNet, Descriptors
 
 CAMERA_KEYS = ("intrinsics", "post_rot", "post_tran", "bev_from_camera")
@@ -73,6 +74,15 @@ def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
     return model, hparams
 
 
+def stage1_val_fraction_of(path: str) -> float | None:
+    """The ``val_fraction`` whose validation scenes a Stage I checkpoint left out of its training (its DataModule's
+    hyper-parameters, read memory-mapped), or ``None`` when it records none (trained before bev2pr 0.2, or
+    without a :class:`bev2pr.data.BEVPretrainDataModule`)."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    value = dict(ckpt.get("datamodule_hyper_parameters") or {}).get("val_fraction")
+    return None if value is None else float(value)
+
+
 def stage1_from_hparams(hparams: dict) -> CameraToBEV:
     """An untrained :class:`CameraToBEV` shaped like a Stage I checkpoint's (its weights come from ours)."""
     return BEVPretrainModule(**{k: v for k, v in hparams.items() if k != "pictures"}, pictures=0).model
@@ -91,7 +101,8 @@ class BEV2PRModule(L.LightningModule):
         structural: use the structural stream (paper Tables 3–4 "w" / ②④).
         share_bottom: the visual stream sits on Stage I's frozen bottom (Table 4 ②④).
         visual_weights: weights of the trunk parts the visual stream owns (``none``, ``imagenet``, a file).
-        visual_head: keep ``conv_head`` (1280 channels) in the visual stream.
+        visual_head: keep ``conv_head`` + ``bn2`` (1280 channels, SiLU) in the visual stream: the paper's backbone
+            "cropped at the last convolutional layer" (§IV-B); ``False`` ends at block 16 (320 channels).
         train_visual_bottom: without sharing, train the visual trunk's bottom too.
         bev_tap: the Stage I features the structural stream refines (``bottleneck``, ``splat``, ``decoder``, ``map``).
         normalize_fused: L2-normalise the fused descriptor (see :mod:`bev2pr.vpr.net`).
@@ -99,6 +110,11 @@ class BEV2PRModule(L.LightningModule):
         structural_aggregator_kwargs: its options, e.g. ``{s1: 4, s2: 4}`` for ``convap``.
         normalize_bev: divide each image's BEV features by their mean magnitude before the refinement
             (:class:`~bev2pr.vpr.BEV2PRNet`; ``False``: the paper's stream).
+        structural_head: channels of an expansion (1×1 conv, BN, SiLU) before the structural pooling (0: none,
+            the paper's stream; :class:`~bev2pr.vpr.BEV2PRNet`).
+        w_s_init: initial fusion weight of the structural descriptor (paper: 1, as ``w_v``).
+        structural_warmup_epochs: train the structural stream alone (its loss γ·L_S only) for this many epochs
+            before the joint loss (0: joint from the start, the paper's).
         bev_augment: random camera motion of the structural stream's BEV features while training,
             ``{shift_m: …, yaw_deg: …}``, and with ``range_m`` (``range_p``) a random visibility limit
             (:class:`~bev2pr.vpr.augment.BEVAugment`; ``None``: none, the paper's setting).
@@ -108,9 +124,14 @@ class BEV2PRModule(L.LightningModule):
         miner: ``tuple`` (the data's tuples) or the name of a pytorch-metric-learning miner
             (``TripletMarginMiner``, ``BatchHardMiner``, ``MultiSimilarityMiner``…).
         miner_kwargs: the miner's options, e.g. ``{margin: 0.2, type_of_triplets: semihard}``.
+        negative_mining: hard negatives, NetVLAD-style (:mod:`bev2pr.vpr.mining`): ``{pool: 1000,
+            refresh_every: 1}``: every ``refresh_every`` epochs the training samples are described with the
+            current weights, and each tuple's negatives are the hardest of a random pool of ``pool`` allowed
+            ones (``None``: uniform random negatives, the data's draw).
         lr: Adam learning rate (paper: 1e-5).
         new_lr: learning rate of the parts that start from random weights — the aggregator, the refinement,
-            the structural GeM and the fusion scalars (``None``: ``lr`` for everything, the paper's setting).
+            the structural GeM, the fusion scalars and, with ``visual_weights: none``, ``conv_head`` (``None``:
+            ``lr`` for everything, the paper's setting).
         weight_decay: Adam weight decay (paper: 1e-3).
         k: the ranks of recall@k.
         feature_cache_dir: keep the frozen parts' outputs here and train from them (``None``: compute every step).
@@ -118,6 +139,9 @@ class BEV2PRModule(L.LightningModule):
         netvlad_init_samples: training samples whose features initialise NetVLAD's clusters.
         stage1_hparams: Stage I's hyper-parameters (filled in from the checkpoint; lets a Stage II
             checkpoint load without the Stage I file).
+        stage1_val_fraction: the ``val_fraction`` of the scenes Stage I left out of its training (filled in from
+            its checkpoint); ``fit`` and ``validate`` need it to equal the DataModule's, so that validation
+            never measures maps of scenes Stage I trained on.
         pictures: hard validation queries drawn with their top 5 after every validation (TensorBoard and the
             run's ``pictures/``; ``0``: none).
     """
@@ -125,16 +149,17 @@ class BEV2PRModule(L.LightningModule):
     def __init__(self, stage1_checkpoint: str | None = None, aggregator: str = "convap",
                  aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
                  structural: bool = True, share_bottom: bool = True, visual_weights: str = "none",
-                 visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
+                 visual_head: bool = True, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
                  structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False,
-                 bev_augment: dict | None = None,
-                 margin: float = 0.5, alpha: float = 1.0,
-                 beta: float = 1.0, gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple",
-                 miner_kwargs: dict | None = None, lr: float = 1e-5, new_lr: float | None = None,
+                 structural_head: int = 0, w_s_init: float = 1.0, structural_warmup_epochs: int = 0,
+                 bev_augment: dict | None = None, margin: float = 0.5, alpha: float = 1.0, beta: float = 1.0,
+                 gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple", miner_kwargs: dict | None = None,
+                 negative_mining: dict | None = None, lr: float = 1e-5, new_lr: float | None = None,
                  weight_decay: float = 1e-3, k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
                  feature_cache_dtype: str = "float16", netvlad_init_samples: int = 500,
-                 stage1_hparams: dict | None = None, pictures: int = 4) -> None:
+                 stage1_hparams: dict | None = None, stage1_val_fraction: float | None = None,
+                 pictures: int = 4) -> None:
         super().__init__()
         # The frozen parts stay in eval mode by design (batch-norm statistics never move).
         warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode at the start of training")
@@ -149,11 +174,15 @@ class BEV2PRModule(L.LightningModule):
                                       "of `bev2pr bev fit`); for a single-stream baseline set both to false")
             else:
                 stage1, stage1_hparams = load_stage1(stage1_checkpoint)
+                if stage1_val_fraction is None:
+                    stage1_val_fraction = stage1_val_fraction_of(stage1_checkpoint)
+        self.negative_mining = mining_options(negative_mining)
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
         self.net = BEV2PRNet(stage1, aggregator, aggregator_kwargs, descriptor_dim, structural_dim, structural,
                              share_bottom, visual_weights, visual_head, train_visual_bottom, bev_tap, normalize_fused,
-                             structural_aggregator, structural_aggregator_kwargs, normalize_bev)
+                             structural_aggregator, structural_aggregator_kwargs, normalize_bev, structural_head,
+                             w_s_init)
         self.bev_augment = self._make_bev_augment(bev_augment, stage1 if structural else None)
         self.loss = MultiHeadTripletLoss(margin, (alpha, beta, gamma), reducer)
         self.miner = self._make_miner(miner, miner_kwargs or {})
@@ -200,15 +229,58 @@ class BEV2PRModule(L.LightningModule):
                              "call Trainer.fit/validate/test(module, datamodule=dm)")
         if dm.index is None:
             dm.setup(stage)
-        splits = getattr(dm, "splits", np.asarray(dm.index["split"]))
+        if stage in ("fit", "validate"):
+            self._check_stage1_carve(dm)
         self.triplet_filter = TripletFilter(dm.index.positives, dm.index.scene_ids()).to(self.device)
-        gt = RetrievalGroundTruth.from_index(dm.index, split=splits)  # val and test rows lie in their own splits
+        if hasattr(dm, "retrieval_ground_truth"):  # its protocol: validation queries may search train too
+            gt = dm.retrieval_ground_truth()
+        else:  # val and test rows lie in their own splits
+            gt = RetrievalGroundTruth.from_index(dm.index, split=getattr(dm, "splits", None))
         self.val_recall = RecallAtK(gt, k=self.hparams.k)
         self.test_recall = RecallAtK(gt, k=self.hparams.k)
+
+    def _check_stage1_carve(self, dm) -> None:
+        """Stage I must have left out exactly the validation scenes of ``dm``: else validation would measure
+        BEV maps of scenes it trained on, and select checkpoints on them."""
+        if self.net.stage1 is None or not hasattr(dm, "val_fraction"):
+            return
+        ours, theirs = float(dm.val_fraction), self.hparams.stage1_val_fraction
+        name = self.hparams.stage1_checkpoint or "the Stage I model"
+        if theirs is None:
+            raise CheckpointError(
+                f"{name} records no validation carve: it was trained before bev2pr 0.2, which validated Stage I on "
+                f"the test split and trained it on the scenes Stage II validates on; retrain it (`bev2pr bev fit`, "
+                f"data.val_fraction={ours:g}), or set model.stage1_val_fraction={ours:g} if it left those scenes out")
+        if abs(theirs - ours) > 1e-12:
+            raise CheckpointError(
+                f"{name} left val_fraction={theirs:g} of the training scenes out, but this DataModule validates on "
+                f"val_fraction={ours:g}: set data.val_fraction={theirs:g} (one carve for both stages), or retrain "
+                f"Stage I with data.val_fraction={ours:g}")
 
     def on_fit_start(self) -> None:
         self._prepare_cache()
         self._init_clusters()
+
+    def on_train_epoch_start(self) -> None:
+        mining = self.negative_mining
+        if mining is None or self.current_epoch % mining["refresh_every"]:
+            return
+        train_set = self.trainer.datamodule.train_set
+        train_set.set_negative_sampler(HardNegativeSampler(self.describe_rows(train_set.split_rows), mining["pool"]))
+
+    @torch.no_grad()
+    def describe_rows(self, rows: np.ndarray) -> np.ndarray:
+        """``(N, D)`` float32 fused descriptors, by the current weights in eval mode, of index rows ``rows`` of the
+        DataModule (row ``r`` of the result is index row ``r``; the others are zero)."""
+        dm = self.trainer.datamodule
+        was_training = self.training
+        self.eval()
+        out = np.zeros((len(self.test_recall.gt), self.net.descriptor_dim), np.float32)
+        for batch in dm.image_loader(np.asarray(rows)):
+            batch = self.transfer_batch_to_device(batch, self.device, 0)
+            out[batch["id"].cpu().numpy()] = self(batch).fused.float().cpu().numpy()
+        self.train(was_training)
+        return out
 
     def on_validation_start(self) -> None:
         self._prepare_cache()
@@ -300,17 +372,22 @@ class BEV2PRModule(L.LightningModule):
         if isinstance(self.miner, TupleMiner):
             self.miner.tuple_size, self.miner.n_positives = T, P
         triplets = self.triplet_filter(mine(self.miner, desc.fused.detach(), labels), ids.reshape(-1))
-        out = self.loss(list(desc), labels, triplets)
+        # A single stream has one descriptor (fused is visual): one loss term, not the same one twice.
+        heads = list(desc) if self.net.structural else [desc.fused, None, None]
+        if self.net.structural and self.current_epoch < self.hparams.structural_warmup_epochs:
+            heads = [None, None, desc.structural]  # the structural head alone learns first
+        out = self.loss(heads, labels, triplets)
         out["triplets"] = torch.tensor(len(triplets[0]), device=ids.device)
         return out
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         out = self.losses(batch)
         B = len(batch["ids"])
-        log = {"train/loss": out["loss"], "train/loss_fused": out["fused"], "train/loss_visual": out["visual"],
-               "train/triplets": out["triplets"].float(), "train/active_triplets": out["active"].float()}
-        if "structural" in out:
-            log.update({"train/loss_structural": out["structural"], "train/w_v": self.net.w_v.detach(),
+        log = {"train/loss": out["loss"], "train/triplets": out["triplets"].float(),
+               "train/active_triplets": out["active"].float()}
+        log |= {f"train/loss_{head}": out[head] for head in self.loss.HEADS if head in out}
+        if self.net.structural:
+            log.update({"train/w_v": self.net.w_v.detach(),
                         "train/w_s": self.net.w_s.detach()})
         self.log_dict(log, batch_size=B)
         self.log("loss", out["loss"], prog_bar=True, logger=False, batch_size=B)
@@ -391,8 +468,11 @@ class BEV2PRModule(L.LightningModule):
 
     def configure_optimizers(self):
         lr, new_lr = self.hparams.lr, self.hparams.new_lr
+        random_head = self.net.visual_head if self.hparams.visual_weights == "none" else None
         new = {id(p) for m in (self.net.aggregator, getattr(self.net, "refinement", None),
-                               getattr(self.net, "structural_pool", None)) if m is not None for p in m.parameters()}
+                               getattr(self.net, "structural_pool", None), getattr(self.net, "structural_head", None),
+                               random_head)
+               if m is not None for p in m.parameters()}
         new |= {id(getattr(self.net, w)) for w in ("w_v", "w_s") if hasattr(self.net, w)}
         params = [p for p in self.parameters() if p.requires_grad]
         groups = [{"params": [p for p in params if id(p) not in new], "lr": lr},

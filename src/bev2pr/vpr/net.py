@@ -85,14 +85,19 @@ class BEV2PRNet(nn.Module):
         normalize_bev: divide each image's BEV features by their mean magnitude (over channels and cells)
             before the refinement, so that the structural stream sees where things lie rather than how sure
             Stage I is of them: at night and in rain its maps are fainter, not elsewhere.
+        structural_head: channels of an expansion between the refinement and its pooling, a 1×1 convolution,
+            batch norm and SiLU as EfficientNet's ``conv_head`` (0: none, the pooling reads the refinement's
+            last block, a linear bottleneck whose negative half GeM clamps away).
+        w_s_init: initial value of the fusion weight ``w_s`` (``w_v`` starts at 1).
     """
 
     def __init__(self, stage1: CameraToBEV | None = None, aggregator: str = "convap",
                  aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
                  structural: bool = True, share_bottom: bool = True, visual_weights: str = "none",
-                 visual_head: bool = False, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
+                 visual_head: bool = True, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
-                 structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False) -> None:
+                 structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False,
+                 structural_head: int = 0, w_s_init: float = 1.0) -> None:
         super().__init__()
         if (structural or share_bottom) and stage1 is None:
             raise ValueError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
@@ -124,13 +129,18 @@ class BEV2PRNet(nn.Module):
             tap_channels = stage1.tap_channels(bev_tap)
             stages = [(t, c, n, s) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], REFINEMENT_STRIDES[bev_tap])]
             self.refinement = FeatureRefinement(tap_channels, structural_dim, last_stride=1, stages=stages)
+            if isinstance(structural_head, bool) or not isinstance(structural_head, int) or structural_head < 0:
+                raise ValueError(f"structural_head must be an integer ≥ 0 (channels; 0: none), got {structural_head!r}")
+            self.structural_head = nn.Sequential(
+                nn.Conv2d(structural_dim, structural_head, 1, bias=False), nn.BatchNorm2d(structural_head),
+                nn.SiLU(inplace=True)) if structural_head else None
             try:
-                self.structural_pool = create_aggregator(structural_aggregator, structural_dim,
+                self.structural_pool = create_aggregator(structural_aggregator, structural_head or structural_dim,
                                                          out_dim=structural_dim, **(structural_aggregator_kwargs or {}))
             except (KeyError, TypeError, ValueError) as err:  # say which of the two aggregators is wrong
                 raise type(err)(f"structural_aggregator: {err}") from None
             self.w_v = nn.Parameter(torch.ones(()))
-            self.w_s = nn.Parameter(torch.ones(()))
+            self.w_s = nn.Parameter(torch.tensor(float(w_s_init)))
         self.descriptor_dim, self.visual_dim = descriptor_dim, visual_dim
         self.structural_dim = structural_dim if structural else 0
 
@@ -186,7 +196,10 @@ class BEV2PRNet(nn.Module):
         bev = frozen["bev"].to(fmap.dtype)
         if self.normalize_bev:
             bev = bev / bev.abs().mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
-        f_s = self.structural_pool(self.refinement(bev))
+        refined = self.refinement(bev)
+        if self.structural_head is not None:
+            refined = self.structural_head(refined)
+        f_s = self.structural_pool(refined)
         fused = torch.cat([self.w_v * f_v, self.w_s * f_s], dim=1)
         if self.normalize_fused:
             fused = F.normalize(fused, dim=1)

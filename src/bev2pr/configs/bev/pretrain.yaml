@@ -22,3 +22,4 @@ data:
   batch_size: 8
   num_workers: 8
   cache_dir: data/cache
+  val_fraction: 0.15                    # the validation scenes, left out of training: the same carve as Stage II

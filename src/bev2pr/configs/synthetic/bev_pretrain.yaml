@@ -23,6 +23,7 @@ data:
   num_workers: 2
   pin_memory: false
   cache_dir: data/cache
+  val_fraction: 0.15                    # the validation scenes, left out of training: the same carve as Stage II
   # Lift-Splat-style augmentation of the training images (the paper says none). Stage II trains on the
   # same images; augmented, Stage I remembers them less (40 min: train / test mIoU 0.470 / 0.386,
   # without 0.547 / 0.376), so Stage II sees maps like those of new frames.

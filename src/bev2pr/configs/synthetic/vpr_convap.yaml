@@ -21,6 +21,7 @@ model:
   aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 160·4 = 640-d
   structural: false
   share_bottom: true
+  visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
   bev_tap: map                          # unused here; the same value as vpr_convap_bev.yaml: one feature cache
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
   new_lr: 1.0e-3                        # the randomly initialised parts

@@ -19,6 +19,7 @@ model:
   aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 128·4 = 512-d + 128-d structural
   structural: true
   share_bottom: true
+  visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
   # Documented deviations from the paper's structural stream (the configs/vpr/ rows keep the paper's):
   # refine Stage I's predicted map (50×50 at 1 m) instead of the 13×13 bottleneck, divided by its own mean
   # strength (night and rain maps are fainter, not elsewhere), moved by a random camera motion while training

@@ -6,5 +6,6 @@ model:
   aggregator_kwargs: {in_h: 8, in_w: 22, out_rows: 4}   # 640-d
   structural: false
   share_bottom: false
+  visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
   visual_weights: imagenet    # offline: a local timm efficientnet_b0 file
   train_visual_bottom: true

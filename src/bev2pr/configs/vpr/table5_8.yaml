@@ -8,3 +8,4 @@ model:
   aggregator_kwargs: {s1: 2, s2: 2}   # 512-d visual + 128-d structural = 640
   structural: true
   share_bottom: true
+  visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
