@@ -119,7 +119,8 @@ def trained_runs(tiny_root, vpr_data, tmp_path_factory) -> dict:  # noqa: F811 -
         cli_main(["bev", "fit", "--config", str(ROOT / "configs/synthetic/bev_pretrain.yaml"),
                   f"--data.dataroot={tiny_root}", f"--data.index_dir={vpr_data.index_dir}",
                   "--data.transform.size=[176, 64]", "--data.num_workers=0", "--data.batch_size=2",
-                  "--data.cache_dir=null", "--data.val_fraction=0", "--model.context_channels=8", "--model.encoder_channels=[8, 8, 16]",
+                  "--data.cache_dir=null", "--data.val_fraction=0",
+                  "--model.context_channels=8", "--model.encoder_channels=[8, 8, 16]",
                   "--model.pictures=0", "--trainer.max_epochs=1", "--trainer.limit_train_batches=2",
                   "--trainer.limit_val_batches=1", "--trainer.num_sanity_val_steps=0", "--trainer.max_time=null",
                   "--trainer.enable_progress_bar=false", "--trainer.enable_model_summary=false"])

@@ -263,6 +263,73 @@ def test_bev_augment_moves_the_training_maps_only(stage1_ckpt, vpr_data, tmp_pat
     assert torch.equal(seen[0], raw) and seen[1].shape == raw.shape and not torch.allclose(seen[1], raw)
 
 
+def test_single_stream_has_one_loss_term(stage1_ckpt, vpr_data, tmp_path):
+    """Without the structural stream the loss is α·L_F on the one descriptor, not L_F + L_V on the same vector; with
+    structural_warmup_epochs the structural head's loss comes alone first."""
+    from pytorch_metric_learning import distances, losses, reducers
+
+    from bev2pr.vpr.loss import mine, tuple_labels
+
+    triplet = losses.TripletMarginLoss(margin=0.5, distance=distances.LpDistance(normalize_embeddings=False, p=2),
+                                       reducer=reducers.MeanReducer())
+    for structural, warmup in ((False, 0), (True, 5)):
+        torch.manual_seed(0)
+        module = BEV2PRModule(str(stage1_ckpt), structural=structural, alpha=0.7, gamma=0.3,
+                              structural_warmup_epochs=warmup, **TINY_VPR)
+        _trainer(tmp_path, max_steps=1, limit_val_batches=0).fit(module, datamodule=vpr_data)
+        module.eval()
+        batch = next(iter(vpr_data.train_dataloader()))
+        with torch.no_grad():
+            out = module.losses(batch)
+            desc = module.net.from_frozen(module._frozen(batch, single=False))
+            B, T = batch["ids"].shape
+            labels = tuple_labels(B, T, 1)
+            module.miner.tuple_size, module.miner.n_positives = T, 1
+            trip = module.triplet_filter(mine(module.miner, desc.fused, labels), batch["ids"].reshape(-1))
+        if structural:  # epoch 0 < warm-up: γ·L_S alone
+            assert set(out) - {"active", "triplets", "loss"} == {"structural"}
+            want = 0.3 * triplet(desc.structural, labels, trip)
+        else:
+            assert set(out) - {"active", "triplets", "loss"} == {"fused"}
+            want = 0.7 * triplet(desc.fused, labels, trip)
+        assert out["loss"].item() == pytest.approx(want.item(), rel=1e-5)
+
+
+def test_structural_head_expands_before_the_pooling(stage1_ckpt, vpr_data):
+    torch.manual_seed(0)
+    module = BEV2PRModule(str(stage1_ckpt), structural_head=24, w_s_init=0.5, **TINY_VPR)
+    head = module.net.structural_head
+    assert [type(m).__name__ for m in head] == ["Conv2d", "BatchNorm2d", "SiLU"] and head[0].out_channels == 24
+    assert module.net.w_s.item() == 0.5 and module.net.structural_pool.in_channels == 24
+    new = {id(p) for p in module.configure_optimizers().param_groups[-1]["params"]}
+    assert all(id(p) in new for p in head.parameters())
+    d = module.net(*(_eval_batch(vpr_data)[k] for k in ("image", "intrinsics", "post_rot", "post_tran",
+                                                           "bev_from_camera")))
+    assert d.structural.shape == (2, TINY_VPR["structural_dim"])
+    with pytest.raises(ValueError, match=r"structural_head must be an integer ≥ 0"):
+        BEV2PRModule(str(stage1_ckpt), structural_head=-1, **TINY_VPR)
+
+
+def test_fit_refuses_a_stage1_that_trained_on_the_validation_scenes(stage1_ckpt, vpr_data, tmp_path):
+    from bev2pr.vpr import CheckpointError
+
+    for recorded, message in ((0.15, r"left val_fraction=0.15 of the training scenes out, but this DataModule "
+                                     r"validates on val_fraction=0: set data.val_fraction=0.15"),
+                              (None, r"records no validation carve: it was trained before bev2pr 0.2.*set "
+                                     r"model.stage1_val_fraction=0 if it left those scenes out")):
+        ckpt = torch.load(stage1_ckpt, weights_only=True)
+        ckpt["datamodule_hyper_parameters"] = {} if recorded is None else {"val_fraction": recorded}
+        path = tmp_path / f"s1-{recorded}.ckpt"
+        torch.save(ckpt, path)
+        module = BEV2PRModule(str(path), **TINY_VPR)
+        assert module.hparams.stage1_val_fraction == recorded
+        with pytest.raises(CheckpointError, match=message):
+            _trainer(tmp_path, max_steps=1).fit(module, datamodule=vpr_data)
+    # Vouching for it explicitly, or a matching record, trains.
+    vouched = BEV2PRModule(str(tmp_path / "s1-None.ckpt"), stage1_val_fraction=0.0, **TINY_VPR)
+    _trainer(tmp_path, max_steps=1, limit_val_batches=0).fit(vouched, datamodule=vpr_data)
+
+
 def test_new_lr_groups_the_randomly_initialised_parts(stage1_ckpt):
     module = BEV2PRModule(str(stage1_ckpt), lr=1e-5, new_lr=1e-3, **TINY_VPR)
     groups = module.configure_optimizers().param_groups
