@@ -39,7 +39,7 @@ def iou(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
 def floor_iou(dm: BEVPretrainDataModule) -> np.ndarray:
     """IoU of the mean training map thresholded at its best value per class (a model that ignores the image)."""
     train = np.stack([dm.train_set[k]["gt"].numpy() for k in range(len(dm.train_set))]).astype(np.float32)
-    test = np.stack([dm.val_set[k]["gt"].numpy() for k in range(len(dm.val_set))]).astype(bool)
+    test = np.stack([dm.test_set[k]["gt"].numpy() for k in range(len(dm.test_set))]).astype(bool)
     mean = train.mean(axis=0)
     best = np.zeros(len(CLASSES))
     for c in range(len(CLASSES)):
@@ -68,6 +68,8 @@ def main() -> None:
     ap.add_argument("--augment", type=json.loads, help="training image augmentation, ImageAugment fields as JSON, "
                     "e.g. '{\"scale\": [0.9, 1.1], \"flip\": 0.5, \"brightness\": 0.5}'")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val-fraction", type=float, default=0.15,
+                    help="training scenes left out for validation (the same carve as Stage II)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--save", help="write the trained module's checkpoint here")
     ap.add_argument("--resume", help="continue a checkpoint written by --save (same model options) until --minutes "
@@ -82,7 +84,8 @@ def main() -> None:
     w, h = (int(v) for v in args.size.split("x"))
     dm = BEVPretrainDataModule(args.dataroot, index_dir=args.index, index=IndexConfig(), transform=ResizeCrop((w, h)),
                                batch_size=args.batch, num_workers=args.workers, pin_memory=False,
-                               cache_dir=args.cache, augment=args.augment, seed=args.seed)
+                               cache_dir=args.cache, augment=args.augment, seed=args.seed,
+                               val_fraction=args.val_fraction)
     dm.setup("fit")
     L.seed_everything(args.seed, verbose=False)
     module = BEVPretrainModule(dm.bev_grid, ground_prior=not args.no_ground_prior, context_channels=args.context,
@@ -95,8 +98,8 @@ def main() -> None:
     trainer.fit(module, datamodule=dm, ckpt_path=args.resume, weights_only=False)
     minutes = (time.perf_counter() - t0) / 60
     seen = trainer.global_step * args.batch
-    res = trainer.validate(module, datamodule=dm, verbose=False)[0]
-    model_iou = np.array([res[f"val/iou/{c}"] for c in CLASSES])
+    res = trainer.test(module, datamodule=dm, verbose=False)[0]
+    model_iou = np.array([res[f"test/iou/{c}"] for c in CLASSES])
     # The same model on the images it trained on, not augmented: how much of the test gap is memory.
     seen_set = BEVPretrainDataset(dm.train_set.rows, dm.images, dm.train_set.gt)
     res = trainer.validate(module, dataloaders=torch.utils.data.DataLoader(seen_set, batch_size=args.batch),
@@ -108,14 +111,14 @@ def main() -> None:
         import cv2
 
         module.eval()
-        batch = torch.utils.data.default_collate([dm.val_set[k] for k in range(0, len(dm.val_set), 47)])
+        batch = torch.utils.data.default_collate([dm.test_set[k] for k in range(0, len(dm.test_set), 47)])
         with torch.no_grad():
             pics = module.pictures(batch, module(batch).sigmoid())
         Path(args.pictures).mkdir(parents=True, exist_ok=True)
         for k, pic in enumerate(pics):
             cv2.imwrite(str(Path(args.pictures) / f"sample{k}.png"), pic[..., ::-1])
     floor = floor_iou(dm)
-    print(f"\nStage I on the synthetic town (test split, {len(dm.val_set)} samples) — synthetic-town numbers, "
+    print(f"\nStage I on the synthetic town (test split, {len(dm.test_set)} samples) — synthetic-town numbers, "
           f"not real roads")
     print(f"input {w}x{h}, ground prior {'off' if args.no_ground_prior else 'on'}, frustum x{args.upsample}, "
           f"depth step {args.depth_step:g} m, {'NHWC' if args.channels_last else 'NCHW'}, "

@@ -315,7 +315,7 @@ def test_fit_refuses_a_stage1_that_trained_on_the_validation_scenes(stage1_ckpt,
 
     for recorded, message in ((0.15, r"left val_fraction=0.15 of the training scenes out, but this DataModule "
                                      r"validates on val_fraction=0: set data.val_fraction=0.15"),
-                              (None, r"records no validation carve: it was trained before bev2pr 0.2.*set "
+                              (None, r"records no validation carve \(no data val_fraction\).*set "
                                      r"model.stage1_val_fraction=0 if it left those scenes out")):
         ckpt = torch.load(stage1_ckpt, weights_only=True)
         ckpt["datamodule_hyper_parameters"] = {} if recorded is None else {"val_fraction": recorded}

@@ -76,8 +76,8 @@ def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
 
 def stage1_val_fraction_of(path: str) -> float | None:
     """The ``val_fraction`` whose validation scenes a Stage I checkpoint left out of its training (its DataModule's
-    hyper-parameters, read memory-mapped), or ``None`` when it records none (trained before bev2pr 0.2, or
-    without a :class:`bev2pr.data.BEVPretrainDataModule`)."""
+    hyper-parameters, read memory-mapped), or ``None`` when it records none (trained by a bev2pr that validated
+    Stage I on test, or without a :class:`bev2pr.data.BEVPretrainDataModule`)."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     value = dict(ckpt.get("datamodule_hyper_parameters") or {}).get("val_fraction")
     return None if value is None else float(value)
@@ -248,9 +248,10 @@ class BEV2PRModule(L.LightningModule):
         name = self.hparams.stage1_checkpoint or "the Stage I model"
         if theirs is None:
             raise CheckpointError(
-                f"{name} records no validation carve: it was trained before bev2pr 0.2, which validated Stage I on "
-                f"the test split and trained it on the scenes Stage II validates on; retrain it (`bev2pr bev fit`, "
-                f"data.val_fraction={ours:g}), or set model.stage1_val_fraction={ours:g} if it left those scenes out")
+                f"{name} records no validation carve (no data val_fraction): it comes from a bev2pr that validated "
+                f"Stage I on the test split and trained it on the scenes Stage II validates on; retrain it (`bev2pr "
+                f"bev fit`, data.val_fraction={ours:g}), or set model.stage1_val_fraction={ours:g} if it left those "
+                f"scenes out")
         if abs(theirs - ours) > 1e-12:
             raise CheckpointError(
                 f"{name} left val_fraction={theirs:g} of the training scenes out, but this DataModule validates on "
