@@ -111,13 +111,15 @@ def main() -> None:
         fro = two.frozen(b["image"], *b["cams"])
         f11, bev = fro["block11"], fro["bev"]
         f16 = two.visual_top(f11)
+        head = two.visual_head(f16)
         ref = two.refinement(bev)
-        f_v, f_s = two.aggregator(f16), two.structural_pool(ref)
+        f_v, f_s = two.aggregator(head), two.structural_pool(ref)
         trunk = two.stage1.trunk
         parts = {
             "shared bottom (blocks 1-11)": (lambda: trunk.bottom(trunk.normalize(b["image"])), f11),
             "visual top (blocks 12-16)": (lambda: two.visual_top(f11), f16),
-            "aggregator (Conv-AP)": (lambda: two.aggregator(f16), f_v),
+            "visual head (conv_head, 1280 ch)": (lambda: two.visual_head(f16), head),
+            "aggregator (Conv-AP)": (lambda: two.aggregator(head), f_v),
             "frozen Stage I to the tap": (lambda: two.stage1.bev_features(f11, *b["cams"]), bev),
             "feature refinement": (lambda: two.refinement(bev), ref),
             "GeM": (lambda: two.structural_pool(ref), f_s),
