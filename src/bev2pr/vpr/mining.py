@@ -23,8 +23,7 @@ class HardNegativeSampler:
     """
 
     def __init__(self, descriptors: np.ndarray, pool: int = 1000) -> None:
-        if isinstance(pool, bool) or not isinstance(pool, (int, np.integer)) or pool < 1:
-            raise ValueError(f"negative_mining.pool must be an integer ≥ 1, got {pool!r}")
+        _check_count("pool", pool)
         self.descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
         self.pool = int(pool)
 
@@ -49,6 +48,10 @@ def mining_options(options: dict | None) -> dict | None:
         raise ValueError(f"negative_mining: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
     out = {**valid, **options}
     for name, value in out.items():
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"negative_mining.{name} must be an integer ≥ 1, got {value!r}")
+        _check_count(name, value)
     return {k: int(v) for k, v in out.items()}
+
+
+def _check_count(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"negative_mining.{name} must be an integer ≥ 1, got {value!r}")

@@ -48,8 +48,11 @@ class CheckpointError(ValueError):
     """A checkpoint that is not what was asked for; the message says what it is and what would do."""
 
 
-def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
-    """The trained :class:`CameraToBEV` of a Stage I checkpoint and its hyper-parameters (``weights_only``)."""
+def read_stage1(path: str) -> tuple[CameraToBEV, dict, float | None]:
+    """One read of a Stage I checkpoint (``weights_only``): its trained :class:`CameraToBEV`, its hyper-parameters,
+    and the ``val_fraction`` whose validation scenes it left out of its training (its DataModule's
+    hyper-parameters; ``None`` when it records none: trained by a bev2pr that validated Stage I on test, or
+    without a :class:`bev2pr.data.BEVPretrainDataModule`)."""
     p = Path(path)
     if not p.is_file():
         raise CheckpointError(f"Stage I checkpoint {p} does not exist; train one with `bev2pr bev fit` (its "
@@ -71,16 +74,13 @@ def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
     model = stage1_from_hparams(hparams)
     model.load_state_dict({k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()
                            if k.startswith("model.")})
-    return model, hparams
+    val_fraction = dict(ckpt.get("datamodule_hyper_parameters") or {}).get("val_fraction")
+    return model, hparams, None if val_fraction is None else float(val_fraction)
 
 
-def stage1_val_fraction_of(path: str) -> float | None:
-    """The ``val_fraction`` whose validation scenes a Stage I checkpoint left out of its training (its DataModule's
-    hyper-parameters, read memory-mapped), or ``None`` when it records none (trained by a bev2pr that validated
-    Stage I on test, or without a :class:`bev2pr.data.BEVPretrainDataModule`)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    value = dict(ckpt.get("datamodule_hyper_parameters") or {}).get("val_fraction")
-    return None if value is None else float(value)
+def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
+    """The trained :class:`CameraToBEV` of a Stage I checkpoint and its hyper-parameters (:func:`read_stage1`)."""
+    return read_stage1(path)[:2]
 
 
 def stage1_from_hparams(hparams: dict) -> CameraToBEV:
@@ -173,9 +173,9 @@ class BEV2PRModule(L.LightningModule):
                 raise CheckpointError("structural=True or share_bottom=True needs stage1_checkpoint (a checkpoint "
                                       "of `bev2pr bev fit`); for a single-stream baseline set both to false")
             else:
-                stage1, stage1_hparams = load_stage1(stage1_checkpoint)
+                stage1, stage1_hparams, recorded = read_stage1(stage1_checkpoint)
                 if stage1_val_fraction is None:
-                    stage1_val_fraction = stage1_val_fraction_of(stage1_checkpoint)
+                    stage1_val_fraction = recorded
         self.negative_mining = mining_options(negative_mining)
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
