@@ -2,7 +2,7 @@
 untrained pooling of Stage I's own maps.
 
     python benchmarks/vpr_quality.py --stage1 runs/bev_synthetic/version_0/checkpoints/last.ckpt
-        [--epochs 8] [--seeds 0 1 2] [--variants t4-2 t4-4] [--val-fraction 0.15]
+        [--epochs 8] [--seeds 0 1 2] [--variants t4-2 t4-4] [--val-fraction 0.15] [--aggregator convap]
         [--lr 1e-4] [--new-lr 1e-3] [--no-visual-head] [--mining '{"pool": 1000}']
         [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
         [--structural-head 512] [--w-s-init 1] [--warmup 0] [--normalize-bev] [--bev-augment JSON]
@@ -118,6 +118,15 @@ NAMES = {"t4-1": "① own trunk, no BEV (Table 3 w/o)", "t4-2": "② Stage I bot
          "t4-3": "③ own trunk + BEV stream", "t4-4": "④ BEV²PR (shared + BEV)"}
 
 
+def aggregator_kwargs(args, visual_dim: int) -> dict:
+    """The aggregator's 640-d setting of configs/vpr/, for the block-16 map at ``--size`` (stride 32)."""
+    if args.aggregator_kwargs is not None:
+        return args.aggregator_kwargs
+    h, w = args.size[1] // 32, args.size[0] // 32
+    return {"convap": {"s1": 2, "s2": 2}, "mixvpr": {"in_h": h, "in_w": w, "out_rows": 4},
+            "netvlad": {"num_clusters": visual_dim // 64, "local_dim": 64}}.get(args.aggregator, {})
+
+
 def train_and_test(args, variant: str, seed: int, workdir: Path,
                    gt: RetrievalGroundTruth) -> tuple[dict[str, float], int, float]:
     structural, share = VARIANTS[variant]
@@ -129,7 +138,8 @@ def train_and_test(args, variant: str, seed: int, workdir: Path,
                     structural_aggregator_kwargs=args.structural_kwargs, normalize_bev=args.normalize_bev,
                     bev_augment=args.bev_augment, structural_head=args.structural_head, w_s_init=args.w_s_init,
                     structural_warmup_epochs=args.warmup) if structural else {"bev_tap": args.bev_tap}
-    module = BEV2PRModule(args.stage1, aggregator="convap", aggregator_kwargs={"s1": 2, "s2": 2},
+    module = BEV2PRModule(args.stage1, aggregator=args.aggregator,
+                          aggregator_kwargs=aggregator_kwargs(args, 512 if structural else 640),
                           structural=structural, share_bottom=share, visual_head=args.visual_head, lr=args.lr,
                           new_lr=args.new_lr, miner=args.miner, miner_kwargs=args.miner_kwargs,
                           negative_mining=args.mining, feature_cache_dir=f"{args.cache}/vpr", pictures=0, **bev_only)
@@ -198,6 +208,9 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["t4-2", "t4-4"],
                     help="paper Table 4 rows: t4-2 against t4-4 is the structural stream's own effect, t4-1 "
                          "against t4-4 is Table 3's pair")
+    ap.add_argument("--aggregator", default="convap", help="the visual stream's aggregator (paper Table 3's six)")
+    ap.add_argument("--aggregator-kwargs", type=json.loads, default=None,
+                    help="its options as JSON (default: configs/vpr/'s 640-d setting at --size)")
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--new-lr", type=float, default=1e-3, help="learning rate of the randomly initialised parts")
     ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
@@ -245,6 +258,8 @@ def main() -> None:
                 "Stage I's predicted BEV 3×10×10 (untrained)": recall_of(predicted_bev(args.stage1, bdm, rows),
                                                                            rows, gt),
                 "ceiling: ground-truth BEV 3×10×10": recall_of(bev_rasters(bdm, rows), rows, gt)}
+        for name, res in refs.items():  # now, too: the runs take long
+            print(f"{name}: " + row("", res).strip(), flush=True)
 
     results: dict[str, list[dict[str, float]]] = {v: [] for v in args.variants}
     with tempfile.TemporaryDirectory() as tmp:

@@ -150,6 +150,8 @@ def test_validation_split_is_carved_from_train(default_poses_root, tmp_path):
     assert set(bdm.val_set.rows.tolist()) == set(np.nonzero(splits == "val")[0].tolist())
     assert not np.isin(bdm.train_set.rows, np.nonzero(np.isin(splits, ["val", "test"]))[0]).any()
     assert set(bdm.test_set.rows.tolist()) == set(np.nonzero(splits == "test")[0].tolist())
+    # What the carve leaves Stage I still holds both night conditions (the town's rule: three of each).
+    assert {"night", "night_rain"} <= set(idx["condition"][bdm.train_set.rows].tolist())
 
 
 def test_index_settings_checked(vpr_dm, tiny_root):

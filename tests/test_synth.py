@@ -147,7 +147,8 @@ def test_conditions_present_and_proportions(tiny_root):
     assert set(conds) == set(CONDITIONS)
     counts = condition_counts(24)
     assert sum(counts.values()) == 24
-    assert counts["day"] > counts["day_rain"] > counts["night"] >= counts["night_rain"] >= 2
+    # Three of each night condition: one each for train, the validation carve and test.
+    assert counts["day"] > counts["day_rain"] > counts["night"] >= counts["night_rain"] >= 3
     big = condition_counts(400)
     assert abs(big["day"] / 400 - 0.742) < 0.02 and big["night_rain"] < big["night"]
 

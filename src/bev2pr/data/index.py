@@ -109,29 +109,38 @@ def scene_graph(pairs: np.ndarray, scene_ids: np.ndarray, n_scenes: int) -> np.n
     return has / np.maximum(counts, 1)[:, None]
 
 
-def _split_score(split_of_scene, scene_ids, cond, pairs) -> tuple:
+def _split_score(split_of_scene, scene_ids, cond, pairs, pooled: bool = False) -> tuple:
     split = split_of_scene[scene_ids]
     keep = split[pairs[:, 0]] == split[pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
     kept = pairs[keep]
     diffs = difficulties_from_pairs(len(scene_ids), cond, kept)
+    # Pooled: a "test" query ranks both sides (validation against train), so its kind counts every pair.
+    asked = difficulties_from_pairs(len(scene_ids), cond, pairs) if pooled else diffs
     score = []
-    for s in ("test", "train"):
-        in_s = (split == s) & (diffs != "none")
-        score.append(len({d for d in diffs[in_s]}))
+    for s, d in (("test", asked), ("train", diffs)):
+        in_s = (split == s) & (d != "none")
+        score.append(len(set(d[in_s])))
         score.append(len(set(cond[in_s])))
-    return (score[0], score[1] + score[3], score[2], int(keep.sum()))
+    base = (score[0], score[1] + score[3], score[2])
+    if not pooled:
+        return (*base, int(keep.sum()))
+    # Then the rarest kind's query count: a validation subset of two queries only adds noise to the mean.
+    kinds, counts = np.unique(asked[(split == "test") & (asked != "none")], return_counts=True)
+    return (score[0], int(counts.min()) if len(kinds) else 0, *base[1:], int(keep.sum()))
 
 
 def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.ndarray, cond: np.ndarray,
                  pairs: np.ndarray, test_fraction: float, seed: int, candidates: int = 64,
-                 per_light: bool = False) -> np.ndarray:
+                 per_light: bool = False, pooled: bool = False) -> np.ndarray:
     """Split of each scene (``train`` / ``test`` / ``bev_only``), deterministic for ``seed``.
 
     Connected scenes of each condition go to test in the proportion ``test_fraction`` (at least one
     per condition when it has two or more scenes, never all). ``per_light`` also moves at least one scene
     of each light (day, night: Table 1's hard pairs) that has two or more, when its conditions moved none.
     Among ``candidates`` random draws the one keeping the most query kinds in test, then the most
-    conditions, then the most positives wins.
+    conditions, then the most positives wins. ``pooled`` counts a test query's kind over all ``pairs``, as a
+    query that ranks both sides does (validation against train), instead of over its own split's, and next
+    to the most kinds prefers the draw whose rarest kind has the most queries.
     """
     rng = np.random.default_rng(seed)
     n = len(scene_cond)
@@ -150,7 +159,7 @@ def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.nd
                 members = np.nonzero(connected & light)[0]
                 if len(members) >= 2 and not (split[members] == "test").any():
                     split[rng.choice(members)] = "test"
-        score = _split_score(split, scene_ids, cond, pairs)
+        score = _split_score(split, scene_ids, cond, pairs, pooled)
         if best_score is None or score > best_score:
             best, best_score = split, score
     assert best is not None or n == 0
@@ -164,7 +173,8 @@ def carve_validation(index: VPRIndex, fraction: float, seed: int = 0) -> np.ndar
     to ``val`` in the proportion ``fraction`` (at least one per condition that has two), and at least one
     scene of each light (day, night) that has two, so that validation holds hard queries (other light) where
     the town has them; among random draws the one with the most query kinds (easy, semi-hard, hard) in
-    ``val`` wins (:func:`split_scenes`), deterministic for ``seed``. Test is untouched, so it stays the
+    ``val``, as validation asks them (against ``val`` and ``train``), wins (:func:`split_scenes`),
+    deterministic for ``seed``. Test is untouched, so it stays the
     paper's protocol. Stage I and Stage II carve alike and leave ``val`` out of their training.
     ``fraction = 0`` changes nothing; a ``fraction > 0`` that moves no scene (no light has two connected
     training scenes) raises :class:`DatasetError`.
@@ -186,7 +196,7 @@ def carve_validation(index: VPRIndex, fraction: float, seed: int = 0) -> np.ndar
     sim = scene_graph(pos, sid, n_scenes)
     connected = (sim.sum(axis=1) > 0) | (sim.sum(axis=0) > 0)
     _, first = np.unique(sid, return_index=True)
-    of_scene = split_scenes(cond[first], connected, sid, cond, pos, fraction, seed, per_light=True)
+    of_scene = split_scenes(cond[first], connected, sid, cond, pos, fraction, seed, per_light=True, pooled=True)
     moved = of_scene[sid] == "test"
     if not moved.any():
         raise DatasetError(f"val_fraction = {fraction:g} carves no validation scene: no light (day, night) has "

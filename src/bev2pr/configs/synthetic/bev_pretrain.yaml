@@ -15,6 +15,7 @@ model:
   weights: none
   lr: 1.0e-3
   weight_decay: 1.0e-7
+  channels_last: true                   # NHWC: 1.11 against 1.39 s a training step of 4 at 352×128 on 2 cores
 data:
   dataroot: data/synth
   index_dir: data/synth-index

@@ -8,8 +8,7 @@
 # bev2pr does on real roads.
 seed_everything: 0
 trainer:
-  max_epochs: 30
-  max_time: "00:00:05:00"
+  max_epochs: 8                         # from cached frozen features: benchmarks/vpr_quality.py's --epochs
   precision: 32-true
   log_every_n_steps: 10
   logger:
