@@ -121,12 +121,13 @@ def _split_score(split_of_scene, scene_ids, cond, pairs, pooled: bool = False) -
         in_s = (split == s) & (d != "none")
         score.append(len(set(d[in_s])))
         score.append(len(set(cond[in_s])))
-    base = (score[0], score[1] + score[3], score[2])
+    kinds_test, conds_test, kinds_train, conds_train = score
+    rest = (conds_test + conds_train, kinds_train, int(keep.sum()))
     if not pooled:
-        return (*base, int(keep.sum()))
+        return (kinds_test, *rest)
     # Then the rarest kind's query count: a validation subset of two queries only adds noise to the mean.
-    kinds, counts = np.unique(asked[(split == "test") & (asked != "none")], return_counts=True)
-    return (score[0], int(counts.min()) if len(kinds) else 0, *base[1:], int(keep.sum()))
+    _, counts = np.unique(asked[(split == "test") & (asked != "none")], return_counts=True)
+    return (kinds_test, int(counts.min()) if len(counts) else 0, *rest)
 
 
 def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.ndarray, cond: np.ndarray,
