@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from lightning.pytorch.callbacks import ModelCheckpoint  # noqa: E402
 
+from bev2pr.aggregators import PAPER_640  # noqa: E402
 from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule  # noqa: E402
 from bev2pr.eval import RecallAtK, RetrievalGroundTruth  # noqa: E402
 from bev2pr.vpr import BEV2PRModule  # noqa: E402
@@ -119,12 +120,16 @@ NAMES = {"t4-1": "① own trunk, no BEV (Table 3 w/o)", "t4-2": "② Stage I bot
 
 
 def aggregator_kwargs(args, visual_dim: int) -> dict:
-    """The aggregator's 640-d setting of configs/vpr/, for the block-16 map at ``--size`` (stride 32)."""
+    """``PAPER_640``'s setting, with MixVPR's input at ``--size`` (stride 32) and NetVLAD's clusters filling
+    ``visual_dim`` (640 without BEV, 512 with it, as configs/vpr/)."""
     if args.aggregator_kwargs is not None:
         return args.aggregator_kwargs
-    h, w = args.size[1] // 32, args.size[0] // 32
-    return {"convap": {"s1": 2, "s2": 2}, "mixvpr": {"in_h": h, "in_w": w, "out_rows": 4},
-            "netvlad": {"num_clusters": visual_dim // 64, "local_dim": 64}}.get(args.aggregator, {})
+    kw = dict(PAPER_640.get(args.aggregator, {}))
+    if args.aggregator == "mixvpr":
+        kw |= {"in_h": args.size[1] // 32, "in_w": args.size[0] // 32}
+    if args.aggregator == "netvlad":
+        kw["num_clusters"] = visual_dim // kw["local_dim"]
+    return kw
 
 
 def train_and_test(args, variant: str, seed: int, workdir: Path,

@@ -109,13 +109,14 @@ def scene_graph(pairs: np.ndarray, scene_ids: np.ndarray, n_scenes: int) -> np.n
     return has / np.maximum(counts, 1)[:, None]
 
 
-def _split_score(split_of_scene, scene_ids, cond, pairs, pooled: bool = False) -> tuple:
+def _split_score(split_of_scene, scene_ids, cond, pairs, pooled: np.ndarray | None = None) -> tuple:
+    """``pooled``: every sample's kind over all ``pairs`` (the same for every draw), for test queries that rank
+    both sides (validation against train); ``None`` counts their own split's pairs only."""
     split = split_of_scene[scene_ids]
     keep = split[pairs[:, 0]] == split[pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
     kept = pairs[keep]
     diffs = difficulties_from_pairs(len(scene_ids), cond, kept)
-    # Pooled: a "test" query ranks both sides (validation against train), so its kind counts every pair.
-    asked = difficulties_from_pairs(len(scene_ids), cond, pairs) if pooled else diffs
+    asked = diffs if pooled is None else pooled
     score = []
     for s, d in (("test", asked), ("train", diffs)):
         in_s = (split == s) & (d != "none")
@@ -123,7 +124,7 @@ def _split_score(split_of_scene, scene_ids, cond, pairs, pooled: bool = False) -
         score.append(len(set(cond[in_s])))
     kinds_test, conds_test, kinds_train, conds_train = score
     rest = (conds_test + conds_train, kinds_train, int(keep.sum()))
-    if not pooled:
+    if pooled is None:
         return (kinds_test, *rest)
     # Then the rarest kind's query count: a validation subset of two queries only adds noise to the mean.
     _, counts = np.unique(asked[(split == "test") & (asked != "none")], return_counts=True)
@@ -145,6 +146,7 @@ def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.nd
     """
     rng = np.random.default_rng(seed)
     n = len(scene_cond)
+    asked = difficulties_from_pairs(len(scene_ids), cond, pairs) if pooled else None
     best, best_score = None, None
     for _ in range(candidates):
         split = np.where(connected, "train", "bev_only").astype("<U8")
@@ -160,7 +162,7 @@ def split_scenes(scene_cond: np.ndarray, connected: np.ndarray, scene_ids: np.nd
                 members = np.nonzero(connected & light)[0]
                 if len(members) >= 2 and not (split[members] == "test").any():
                     split[rng.choice(members)] = "test"
-        score = _split_score(split, scene_ids, cond, pairs, pooled)
+        score = _split_score(split, scene_ids, cond, pairs, asked)
         if best_score is None or score > best_score:
             best, best_score = split, score
     assert best is not None or n == 0

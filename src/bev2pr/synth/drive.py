@@ -106,8 +106,8 @@ def condition_counts(n: int) -> dict[str, int]:
     """Scenes per condition in Table 2's proportions; at least three of each when ``n ≥ 12`` (one each for
     train, the validation carve and test), two when ``n ≥ 8``, one when ``n ≥ 4``.
 
-    With two, the carve left Stage I one night scene of each light to train on; three leave it two, one per
-    night condition. Largest-remainder rounding keeps the order Day > Day&Rain > Night ≥ Night&Rain.
+    With two, test and the carve left Stage I one night scene to train on; three leave it two, one per night
+    condition. Largest-remainder rounding keeps the order Day > Day&Rain > Night ≥ Night&Rain.
     """
     total = sum(TABLE2_SHARE.values())
     minimum = 3 if n >= 12 else (2 if n >= 8 else (1 if n >= 4 else 0))
