@@ -104,7 +104,11 @@ def test_no_checkpoint_choice_reads_a_test_sample(default_poses_root, default_dm
     assert set(seen.rows) == set(np.nonzero(default_dm.splits == "val")[0].tolist())
     ckpt = str(tmp_path / "s1.ckpt")
     trainer.save_checkpoint(ckpt)
-    assert torch.load(ckpt, weights_only=True)["datamodule_hyper_parameters"]["val_fraction"] == 0.15
+    saved = torch.load(ckpt, weights_only=True)
+    assert saved["datamodule_hyper_parameters"]["val_fraction"] == 0.15
+    # Lightning keeps the DataModule's state: the carve, the same scenes as Stage II's (which fit checks below).
+    carve = saved["BEVPretrainDataModule"]["carve"]
+    assert carve == default_dm.carve() and carve["val_scenes"] and carve["tables_sha256"]
 
     torch.manual_seed(0)
     module = BEV2PRModule(ckpt, aggregator="convap", aggregator_kwargs={"s1": 1, "s2": 2}, descriptor_dim=48,

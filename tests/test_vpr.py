@@ -313,20 +313,30 @@ def test_structural_head_expands_before_the_pooling(stage1_ckpt, vpr_data):
 def test_fit_refuses_a_stage1_that_trained_on_the_validation_scenes(stage1_ckpt, vpr_data, tmp_path):
     from bev2pr.vpr import CheckpointError
 
-    for recorded, message in ((0.15, r"left val_fraction=0.15 of the training scenes out, but this DataModule "
-                                     r"validates on val_fraction=0: set data.val_fraction=0.15"),
-                              (None, r"records no validation carve \(no data val_fraction\).*set "
-                                     r"model.stage1_val_fraction=0 if it left those scenes out")):
+    ours = vpr_data.carve()  # val_fraction 0: no validation scene
+    scene = str(vpr_data.index["scene_name"][0])
+    cases = (  # (the DataModule hyper-parameters, the DataModule state), the error
+        ({"val_fraction": 0.15}, None, r"left val_fraction=0.15 of the training scenes out, but this DataModule "
+                                       r"validates on val_fraction=0: set data.val_fraction=0.15"),
+        ({}, None, r"records no validation carve \(no data val_fraction\).*set "
+                   r"model.stage1_carve=\{val_fraction: 0\} if it left those scenes out"),
+        ({}, ours | {"val_scenes": [scene], "val_fraction": 0.15},
+         rf"left the scenes {scene} out of its training \(val_fraction=0.15\), but this DataModule validates on "
+         r"none \(val_fraction=0\)"),
+        ({}, ours | {"tables_sha256": "f" * 64}, r"was trained on another dataset \(tables sha256 ffffffffffff…"))
+    for i, (hparams, carve, message) in enumerate(cases):
         ckpt = torch.load(stage1_ckpt, weights_only=True)
-        ckpt["datamodule_hyper_parameters"] = {} if recorded is None else {"val_fraction": recorded}
-        path = tmp_path / f"s1-{recorded}.ckpt"
+        ckpt["datamodule_hyper_parameters"] = hparams
+        if carve is not None:
+            ckpt["BEVPretrainDataModule"] = {"carve": carve}
+        path = tmp_path / f"s1-{i}.ckpt"
         torch.save(ckpt, path)
         module = BEV2PRModule(str(path), **TINY_VPR)
-        assert module.hparams.stage1_val_fraction == recorded
+        assert module.hparams.stage1_carve == (carve or hparams or None)
         with pytest.raises(CheckpointError, match=message):
             _trainer(tmp_path, max_steps=1).fit(module, datamodule=vpr_data)
     # Vouching for it explicitly, or a matching record, trains.
-    vouched = BEV2PRModule(str(tmp_path / "s1-None.ckpt"), stage1_val_fraction=0.0, **TINY_VPR)
+    vouched = BEV2PRModule(str(tmp_path / "s1-1.ckpt"), stage1_carve={"val_fraction": 0.0}, **TINY_VPR)
     _trainer(tmp_path, max_steps=1, limit_val_batches=0).fit(vouched, datamodule=vpr_data)
 
 

@@ -110,6 +110,20 @@ class _NuScenesData(L.LightningDataModule):
             self.transform.params(w, h)  # a crop that does not fit fails here, not in a worker
         self.images = FrontCameraImages(self.samples, self.transform, self.cache_dir)
 
+    def carve(self) -> dict:
+        """What a checkpoint records of this DataModule's validation carve, so that the next stage can check
+        that it validates on the scenes this one left out: ``val_fraction``, the ``val`` scenes' names and the
+        index's ``tables_sha256`` (the dataset they are scenes of)."""
+        if self.index is None:
+            self.setup()
+        scenes = np.unique(np.asarray(self.index["scene_name"])[self.splits == "val"]).tolist()
+        return {"val_fraction": self.val_fraction, "val_scenes": [str(s) for s in scenes],
+                "tables_sha256": self.index.meta.get("tables_sha256")}
+
+    def state_dict(self) -> dict:
+        """Saved in every checkpoint by Lightning (under this class's name): the carve (:meth:`carve`)."""
+        return {"carve": self.carve()} if self.index is not None else {}
+
     def content_key(self) -> str:
         """A sha256 of what a model sees of every sample: the index's tables and settings, the image
         transform, and each image file's size and modification time (to key caches of model outputs)."""

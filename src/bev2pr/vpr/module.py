@@ -48,10 +48,11 @@ class CheckpointError(ValueError):
     """A checkpoint that is not what was asked for; the message says what it is and what would do."""
 
 
-def read_stage1(path: str) -> tuple[CameraToBEV, dict, float | None]:
+def read_stage1(path: str) -> tuple[CameraToBEV, dict, dict | None]:
     """One read of a Stage I checkpoint (``weights_only``): its trained :class:`CameraToBEV`, its hyper-parameters,
-    and the ``val_fraction`` whose validation scenes it left out of its training (its DataModule's
-    hyper-parameters; ``None`` when it records none: trained by a bev2pr that validated Stage I on test, or
+    and the validation carve it left out of its training: ``{val_fraction, val_scenes, tables_sha256}`` as its
+    DataModule recorded it (``{val_fraction}`` alone from a checkpoint that saved only the DataModule's
+    hyper-parameters; ``None`` when it records neither: trained by a bev2pr that validated Stage I on test, or
     without a :class:`bev2pr.data.BEVPretrainDataModule`)."""
     p = Path(path)
     if not p.is_file():
@@ -74,8 +75,16 @@ def read_stage1(path: str) -> tuple[CameraToBEV, dict, float | None]:
     model = stage1_from_hparams(hparams)
     model.load_state_dict({k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()
                            if k.startswith("model.")})
+    return model, hparams, recorded_carve(ckpt)
+
+
+def recorded_carve(ckpt: dict) -> dict | None:
+    """The validation carve a Lightning checkpoint's DataModule recorded (see :func:`read_stage1`)."""
+    for value in ckpt.values():  # Lightning saves a DataModule's state_dict under its class name
+        if isinstance(value, dict) and isinstance(value.get("carve"), dict):
+            return dict(value["carve"])
     val_fraction = dict(ckpt.get("datamodule_hyper_parameters") or {}).get("val_fraction")
-    return model, hparams, None if val_fraction is None else float(val_fraction)
+    return None if val_fraction is None else {"val_fraction": float(val_fraction)}
 
 
 def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
@@ -139,9 +148,10 @@ class BEV2PRModule(L.LightningModule):
         netvlad_init_samples: training samples whose features initialise NetVLAD's clusters.
         stage1_hparams: Stage I's hyper-parameters (filled in from the checkpoint; lets a Stage II
             checkpoint load without the Stage I file).
-        stage1_val_fraction: the ``val_fraction`` of the scenes Stage I left out of its training (filled in from
-            its checkpoint); ``fit`` and ``validate`` need it to equal the DataModule's, so that validation
-            never measures maps of scenes Stage I trained on.
+        stage1_carve: the validation carve Stage I left out of its training (filled in from its checkpoint:
+            ``{val_fraction, val_scenes, tables_sha256}``); ``fit`` and ``validate`` need its scenes to be the
+            DataModule's validation scenes (only ``val_fraction`` is compared where no scenes are recorded), so
+            that validation never measures maps of scenes Stage I trained on.
         pictures: hard validation queries drawn with their top 5 after every validation (TensorBoard and the
             run's ``pictures/``; ``0``: none).
     """
@@ -158,7 +168,7 @@ class BEV2PRModule(L.LightningModule):
                  negative_mining: dict | None = None, lr: float = 1e-5, new_lr: float | None = None,
                  weight_decay: float = 1e-3, k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
                  feature_cache_dtype: str = "float16", netvlad_init_samples: int = 500,
-                 stage1_hparams: dict | None = None, stage1_val_fraction: float | None = None,
+                 stage1_hparams: dict | None = None, stage1_carve: dict | None = None,
                  pictures: int = 4) -> None:
         super().__init__()
         # The frozen parts stay in eval mode by design (batch-norm statistics never move).
@@ -174,8 +184,8 @@ class BEV2PRModule(L.LightningModule):
                                       "of `bev2pr bev fit`); for a single-stream baseline set both to false")
             else:
                 stage1, stage1_hparams, recorded = read_stage1(stage1_checkpoint)
-                if stage1_val_fraction is None:
-                    stage1_val_fraction = recorded
+                if stage1_carve is None:
+                    stage1_carve = recorded
         self.negative_mining = mining_options(negative_mining)
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
@@ -242,21 +252,36 @@ class BEV2PRModule(L.LightningModule):
     def _check_stage1_carve(self, dm) -> None:
         """Stage I must have left out exactly the validation scenes of ``dm``: else validation would measure
         BEV maps of scenes it trained on, and select checkpoints on them."""
-        if self.net.stage1 is None or not hasattr(dm, "val_fraction"):
+        if self.net.stage1 is None or not hasattr(dm, "carve"):
             return
-        ours, theirs = float(dm.val_fraction), self.hparams.stage1_val_fraction
+        ours, theirs = dm.carve(), self.hparams.stage1_carve
         name = self.hparams.stage1_checkpoint or "the Stage I model"
         if theirs is None:
             raise CheckpointError(
                 f"{name} records no validation carve (no data val_fraction): it comes from a bev2pr that validated "
                 f"Stage I on the test split and trained it on the scenes Stage II validates on; retrain it (`bev2pr "
-                f"bev fit`, data.val_fraction={ours:g}), or set model.stage1_val_fraction={ours:g} if it left those "
-                f"scenes out")
-        if abs(theirs - ours) > 1e-12:
+                f"bev fit`, data.val_fraction={ours['val_fraction']:g}), or set "
+                f"model.stage1_carve={{val_fraction: {ours['val_fraction']:g}}} if it left those scenes out")
+        if "val_scenes" not in theirs:  # recorded by a bev2pr that saved the fraction alone
+            if abs(float(theirs["val_fraction"]) - ours["val_fraction"]) > 1e-12:
+                raise CheckpointError(
+                    f"{name} left val_fraction={theirs['val_fraction']:g} of the training scenes out, but this "
+                    f"DataModule validates on val_fraction={ours['val_fraction']:g}: set "
+                    f"data.val_fraction={theirs['val_fraction']:g} (one carve for both stages), or retrain Stage I "
+                    f"with data.val_fraction={ours['val_fraction']:g}")
+            return
+        if theirs.get("tables_sha256") and ours["tables_sha256"] and theirs["tables_sha256"] != ours["tables_sha256"]:
             raise CheckpointError(
-                f"{name} left val_fraction={theirs:g} of the training scenes out, but this DataModule validates on "
-                f"val_fraction={ours:g}: set data.val_fraction={theirs:g} (one carve for both stages), or retrain "
-                f"Stage I with data.val_fraction={ours:g}")
+                f"{name} was trained on another dataset (tables sha256 {theirs['tables_sha256'][:12]}…, this "
+                f"DataModule's index {ours['tables_sha256'][:12]}…): train Stage I on {dm.dataroot} (`bev2pr bev "
+                f"fit`), or give Stage II the dataroot and index Stage I used")
+        if sorted(theirs["val_scenes"]) != ours["val_scenes"]:
+            raise CheckpointError(
+                f"{name} left the scenes {', '.join(sorted(theirs['val_scenes'])) or 'none'} out of its training "
+                f"(val_fraction={float(theirs['val_fraction']):g}), but this DataModule validates on "
+                f"{', '.join(ours['val_scenes']) or 'none'} (val_fraction={ours['val_fraction']:g}): set "
+                f"data.val_fraction={float(theirs['val_fraction']):g} and the index's seed Stage I used (one carve "
+                f"for both stages), or retrain Stage I on this carve")
 
     def on_fit_start(self) -> None:
         self._prepare_cache()
