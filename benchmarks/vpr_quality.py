@@ -210,9 +210,9 @@ def main() -> None:
                     help="training scenes carved off for epoch selection (Stage I must have left the same out)")
     ap.add_argument("--monitor", default="val/balanced/recall@1", help="the validation score that selects the epoch")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["t4-2", "t4-4"],
+    ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=["t4-2", "t4-4"],
                     help="paper Table 4 rows: t4-2 against t4-4 is the structural stream's own effect, t4-1 "
-                         "against t4-4 is Table 3's pair")
+                         "against t4-4 is Table 3's pair; none (`--variants` alone): the references only")
     ap.add_argument("--aggregator", default="convap", help="the visual stream's aggregator (paper Table 3's six)")
     ap.add_argument("--aggregator-kwargs", type=json.loads, default=None,
                     help="its options as JSON (default: configs/vpr/'s 640-d setting at --size)")
@@ -279,7 +279,8 @@ def main() -> None:
                           + "; ".join(f"{n} alone " + row("", {k: res[f'{n}:{k}'] for k, _ in COLUMNS}).strip()
                                       for n in ("visual", "structural")), flush=True)
 
-    n_q = len(rows) if not refs else int(next(iter(refs.values()))["queries"])
+    measured = [*refs.values(), *(r for runs in results.values() for r in runs)]
+    n_q = int(measured[0]["queries"]) if measured else len(rows)  # queries with a positive
     print(f"\nSynthetic town (default), test split ({n_q} queries); seeds {args.seeds}, {args.epochs} epochs each "
           f"({args.threads} threads), epoch chosen by {args.monitor} on the validation scenes. The synthetic "
           f"town's numbers, not the paper's.")

@@ -408,7 +408,6 @@ def _cli_args(tiny_root, vpr_data, stage1_ckpt, structural=True, cache=None):
             "--data.val_fraction=0",
             f"--model.stage1_checkpoint={stage1_ckpt}", "--model.descriptor_dim=48", "--model.structural_dim=16",
             "--model.aggregator_kwargs={s1: 1, s2: 2}", f"--model.structural={str(structural).lower()}",
-            *([] if structural else ["--model.bev_augment=null"]),
             "--trainer.limit_train_batches=2", "--trainer.num_sanity_val_steps=0",
             "--trainer.max_time=null", "--trainer.enable_model_summary=false", "--trainer.enable_progress_bar=false"]
 

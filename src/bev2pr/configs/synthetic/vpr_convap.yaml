@@ -21,7 +21,6 @@ model:
   structural: false
   share_bottom: true
   visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
-  bev_tap: map                          # unused here; the same value as vpr_convap_bev.yaml: one feature cache
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
   new_lr: 1.0e-3                        # the randomly initialised parts
   feature_cache_dir: data/cache/vpr
@@ -32,7 +31,6 @@ data:
   batch_size: 8
   n_negatives: 6
   val_fraction: 0.15
-  hard_positive_fraction: 0.5           # the same tuples as vpr_convap_bev.yaml (deviation)
   load_images: false                    # the model reads the cache
   num_workers: 0
   pin_memory: false

@@ -19,18 +19,10 @@ model:
   structural: true
   share_bottom: true
   visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
-  # Documented deviations from the paper's structural stream (the configs/vpr/ rows keep the paper's):
-  # refine Stage I's predicted map (50×50 at 1 m) instead of the 13×13 bottleneck, divided by its own mean
-  # strength (night and rain maps are fainter, not elsewhere), moved by a random camera motion while training
-  # (positives lie up to 10 m and 30° apart) and, half of the time, cut at a random range of at least 10 m
-  # (at night Stage I sees the near lines only, while its maps of its own training images show all), and
-  # pooled with a 4×4 Conv-AP instead of GeM, which keeps where the road's lines lie.
-  # benchmarks/vpr_quality.py on this town: see README, "Stage II".
-  bev_tap: map
-  normalize_bev: true
-  bev_augment: {shift_m: 2.0, yaw_deg: 10.0, range_m: 10.0, range_p: 0.5}
-  structural_aggregator: convap
-  structural_aggregator_kwargs: {s1: 4, s2: 4}
+  # The paper's structural stream: Stage I's 13×13 bottleneck → refinement → GeM (bev_tap: bottleneck,
+  # structural_aggregator: gem, the defaults). The synthetic-only deviations of earlier versions (map tap,
+  # 4×4 Conv-AP, normalize_bev, bev_augment, hard positives) added nothing on the town of three scenes per
+  # condition (README, "Stage II") and are options only.
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
   new_lr: 1.0e-3                        # the randomly initialised parts
   feature_cache_dir: data/cache/vpr
@@ -41,7 +33,6 @@ data:
   batch_size: 8
   n_negatives: 6
   val_fraction: 0.15
-  hard_positive_fraction: 0.5           # half of the tuples pair a query with an other-light positive (deviation)
   load_images: false                    # the model reads the cache
   num_workers: 0
   pin_memory: false
