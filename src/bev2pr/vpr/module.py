@@ -256,32 +256,35 @@ class BEV2PRModule(L.LightningModule):
             return
         ours, theirs = dm.carve(), self.hparams.stage1_carve
         name = self.hparams.stage1_checkpoint or "the Stage I model"
+        ours_f = ours["val_fraction"]
         if theirs is None:
             raise CheckpointError(
                 f"{name} records no validation carve (no data val_fraction): it comes from a bev2pr that validated "
                 f"Stage I on the test split and trained it on the scenes Stage II validates on; retrain it (`bev2pr "
-                f"bev fit`, data.val_fraction={ours['val_fraction']:g}), or set "
-                f"model.stage1_carve={{val_fraction: {ours['val_fraction']:g}}} if it left those scenes out")
+                f"bev fit`, data.val_fraction={ours_f:g}), or set model.stage1_carve={{val_fraction: {ours_f:g}}} "
+                f"if it left those scenes out")
+        theirs_f = float(theirs["val_fraction"])
         if "val_scenes" not in theirs:  # recorded by a bev2pr that saved the fraction alone
-            if abs(float(theirs["val_fraction"]) - ours["val_fraction"]) > 1e-12:
+            if abs(theirs_f - ours_f) > 1e-12:
                 raise CheckpointError(
-                    f"{name} left val_fraction={theirs['val_fraction']:g} of the training scenes out, but this "
-                    f"DataModule validates on val_fraction={ours['val_fraction']:g}: set "
-                    f"data.val_fraction={theirs['val_fraction']:g} (one carve for both stages), or retrain Stage I "
-                    f"with data.val_fraction={ours['val_fraction']:g}")
+                    f"{name} left val_fraction={theirs_f:g} of the training scenes out, but this DataModule "
+                    f"validates on val_fraction={ours_f:g}: set data.val_fraction={theirs_f:g} (one carve for both "
+                    f"stages), or retrain Stage I with data.val_fraction={ours_f:g}")
             return
-        if theirs.get("tables_sha256") and ours["tables_sha256"] and theirs["tables_sha256"] != ours["tables_sha256"]:
+        sha_ours, sha_theirs = ours["tables_sha256"], theirs.get("tables_sha256")
+        if sha_ours and sha_theirs and sha_ours != sha_theirs:
             raise CheckpointError(
-                f"{name} was trained on another dataset (tables sha256 {theirs['tables_sha256'][:12]}…, this "
-                f"DataModule's index {ours['tables_sha256'][:12]}…): train Stage I on {dm.dataroot} (`bev2pr bev "
-                f"fit`), or give Stage II the dataroot and index Stage I used")
-        if sorted(theirs["val_scenes"]) != ours["val_scenes"]:
+                f"{name} was trained on another dataset (tables sha256 {sha_theirs[:12]}…, this DataModule's index "
+                f"{sha_ours[:12]}…): train Stage I on {dm.dataroot} (`bev2pr bev fit`), or give Stage II the "
+                f"dataroot and index Stage I used")
+        scenes = sorted(theirs["val_scenes"])
+        if scenes != ours["val_scenes"]:
             raise CheckpointError(
-                f"{name} left the scenes {', '.join(sorted(theirs['val_scenes'])) or 'none'} out of its training "
-                f"(val_fraction={float(theirs['val_fraction']):g}), but this DataModule validates on "
-                f"{', '.join(ours['val_scenes']) or 'none'} (val_fraction={ours['val_fraction']:g}): set "
-                f"data.val_fraction={float(theirs['val_fraction']):g} and the index's seed Stage I used (one carve "
-                f"for both stages), or retrain Stage I on this carve")
+                f"{name} left the scenes {', '.join(scenes) or 'none'} out of its training "
+                f"(val_fraction={theirs_f:g}), but this DataModule validates on "
+                f"{', '.join(ours['val_scenes']) or 'none'} (val_fraction={ours_f:g}): set "
+                f"data.val_fraction={theirs_f:g} and the index's seed Stage I used (one carve for both stages), "
+                f"or retrain Stage I on this carve")
 
     def on_fit_start(self) -> None:
         self._prepare_cache()
