@@ -1,4 +1,5 @@
 """Stage I: the splat against a per-point reference, lifting geometry, training, checkpoints, CLI, layout."""
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 
 from bev2pr.backbone import EfficientNetTrunk, WeightsError
 from bev2pr.bev import BEVPretrainModule, CameraToBEV, DepthBins, VoxelPooling, frustum, lift
+from bev2pr.bev.model import BEVHead
 from bev2pr.cli import main as cli_main
 from bev2pr.data import BEVPretrainDataModule, IndexConfig, ResizeCrop
 from bev2pr.geometry import BEVGrid, apply_post, bev_from_camera, camera_from_bev
@@ -209,6 +211,14 @@ def test_forward_shapes_and_bev_features(bev_dm):
     assert torch.allclose(model.encoder.encode(taps["splat"])[-1], feats, atol=1e-5)
 
 
+def test_head_starts_at_its_prior():
+    x = torch.zeros(2, 8, 5, 5)  # the bias alone: every cell's probability is the prior
+    assert torch.allclose(BEVHead(8, 3, 2, prior=0.02)(x).sigmoid(), torch.full((2, 3, 10, 10), 0.02))
+    assert torch.allclose(BEVHead(8, 3, 2, prior=0.02).conv.bias, torch.full((12,), math.log(0.02 / 0.98)))
+    with pytest.raises(ValueError, match=r"head_prior must be a probability in \(0, 1\)"):
+        BEVHead(8, 3, 2, prior=1.0)
+
+
 def test_bf16_autocast_on_cpu(bev_dm):
     model = CameraToBEV(bev_dm.bev_grid, **TINY_MODEL)
     batch = _batch(bev_dm)
@@ -232,7 +242,13 @@ def test_tiny_model_overfits_two_samples(bev_dm):
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    assert losses[-1] <= 0.5 * losses[0], losses[::5]
+    # the head starts near a constant map (head_prior); overfitting must go well below the best constant map,
+    # per class q = w·p / (w·p + 1 − p) for a positive rate p and pos_weight w
+    gt = module.targets(batch)
+    p, w = gt.mean((0, 2, 3), keepdim=True)[0], module.pos_weight
+    q = (w * p / (w * p + 1 - p)).expand_as(gt)
+    constant = torch.nn.functional.binary_cross_entropy(q, gt, weight=1 + (w - 1) * gt).item()
+    assert losses[-1] <= 0.75 * constant, (constant, losses[::5])
 
 
 def test_class_subset(bev_dm):

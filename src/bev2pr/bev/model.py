@@ -23,6 +23,7 @@ resolution, see its docstring.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -104,12 +105,20 @@ class BEVEncoder(nn.Module):
 
 
 class BEVHead(nn.Module):
-    """Per-class logits at ``factor`` times the encoder's resolution (sub-pixel convolution)."""
+    """Per-class logits at ``factor`` times the encoder's resolution (sub-pixel convolution).
 
-    def __init__(self, in_channels: int, n_classes: int, factor: int) -> None:
+    ``prior``: the probability every cell starts at (the bias is ``log(prior / (1 − prior))``, as in
+    RetinaNet, Lin et al. 2017); ``None``: PyTorch's default initialisation, which starts at 0.5.
+    """
+
+    def __init__(self, in_channels: int, n_classes: int, factor: int, prior: float | None = None) -> None:
         super().__init__()
         self.factor = factor
         self.conv = nn.Conv2d(in_channels, n_classes * factor * factor, 1)
+        if prior is not None:
+            if not 0.0 < prior < 1.0:
+                raise ValueError(f"head_prior must be a probability in (0, 1) or None, got {prior!r}")
+            nn.init.constant_(self.conv.bias, math.log(prior / (1.0 - prior)))
 
     def forward(self, x: Tensor) -> Tensor:
         return F.pixel_shuffle(self.conv(x), self.factor) if self.factor > 1 else self.conv(x)
@@ -135,6 +144,9 @@ class CameraToBEV(nn.Module):
         frustum_upsample: lift a frustum this many times denser than the stride-16 features (the depth
             and context maps bilinearly upsampled): one front camera at a small input leaves most BEV
             cells without a point, and a denser frustum fills them at little cost.
+        head_prior: the probability each map cell starts at (:class:`BEVHead`). Map classes are thin
+            (2–3 % of the cells on the synthetic town): a head that starts at 0.5 spends its first hundreds
+            of steps learning that almost every cell is empty, and predicts nothing meanwhile.
 
     ``forward(image, intrinsics, post_rot, post_tran, bev_from_camera)``: ``image`` ``(B, 3, H, W)`` in
     ``[0, 255]`` (uint8), ``intrinsics`` ``(B, 3, 3)`` of the original image, ``post_rot`` ``(B, 3, 3)``
@@ -145,7 +157,7 @@ class CameraToBEV(nn.Module):
     def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
                  depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
                  encoder_channels: Sequence[int] = (32, 64, 128), z_range: tuple[float, float] = (-10.0, 10.0),
-                 ground_prior: bool = True, frustum_upsample: int = 2) -> None:
+                 ground_prior: bool = True, frustum_upsample: int = 2, head_prior: float | None = 0.02) -> None:
         super().__init__()
         if frustum_upsample not in (1, 2, 4, 8, 16):
             raise ValueError(f"frustum_upsample must be one of 1, 2, 4, 8, 16 (a divisor of the feature stride "
@@ -163,7 +175,7 @@ class CameraToBEV(nn.Module):
         self.splat_grid = grid.coarsen(splat_factor)
         self.splat = VoxelPooling(self.splat_grid, z_range)
         self.encoder = BEVEncoder(context_channels, encoder_channels)
-        self.head = BEVHead(self.encoder.out_channels, len(self.classes), splat_factor)
+        self.head = BEVHead(self.encoder.out_channels, len(self.classes), splat_factor, head_prior)
         self.ground_prior = ground_prior
         self.prior_scale = nn.Parameter(torch.ones(())) if ground_prior else None
 

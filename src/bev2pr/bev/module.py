@@ -50,6 +50,7 @@ class BEVPretrainModule(L.LightningModule):
         z_range: heights the splat keeps, m.
         ground_prior: start the depth distribution where a flat road would put it.
         frustum_upsample: lift a frustum this many times denser than the stride-16 features.
+        head_prior: the probability each map cell starts at (``None``: 0.5, PyTorch's default bias).
         pos_weight: weight of the positive cells in the BCE loss.
         lr: Adam learning rate.
         weight_decay: Adam weight decay.
@@ -63,7 +64,8 @@ class BEVPretrainModule(L.LightningModule):
     def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
                  depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
                  encoder_channels: Sequence[int] = (32, 64, 128), z_range: tuple[float, float] = (-10.0, 10.0),
-                 ground_prior: bool = True, frustum_upsample: int = 2, pos_weight: float = 2.13, lr: float = 1e-3,
+                 ground_prior: bool = True, frustum_upsample: int = 2, head_prior: float | None = 0.02,
+                 pos_weight: float = 2.13, lr: float = 1e-3,
                  weight_decay: float = 1e-7, grad_clip_norm: float | None = 5.0, iou_threshold: float = 0.5,
                  pictures: int = 4, channels_last: bool = False) -> None:
         super().__init__()
@@ -71,7 +73,7 @@ class BEVPretrainModule(L.LightningModule):
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
         self.model = CameraToBEV(grid, classes, weights, depth, context_channels, splat_factor,
-                                 tuple(encoder_channels), tuple(z_range), ground_prior, frustum_upsample)
+                                 tuple(encoder_channels), tuple(z_range), ground_prior, frustum_upsample, head_prior)
         if channels_last:
             self.model.to(memory_format=torch.channels_last)
         self.classes = self.model.classes
