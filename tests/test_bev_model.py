@@ -1,5 +1,4 @@
 """Stage I: the splat against a per-point reference, lifting geometry, training, checkpoints, CLI, layout."""
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -214,7 +213,6 @@ def test_forward_shapes_and_bev_features(bev_dm):
 def test_head_starts_at_its_prior():
     x = torch.zeros(2, 8, 5, 5)  # the bias alone: every cell's probability is the prior
     assert torch.allclose(BEVHead(8, 3, 2, prior=0.02)(x).sigmoid(), torch.full((2, 3, 10, 10), 0.02))
-    assert torch.allclose(BEVHead(8, 3, 2, prior=0.02).conv.bias, torch.full((12,), math.log(0.02 / 0.98)))
     with pytest.raises(ValueError, match=r"head_prior must be a probability in \(0, 1\)"):
         BEVHead(8, 3, 2, prior=1.0)
 

@@ -144,9 +144,8 @@ class CameraToBEV(nn.Module):
         frustum_upsample: lift a frustum this many times denser than the stride-16 features (the depth
             and context maps bilinearly upsampled): one front camera at a small input leaves most BEV
             cells without a point, and a denser frustum fills them at little cost.
-        head_prior: the probability each map cell starts at (:class:`BEVHead`). Map classes are thin
-            (2–3 % of the cells on the synthetic town): a head that starts at 0.5 spends its first hundreds
-            of steps learning that almost every cell is empty, and predicts nothing meanwhile.
+        head_prior: the probability each map cell starts at (:class:`BEVHead`): the classes are thin
+            lines, and a head that starts at 0.5 predicts nothing for its first epochs.
 
     ``forward(image, intrinsics, post_rot, post_tran, bev_from_camera)``: ``image`` ``(B, 3, H, W)`` in
     ``[0, 255]`` (uint8), ``intrinsics`` ``(B, 3, 3)`` of the original image, ``post_rot`` ``(B, 3, 3)``
