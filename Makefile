@@ -30,11 +30,10 @@ test: lint
 # finishes, so a second `make demo` redoes nothing; an interrupted training resumes from its last.ckpt.
 DEMO ?= runs/demo
 BEV2PR := $(VENV)/bin/bev2pr
-DEMO_STAGE1_TIME ?= 00:00:07:00
-DEMO_STAGE2_TIME ?= 00:00:03:30
-# Augmented images pay off over the config's 40 minutes, not the demo's 7 (val mIoU 0.002 after 3 epochs,
-# 0.085 without): the short demo trains Stage I without them. DEMO_STAGE1_AUGMENT= keeps the config's.
-DEMO_STAGE1_AUGMENT ?= --data.augment=null
+# The demo's recipe (configs/synthetic/demo_stage*.yaml): the configs' method, fewer epochs, smaller images.
+# `make demo DEMO_STAGE1= DEMO_STAGE2=` trains the configs' full budget instead.
+DEMO_STAGE1 ?= --config configs/synthetic/demo_stage1.yaml
+DEMO_STAGE2 ?= --config configs/synthetic/demo_stage2.yaml
 DEMO_RUN := --trainer.logger.init_args.save_dir=$(DEMO) --trainer.logger.init_args.version=0
 STAGE1 := $(DEMO)/bev_synthetic/version_0/checkpoints/last.ckpt
 DONE := $(DEMO)/.done
@@ -49,23 +48,23 @@ data/synth-index/.bev2pr-output.json: data/synth/.bev2pr-output.json
 	$(BEV2PR) index --dataroot data/synth --out data/synth-index --overwrite
 
 $(DONE)/stage1: data/synth-index/.bev2pr-output.json
-	@echo "== 3/5 Stage I, camera to BEV ($(DEMO_STAGE1_TIME)), then its BEV maps of the test split"
-	$(BEV2PR) bev fit --config configs/synthetic/bev_pretrain.yaml $(DEMO_RUN) $(DEMO_STAGE1_AUGMENT) \
-		--trainer.max_time=$(DEMO_STAGE1_TIME) $$(test -f $(STAGE1) && echo --ckpt_path=$(STAGE1))
-	$(BEV2PR) bev predict --config configs/synthetic/bev_pretrain.yaml $(DEMO_RUN) --ckpt_path=$(STAGE1)
+	@echo "== 3/5 Stage I, camera to BEV, then its BEV maps of the test split"
+	$(BEV2PR) bev fit --config configs/synthetic/bev_pretrain.yaml $(DEMO_STAGE1) $(DEMO_RUN) \
+		$$(test -f $(STAGE1) && echo --ckpt_path=$(STAGE1))
+	$(BEV2PR) bev predict --config configs/synthetic/bev_pretrain.yaml $(DEMO_STAGE1) $(DEMO_RUN) --ckpt_path=$(STAGE1)
 	@mkdir -p $(DONE) && touch $@
 
 # $(call stage2,config name): fit, then test and predict the test split from the best checkpoint.
 define stage2
 $(DONE)/$(1): $(DONE)/stage1
-	@echo "== 4/5 Stage II, $(1) ($(DEMO_STAGE2_TIME))"
-	$(BEV2PR) vpr fit --config configs/synthetic/$(1).yaml $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
-		--checkpoint.filename=best --trainer.max_time=$(DEMO_STAGE2_TIME) \
+	@echo "== 4/5 Stage II, $(1)"
+	$(BEV2PR) vpr fit --config configs/synthetic/$(1).yaml $(DEMO_STAGE2) $(DEMO_RUN) \
+		--model.stage1_checkpoint=$(STAGE1) --checkpoint.filename=best \
 		$$$$(test -f $(DEMO)/$(1)/version_0/checkpoints/last.ckpt && \
 		     echo --ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/last.ckpt)
-	$(BEV2PR) vpr test --config configs/synthetic/$(1).yaml $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
+	$(BEV2PR) vpr test --config configs/synthetic/$(1).yaml $(DEMO_STAGE2) $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
 		--ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/best.ckpt
-	$(BEV2PR) vpr predict --config configs/synthetic/$(1).yaml $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
+	$(BEV2PR) vpr predict --config configs/synthetic/$(1).yaml $(DEMO_STAGE2) $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
 		--ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/best.ckpt --data.predict_split=test
 	@touch $$@
 endef
@@ -78,6 +77,8 @@ $(DEMO)/report/results.md: $(DONE)/vpr_convap $(DONE)/vpr_convap_bev
 		--stage1 $(DEMO)/bev_synthetic/version_0 --out $(DEMO)/report --overwrite
 
 demo: $(DEMO)/report/results.md
+	@echo "Synthetic town, test split, one seed. Both rows share one frozen Stage I bottom: w/o BEV is the paper's"
+	@echo "Table 4 row 2 (no structural stream), w/ BEV is row 4 (BEV2PR); the delta is the structural stream's own."
 	@cat $(DEMO)/report/results.md
 	@echo "everything is in $(DEMO)/ (tensorboard --logdir $(DEMO))"
 

@@ -163,3 +163,37 @@ def test_option_table_matches_the_cli(capsys):
         if default in ("—",) or " " in default:
             continue  # required, or described in words
         assert yaml.safe_load(default) == node, f"--{option}: README says {default}, the CLI {node!r}"
+
+
+def test_demo_recipe_changes_the_budget_not_the_method():
+    """``make demo`` layers configs/synthetic/demo_stage*.yaml over the configs a user runs; the layers may set
+    the trainer's budget, the image size and Stage I's augmentation (issue 20, item 7), nothing of the model."""
+    allowed = ("trainer.", "data.augment", "data.transform.size")
+
+    def keys(node: dict, prefix: str = "") -> list[str]:
+        return [k for key, v in node.items()
+                for k in (keys(v, f"{prefix}{key}.") if isinstance(v, dict) else [f"{prefix}{key}"])]
+
+    recipe = _demo_recipe()
+    for layer in sorted((ROOT / "configs" / "synthetic").glob("demo_stage*.yaml")):
+        changed = keys(yaml.safe_load(layer.read_text()))
+        assert changed and all(k.startswith(allowed) for k in changed), (layer.name, changed)
+        assert f"--config configs/synthetic/{layer.name}" in recipe, layer.name
+    stage1 = yaml.safe_load((ROOT / "configs/synthetic/demo_stage1.yaml").read_text())
+    stage2 = yaml.safe_load((ROOT / "configs/synthetic/demo_stage2.yaml").read_text())
+    size = [yaml.safe_load((ROOT / f"configs/synthetic/{c}.yaml").read_text())["data"]["transform"]["size"]
+            for c in ("bev_pretrain", "vpr_convap")]
+    assert (stage1.get("data", {}).get("transform", {}).get("size", size[0])
+            == stage2.get("data", {}).get("transform", {}).get("size", size[1])), "both stages see one image size"
+
+
+@pytest.mark.parametrize("stage, base", [("bev", "bev_pretrain"), ("vpr", "vpr_convap"), ("vpr", "vpr_convap_bev")])
+def test_demo_layers_parse_over_their_configs(stage, base, capsys):
+    layer = "demo_stage1" if stage == "bev" else "demo_stage2"
+    with pytest.raises(SystemExit) as stop:
+        cli_main([stage, "fit", "--config", str(ROOT / f"configs/synthetic/{base}.yaml"),
+                  "--config", str(ROOT / f"configs/synthetic/{layer}.yaml"), "--print_config"])
+    assert stop.value.code in (0, None)
+    config = yaml.safe_load(capsys.readouterr().out)
+    want = yaml.safe_load((ROOT / f"configs/synthetic/{layer}.yaml").read_text())
+    assert config["trainer"]["max_epochs"] == want["trainer"]["max_epochs"]
