@@ -174,17 +174,19 @@ def test_demo_recipe_changes_the_budget_not_the_method():
         return [k for key, v in node.items()
                 for k in (keys(v, f"{prefix}{key}.") if isinstance(v, dict) else [f"{prefix}{key}"])]
 
+    def load(name: str) -> dict:
+        return yaml.safe_load((ROOT / "configs" / "synthetic" / f"{name}.yaml").read_text())
+
     recipe = _demo_recipe()
-    for layer in sorted((ROOT / "configs" / "synthetic").glob("demo_stage*.yaml")):
-        changed = keys(yaml.safe_load(layer.read_text()))
-        assert changed and all(k.startswith(allowed) for k in changed), (layer.name, changed)
-        assert f"--config configs/synthetic/{layer.name}" in recipe, layer.name
-    stage1 = yaml.safe_load((ROOT / "configs/synthetic/demo_stage1.yaml").read_text())
-    stage2 = yaml.safe_load((ROOT / "configs/synthetic/demo_stage2.yaml").read_text())
-    size = [yaml.safe_load((ROOT / f"configs/synthetic/{c}.yaml").read_text())["data"]["transform"]["size"]
-            for c in ("bev_pretrain", "vpr_convap")]
-    assert (stage1.get("data", {}).get("transform", {}).get("size", size[0])
-            == stage2.get("data", {}).get("transform", {}).get("size", size[1])), "both stages see one image size"
+    layers = {p.stem: load(p.stem) for p in sorted((ROOT / "configs" / "synthetic").glob("demo_stage*.yaml"))}
+    assert set(layers) == {"demo_stage1", "demo_stage2"}
+    for name, layer in layers.items():
+        changed = keys(layer)
+        assert changed and all(k.startswith(allowed) for k in changed), (name, changed)
+        assert f"--config configs/synthetic/{name}.yaml" in recipe, name
+    sizes = [layers[name].get("data", {}).get("transform", {}).get("size", load(base)["data"]["transform"]["size"])
+             for name, base in (("demo_stage1", "bev_pretrain"), ("demo_stage2", "vpr_convap"))]
+    assert sizes[0] == sizes[1], f"both stages must see one image size, not {sizes}"
 
 
 @pytest.mark.parametrize("stage, base", [("bev", "bev_pretrain"), ("vpr", "vpr_convap"), ("vpr", "vpr_convap_bev")])

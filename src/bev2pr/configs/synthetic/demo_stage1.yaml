@@ -1,4 +1,5 @@
-# make demo only: Stage I shortened to fit the demo's 20 minutes, layered over bev_pretrain.yaml.
+# make demo only: Stage I, shortened for the demo (about 22 minutes on 2 cores, install included);
+# layered over bev_pretrain.yaml.
 #   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml --config configs/synthetic/demo_stage1.yaml
 # The same model and data; only the budget changes: 3 epochs (the same work on any machine) instead of 40
 # minutes, 256×96 images (a training step 0.92 against 1.28 s at 352×128, benchmarks/bev.py), and no image
