@@ -2,10 +2,11 @@
 untrained pooling of Stage I's own maps.
 
     python benchmarks/vpr_quality.py --stage1 runs/bev_synthetic/version_0/checkpoints/last.ckpt
-        [--epochs 8] [--seeds 0 1 2] [--variants t4-2 t4-4] [--val-fraction 0.15] [--aggregator convap]
+        [--epochs 3] [--seeds 0 1 2] [--variants t4-2 t4-4] [--val-fraction 0.15] [--aggregator convap]
         [--lr 1e-4] [--new-lr 1e-3] [--no-visual-head] [--mining '{"pool": 1000}']
         [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
-        [--structural-head 512] [--w-s-init 1] [--warmup 0] [--normalize-bev] [--bev-augment JSON]
+        [--structural-head 512] [--refinement-strides 2 2 2 2] [--gamma 1] [--w-s-init 1] [--warmup 0]
+        [--normalize-bev] [--bev-augment JSON]
         [--hard-positives 0.5] [--json out.json]
 
 Trains, for each seed, each asked row of the paper's Table 4 — ② the visual stream on the frozen Stage I
@@ -142,7 +143,8 @@ def train_and_test(args, variant: str, seed: int, workdir: Path,
     bev_only = dict(bev_tap=args.bev_tap, structural_aggregator=args.structural_aggregator,
                     structural_aggregator_kwargs=args.structural_kwargs, normalize_bev=args.normalize_bev,
                     bev_augment=args.bev_augment, structural_head=args.structural_head, w_s_init=args.w_s_init,
-                    structural_warmup_epochs=args.warmup) if structural else {"bev_tap": args.bev_tap}
+                    structural_warmup_epochs=args.warmup, refinement_strides=args.refinement_strides,
+                    gamma=args.gamma) if structural else {"bev_tap": args.bev_tap}
     module = BEV2PRModule(args.stage1, aggregator=args.aggregator,
                           aggregator_kwargs=aggregator_kwargs(args, 512 if structural else 640),
                           structural=structural, share_bottom=share, visual_head=args.visual_head, lr=args.lr,
@@ -205,7 +207,7 @@ def main() -> None:
     ap.add_argument("--index", default="data/synth-index")
     ap.add_argument("--cache", default="data/cache")
     ap.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(352, 128))
-    ap.add_argument("--epochs", type=int, default=8, help="epochs of each run: the same work on any machine")
+    ap.add_argument("--epochs", type=int, default=3, help="epochs of each run: the same work on any machine")
     ap.add_argument("--val-fraction", type=float, default=0.15,
                     help="training scenes carved off for epoch selection (Stage I must have left the same out)")
     ap.add_argument("--monitor", default="val/balanced/recall@1", help="the validation score that selects the epoch")
@@ -229,6 +231,9 @@ def main() -> None:
                     help='its options as JSON, e.g. \'{"s1": 4, "s2": 4}\'')
     ap.add_argument("--structural-head", type=int, default=0,
                     help="channels of an expansion (1×1 conv, BN, SiLU) before the structural pooling (0: none)")
+    ap.add_argument("--refinement-strides", type=int, nargs=4, default=None,
+                    help="strides of the refinement's first four stages (default: the tap's; MobileSal: 2 2 2 2)")
+    ap.add_argument("--gamma", type=float, default=1.0, help="weight γ of the structural head's loss")
     ap.add_argument("--w-s-init", type=float, default=1.0, help="initial fusion weight w_s")
     ap.add_argument("--warmup", type=int, default=0, help="epochs of the structural loss alone before the joint one")
     ap.add_argument("--bev-augment", type=json.loads, default=None,

@@ -310,6 +310,22 @@ def test_structural_head_expands_before_the_pooling(stage1_ckpt, vpr_data):
         BEV2PRModule(str(stage1_ckpt), structural_head=-1, **TINY_VPR)
 
 
+def test_refinement_strides_set_the_map_that_the_pooling_reads(stage1_ckpt, vpr_data):
+    batch = _eval_batch(vpr_data)
+    cams = [batch[k] for k in ("image", "intrinsics", "post_rot", "post_tran", "bev_from_camera")]
+    for strides in ((1, 1, 2, 1), (2, 2, 2, 2)):
+        net = BEV2PRModule(str(stage1_ckpt), refinement_strides=strides, **TINY_VPR).net.eval()
+        with torch.no_grad():
+            bev = net.frozen(*cams)["bev"]
+            refined = net.refinement(bev)
+        h, w = bev.shape[-2:]
+        for s in strides:  # a 3×3 convolution of padding 1: ⌈n / s⌉
+            h, w = -(-h // s), -(-w // s)
+        assert refined.shape[-2:] == (h, w)
+    with pytest.raises(ValueError, match=r"refinement_strides .* each 1 or 2, e\.g\. \[1, 1, 2, 1\]"):
+        BEV2PRModule(str(stage1_ckpt), refinement_strides=(2, 2, 3), **TINY_VPR)
+
+
 def test_fit_refuses_a_stage1_that_trained_on_the_validation_scenes(stage1_ckpt, vpr_data, tmp_path):
     from bev2pr.vpr import CheckpointError
 

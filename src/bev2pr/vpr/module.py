@@ -122,6 +122,8 @@ class BEV2PRModule(L.LightningModule):
         structural_head: channels of an expansion (1×1 conv, BN, SiLU) before the structural pooling (0: none,
             the paper's stream; :class:`~bev2pr.vpr.BEV2PRNet`).
         w_s_init: initial fusion weight of the structural descriptor (paper: 1, as ``w_v``).
+        refinement_strides: strides of the refinement's first four stages (``None``: the tap's default;
+            :class:`~bev2pr.vpr.BEV2PRNet`).
         structural_warmup_epochs: train the structural stream alone (its loss γ·L_S only) for this many epochs
             before the joint loss (0: joint from the start, the paper's).
         bev_augment: random camera motion of the structural stream's BEV features while training,
@@ -162,7 +164,8 @@ class BEV2PRModule(L.LightningModule):
                  visual_head: bool = True, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
                  structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False,
-                 structural_head: int = 0, w_s_init: float = 1.0, structural_warmup_epochs: int = 0,
+                 structural_head: int = 0, w_s_init: float = 1.0, refinement_strides: Sequence[int] | None = None,
+                 structural_warmup_epochs: int = 0,
                  bev_augment: dict | None = None, margin: float = 0.5, alpha: float = 1.0, beta: float = 1.0,
                  gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple", miner_kwargs: dict | None = None,
                  negative_mining: dict | None = None, lr: float = 1e-5, new_lr: float | None = None,
@@ -192,7 +195,7 @@ class BEV2PRModule(L.LightningModule):
         self.net = BEV2PRNet(stage1, aggregator, aggregator_kwargs, descriptor_dim, structural_dim, structural,
                              share_bottom, visual_weights, visual_head, train_visual_bottom, bev_tap, normalize_fused,
                              structural_aggregator, structural_aggregator_kwargs, normalize_bev, structural_head,
-                             w_s_init)
+                             w_s_init, refinement_strides)
         self.bev_augment = self._make_bev_augment(bev_augment, stage1 if structural else None)
         self.loss = MultiHeadTripletLoss(margin, (alpha, beta, gamma), reducer)
         self.miner = self._make_miner(miner, miner_kwargs or {})

@@ -28,6 +28,7 @@ Ablations (paper Table 4), by ``structural`` and ``share_bottom``:
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -89,6 +90,9 @@ class BEV2PRNet(nn.Module):
             batch norm and SiLU as EfficientNet's ``conv_head`` (0: none, the pooling reads the refinement's
             last block, a linear bottleneck whose negative half GeM clamps away).
         w_s_init: initial value of the fusion weight ``w_s`` (``w_v`` starts at 1).
+        refinement_strides: strides of the refinement's first four stages (``None``: the tap's default,
+            ``REFINEMENT_STRIDES``; MobileSal's own are ``(2, 2, 2, 2)``, which bring the 13 × 13 bottleneck to
+            1 × 1, so that GeM pools nothing and the descriptor keeps where things lie).
     """
 
     def __init__(self, stage1: CameraToBEV | None = None, aggregator: str = "convap",
@@ -97,7 +101,8 @@ class BEV2PRNet(nn.Module):
                  visual_head: bool = True, train_visual_bottom: bool = False, bev_tap: str = "bottleneck",
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
                  structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False,
-                 structural_head: int = 0, w_s_init: float = 1.0) -> None:
+                 structural_head: int = 0, w_s_init: float = 1.0,
+                 refinement_strides: Sequence[int] | None = None) -> None:
         super().__init__()
         if (structural or share_bottom) and stage1 is None:
             raise ValueError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
@@ -127,7 +132,11 @@ class BEV2PRNet(nn.Module):
                                             out_dim=visual_dim, **(aggregator_kwargs or {}))
         if structural:
             tap_channels = stage1.tap_channels(bev_tap)
-            stages = [(t, c, n, s) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], REFINEMENT_STRIDES[bev_tap])]
+            strides = REFINEMENT_STRIDES[bev_tap] if refinement_strides is None else tuple(refinement_strides)
+            if len(strides) != 4 or any(s not in (1, 2) for s in strides):
+                raise ValueError(f"refinement_strides are the strides of the refinement's first four stages, each "
+                                 f"1 or 2, e.g. {list(REFINEMENT_STRIDES[bev_tap])}; got {refinement_strides!r}")
+            stages = [(t, c, n, s) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], strides)]
             self.refinement = FeatureRefinement(tap_channels, structural_dim, last_stride=1, stages=stages)
             if isinstance(structural_head, bool) or not isinstance(structural_head, int) or structural_head < 0:
                 raise ValueError(f"structural_head must be an integer ≥ 0 (channels; 0: none), got {structural_head!r}")

@@ -6,7 +6,8 @@
 # bev2pr does on real roads.
 seed_everything: 0
 trainer:
-  max_epochs: 8                         # from cached frozen features: benchmarks/vpr_quality.py's --epochs
+  max_epochs: 3                         # benchmarks/vpr_quality.py's --epochs: on this town Stage II
+                                        # peaks in its first epochs (README, "Stage II")
   precision: 32-true
   log_every_n_steps: 10
   logger:
