@@ -92,7 +92,7 @@ class BEV2PRNet(nn.Module):
         w_s_init: initial value of the fusion weight ``w_s`` (``w_v`` starts at 1).
         refinement_strides: strides of the refinement's first four stages (``None``: the tap's default,
             ``REFINEMENT_STRIDES``; MobileSal's own are ``(2, 2, 2, 2)``, which bring the 13 × 13 bottleneck to
-            1 × 1, so that GeM pools nothing and the descriptor keeps where things lie).
+            1 × 1, so that GeM pools nothing).
     """
 
     def __init__(self, stage1: CameraToBEV | None = None, aggregator: str = "convap",

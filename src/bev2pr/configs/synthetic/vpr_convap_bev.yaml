@@ -6,8 +6,8 @@
 # bev2pr does on real roads.
 seed_everything: 0
 trainer:
-  max_epochs: 3                         # benchmarks/vpr_quality.py's --epochs: on this town Stage II
-                                        # peaks in its first epochs (README, "Stage II")
+  max_epochs: 3                         # benchmarks/vpr_quality.py's --epochs: on this town 8 epochs
+                                        # score lower than 3 (README, "Stage II")
   precision: 32-true
   log_every_n_steps: 10
   logger:
