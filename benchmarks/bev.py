@@ -2,12 +2,16 @@
 
     python benchmarks/bev.py [--batch 4] [--size 704x256] [--device cpu|cuda] [--threads 2]
 
+    python benchmarks/bev.py --recipes [--size 256x96]    # (5) only
+
 Prints (1) forward time of CameraToBEV and of timm ``efficientnet_b0.forward_features`` on the same batch
 and their ratio, inference and training step; (2) the MACs and forward time of every part (trunk,
 depth/context head, lift, splat, encoder, head, and the Stage II feature tap); (3) peak memory of a
 forward and of a training step (CUDA: allocator peak; CPU: peak resident set of a fresh process above
 its resident set before the step);
-(4) ``VoxelPooling`` against a per-point Python reference (ratio).
+(4) ``VoxelPooling`` against a per-point Python reference (ratio); (5) the training step of the speed
+options a short recipe may take (channels-last, fewer depth bins, a narrower BEV encoder), each against the
+default model in the same run.
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-from bev2pr.bev import CameraToBEV, VoxelPooling  # noqa: E402
+from bev2pr.bev import CameraToBEV, DepthBins, VoxelPooling  # noqa: E402
 from bev2pr.data.transforms import ResizeCrop  # noqa: E402
 from bev2pr.geometry import BEVGrid, bev_from_camera  # noqa: E402
 from bev2pr.synth.nuscenes_format import camera_mount_rotation, scaled_intrinsics  # noqa: E402
@@ -112,11 +116,59 @@ def cost_arguments(doc: str) -> argparse.ArgumentParser:
     return ap
 
 
+# (5): name → (CameraToBEV keyword arguments, channels-last); the first row is the baseline of the ratios.
+RECIPES = {
+    "default (NCHW, 41 depth bins, encoder 32-64-128)": ({}, False),
+    "channels-last": ({}, True),
+    "channels-last, 21 depth bins (step 2 m)": ({"depth": DepthBins(step=2.0)}, True),
+    "channels-last, encoder 16-32-64": ({"encoder_channels": (16, 32, 64)}, True),
+    "channels-last, 21 depth bins, encoder 16-32-64": ({"depth": DepthBins(step=2.0),
+                                                        "encoder_channels": (16, 32, 64)}, True),
+}
+
+
+def recipes(args) -> None:
+    """(5): the training step (forward, BCE, backward, Adam) of each recipe, interleaved so that drift in the
+    machine's speed spreads over all rows."""
+    w, h = (int(v) for v in args.size.split("x"))
+    b = batch(args.batch, w, h, args.device)
+    steps = {}
+    for name, (kwargs, channels_last) in RECIPES.items():
+        torch.manual_seed(0)
+        model = CameraToBEV(**kwargs).to(args.device).train()
+        image = b["image"]
+        if channels_last:
+            model.to(memory_format=torch.channels_last)
+            image = image.contiguous(memory_format=torch.channels_last)
+        opt = torch.optim.Adam(model.parameters(), 1e-3)
+        gt = torch.zeros(args.batch, len(model.classes), *model.grid.shape, device=args.device)
+
+        def step(model=model, image=image, opt=opt, gt=gt):
+            opt.zero_grad()
+            torch.nn.functional.binary_cross_entropy_with_logits(model(image, *b["cams"]), gt).backward()
+            opt.step()
+        steps[name] = step
+    times = {name: [] for name in steps}
+    for fn in steps.values():
+        timed(fn, args.device, reps=1)
+    for _ in range(3):
+        for name, fn in steps.items():
+            times[name].append(timed(fn, args.device, reps=2))
+    base = float(np.median(times[next(iter(times))]))
+    print(f"\n{'training step at ' + args.size + ', batch ' + str(args.batch):<50}{'ms':>8}{'ratio':>8}")
+    for name, t in times.items():
+        print(f"{name:<50}{1e3 * float(np.median(t)):>8.0f}{float(np.median(t)) / base:>8.2f}")
+
+
 def main() -> None:
-    args = cost_arguments(__doc__).parse_args()
+    ap = cost_arguments(__doc__)
+    ap.add_argument("--recipes", action="store_true", help="only (5), the speed options of a short recipe")
+    args = ap.parse_args()
     if args.mode:
         return peak_memory_child(args)
     torch.set_num_threads(args.threads)
+    if args.recipes:
+        return recipes(args)
     import timm
 
     w, h = (int(v) for v in args.size.split("x"))

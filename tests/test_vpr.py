@@ -322,8 +322,9 @@ def test_refinement_strides_set_the_map_that_the_pooling_reads(stage1_ckpt, vpr_
         for s in strides:  # a 3×3 convolution of padding 1: ⌈n / s⌉
             h, w = -(-h // s), -(-w // s)
         assert refined.shape[-2:] == (h, w)
-    with pytest.raises(ValueError, match=r"refinement_strides .* each 1 or 2, e\.g\. \[1, 1, 2, 1\]"):
-        BEV2PRModule(str(stage1_ckpt), refinement_strides=(2, 2, 3), **TINY_VPR)
+    for wrong in ((2, 2, 3), 2):
+        with pytest.raises(ValueError, match=r"refinement_strides .* each 1 or 2, e\.g\. \[1, 1, 2, 1\]"):
+            BEV2PRModule(str(stage1_ckpt), refinement_strides=wrong, **TINY_VPR)
 
 
 def test_fit_refuses_a_stage1_that_trained_on_the_validation_scenes(stage1_ckpt, vpr_data, tmp_path):

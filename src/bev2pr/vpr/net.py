@@ -132,11 +132,12 @@ class BEV2PRNet(nn.Module):
                                             out_dim=visual_dim, **(aggregator_kwargs or {}))
         if structural:
             tap_channels = stage1.tap_channels(bev_tap)
-            strides = REFINEMENT_STRIDES[bev_tap] if refinement_strides is None else tuple(refinement_strides)
-            if len(strides) != 4 or any(s not in (1, 2) for s in strides):
+            strides = REFINEMENT_STRIDES[bev_tap] if refinement_strides is None else refinement_strides
+            if (not isinstance(strides, Sequence) or isinstance(strides, str) or len(strides) != 4
+                    or any(s not in (1, 2) for s in strides)):
                 raise ValueError(f"refinement_strides are the strides of the refinement's first four stages, each "
                                  f"1 or 2, e.g. {list(REFINEMENT_STRIDES[bev_tap])}; got {refinement_strides!r}")
-            stages = [(t, c, n, s) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], strides)]
+            stages = [(t, c, n, int(s)) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], strides)]
             self.refinement = FeatureRefinement(tap_channels, structural_dim, last_stride=1, stages=stages)
             if isinstance(structural_head, bool) or not isinstance(structural_head, int) or structural_head < 0:
                 raise ValueError(f"structural_head must be an integer ≥ 0 (channels; 0: none), got {structural_head!r}")
