@@ -1,4 +1,4 @@
-# make demo only: Stage I, shortened for the demo (about 22 minutes on 2 cores, install included);
+# make demo only: Stage I, shortened for the demo (20 minutes on 2 cores, install included);
 # layered over bev_pretrain.yaml.
 #   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml --config configs/synthetic/demo_stage1.yaml
 # The same model and data; only the budget changes: 3 epochs (the same work on any machine) instead of 40
@@ -8,6 +8,7 @@
 trainer:
   max_time: null
   max_epochs: 3
+  limit_predict_batches: 2              # bev predict: the first 8 test maps (the report draws 4), not 280
 data:
   transform: {size: [256, 96]}
   augment: null
