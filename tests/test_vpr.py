@@ -393,6 +393,21 @@ def test_cache_gives_the_same_loss(stage1_ckpt, vpr_data, tmp_path):
     assert not list(tmp_path.glob("cache/.*"))  # no partial folder left
 
 
+def test_a_fit_trains_the_same_whether_it_builds_its_feature_cache_or_finds_it(stage1_ckpt, vpr_data, tmp_path):
+    """A fit trains the same model whether it builds its feature cache or finds it built: the build draws
+    nothing from the generator that shuffles the training, and leaves every part in the mode it trains in
+    (the visual stream's copy of blocks 12–16 keeps Stage I's batch-norm statistics)."""
+    weights = []
+    for _ in range(2):  # the first fit builds the cache, the second finds it
+        torch.manual_seed(0)
+        module = BEV2PRModule(str(stage1_ckpt), feature_cache_dir=str(tmp_path / "cache"), **TINY_VPR)
+        _trainer(tmp_path, max_steps=2, limit_val_batches=0).fit(module, datamodule=vpr_data)
+        weights.append(torch.cat([p.detach().flatten() for p in module.parameters() if p.requires_grad]))
+    assert len(list((tmp_path / "cache").iterdir())) == 1
+    assert torch.equal(weights[0], weights[1])
+    assert not module.net.visual_top.training and module.net.aggregator.training
+
+
 def test_recall_on_validation(stage1_ckpt, vpr_data, tmp_path):
     module = BEV2PRModule(str(stage1_ckpt), **TINY_VPR)
     out = _trainer(tmp_path).validate(module, datamodule=vpr_data, verbose=False)[0]

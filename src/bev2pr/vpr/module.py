@@ -345,9 +345,11 @@ class BEV2PRModule(L.LightningModule):
                 batch = self.transfer_batch_to_device(batch, self.device, 0)
                 return self.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS), bev=bev)
 
-            FrozenFeatureCache.build(folder, compute, loader, n_rows, dtype=self.hparams.feature_cache_dtype,
-                                     total=len(loader),
-                                     progress=self.trainer.progress_bar_callback is not None)
+            # Its own generator state: a fit that builds the cache must train what one that finds it does.
+            with torch.random.fork_rng(devices=[]):
+                FrozenFeatureCache.build(folder, compute, loader, n_rows, dtype=self.hparams.feature_cache_dtype,
+                                         total=len(loader),
+                                         progress=self.trainer.progress_bar_callback is not None)
             self.net.train(was_training)
         self.trainer.strategy.barrier("bev2pr-feature-cache")
         self.cache = FrozenFeatureCache(folder)

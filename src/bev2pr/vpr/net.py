@@ -10,7 +10,9 @@
     f = concat(w_v · f_v, w_s · f_s)        (two learnable scalars; L2-normalised by default)
 
 The frozen parts run under ``no_grad`` and stay in eval mode whatever ``train()`` says, so batch-norm
-statistics never move. :meth:`BEV2PRNet.frozen` computes everything frozen (what a feature cache holds)
+statistics never move. So do those of the visual stream's copy of Stage I's blocks 12–16 (``share_bottom``):
+its weights train, its batch norms keep Stage I's statistics of the same images (every measured table in
+the README trained it so). :meth:`BEV2PRNet.frozen` computes everything frozen (what a feature cache holds)
 and :meth:`BEV2PRNet.from_frozen` the trainable rest.
 
 Fusion and normalisation: the paper concatenates ``w_v·f_v`` and ``w_s·f_s`` and says nothing of a final
@@ -161,6 +163,8 @@ class BEV2PRNet(nn.Module):
             self.stage1.eval()  # frozen: batch-norm statistics never move
         if self.own_bottom is not None and not self.train_visual_bottom:
             self.own_bottom.eval()
+        if self.share_bottom:
+            self.visual_top.eval()  # Stage I's batch-norm statistics (module doc); its weights still train
         return self
 
     def _visual_bottom(self, image: Tensor) -> Tensor:
