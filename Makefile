@@ -36,7 +36,7 @@ test: lint
 # Town and index go to data/ (the configs' paths), runs to runs/demo/. Every step leaves a stamp when it
 # finishes, so a second `make demo` redoes nothing; an interrupted training resumes from its last.ckpt.
 # The town is the default world rendered at 400×225 instead of 800×450: the demo's 256×96 input needs no
-# more, and it renders in 1.5 fewer minutes. `make demo DEMO_TOWN_SIZE=800x450` renders the full size.
+# more, and it renders in 1.9 minutes instead of 3.3. `make demo DEMO_TOWN_SIZE=800x450` renders the full size.
 DEMO ?= runs/demo
 BEV2PR := $(VENV)/bin/bev2pr
 # The demo's recipe (configs/synthetic/demo_stage*.yaml): the configs' method, fewer epochs, smaller images.

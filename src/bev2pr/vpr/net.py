@@ -11,8 +11,8 @@
 
 The frozen parts run under ``no_grad`` and stay in eval mode whatever ``train()`` says, so batch-norm
 statistics never move. So do those of the visual stream's copy of Stage I's blocks 12–16 (``share_bottom``):
-its weights train, its batch norms keep Stage I's statistics of the same images (every measured table in
-the README trained it so). :meth:`BEV2PRNet.frozen` computes everything frozen (what a feature cache holds)
+its weights train, its batch norms keep Stage I's statistics of the same images (the README's 3-epoch
+tables were measured so). :meth:`BEV2PRNet.frozen` computes everything frozen (what a feature cache holds)
 and :meth:`BEV2PRNet.from_frozen` the trainable rest.
 
 Fusion and normalisation: the paper concatenates ``w_v·f_v`` and ``w_s·f_s`` and says nothing of a final
