@@ -1,4 +1,4 @@
-# make demo only: Stage I, shortened for the demo (20 minutes on 2 cores, install included);
+# make demo only: Stage I, shortened for the demo (about 21 minutes on 2 cores, install included);
 # layered over bev_pretrain.yaml.
 #   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml --config configs/synthetic/demo_stage1.yaml
 # The same model and data; only the budget changes: 3 epochs (the same work on any machine) instead of 40
