@@ -64,7 +64,8 @@ $(DONE)/stage1: data/synth-index/.bev2pr-output.json
 	$(BEV2PR) bev predict --config configs/synthetic/bev_pretrain.yaml $(DEMO_STAGE1) $(DEMO_RUN) --ckpt_path=$(STAGE1)
 	@mkdir -p $(DONE) && touch $@
 
-# $(call stage2,config name): fit, then test and predict the test split from the best checkpoint.
+# $(call stage2,config name): fit, then the test split's descriptors from the best checkpoint (vpr predict). The
+# report computes their recall@k, the numbers `vpr test` prints, so the demo does not run it (0.75 minutes).
 define stage2
 $(DONE)/$(1): $(DONE)/stage1
 	@echo "== 4/5 Stage II, $(1)"
@@ -72,8 +73,6 @@ $(DONE)/$(1): $(DONE)/stage1
 		--model.stage1_checkpoint=$(STAGE1) --checkpoint.filename=best \
 		$$$$(test -f $(DEMO)/$(1)/version_0/checkpoints/last.ckpt && \
 		     echo --ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/last.ckpt)
-	$(BEV2PR) vpr test --config configs/synthetic/$(1).yaml $(DEMO_STAGE2) $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
-		--ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/best.ckpt
 	$(BEV2PR) vpr predict --config configs/synthetic/$(1).yaml $(DEMO_STAGE2) $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
 		--ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/best.ckpt --data.predict_split=test
 	@touch $$@

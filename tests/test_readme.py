@@ -142,7 +142,7 @@ def test_demo_runs_the_commands_the_readme_lists():
     for listed in ("bev2pr synth --out data/synth", "bev2pr index --dataroot data/synth --out data/synth-index",
                    "bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml",
                    "bev2pr vpr fit --config configs/synthetic/vpr_convap.yaml",
-                   "bev2pr vpr test --config configs/synthetic/vpr_convap_bev.yaml", "bev2pr report"):
+                   "bev2pr vpr predict --config configs/synthetic/vpr_convap_bev.yaml", "bev2pr report"):
         assert listed in recipe, listed
 
 
