@@ -65,7 +65,7 @@ $(DONE)/stage1: data/synth-index/.bev2pr-output.json
 	@mkdir -p $(DONE) && touch $@
 
 # $(call stage2,config name): fit, then the test split's descriptors from the best checkpoint (vpr predict). The
-# report computes their recall@k, the numbers `vpr test` prints, so the demo does not run it (0.75 minutes).
+# report computes their recall@k, the numbers `vpr test` prints, so the demo does not run it (0.7 minutes a row).
 define stage2
 $(DONE)/$(1): $(DONE)/stage1
 	@echo "== 4/5 Stage II, $(1)"
