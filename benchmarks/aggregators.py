@@ -6,9 +6,7 @@ Input: a (B, 320, 8, 22) map, EfficientNet-B0 block 16 at 256x704. Every aggrega
 """
 from __future__ import annotations
 
-import argparse
-import time
-
+import _common
 import torch
 import torch.nn.functional as F
 
@@ -29,26 +27,18 @@ def netvlad_loop(agg: NetVLAD, x: torch.Tensor) -> torch.Tensor:
 
 
 def time_fb(fn, x: torch.Tensor, repeats: int) -> float:
+    """Milliseconds per forward+backward of ``fn`` on ``x`` (one warm-up call)."""
     def step():
         xi = x.detach().requires_grad_(True)
         fn(xi).sum().backward()
 
-    step()
-    if x.is_cuda:
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        step()
-    if x.is_cuda:
-        torch.cuda.synchronize()
-    return (time.perf_counter() - t0) / repeats * 1e3
+    return 1e3 * _common.timed(step, x.device, warmup=1, repeats=repeats)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--device", default="cpu")
+    ap = _common.argument_parser(__doc__, batch=32)
+    ap.add_argument("--repeats", type=int, default=10, help="timed calls of each (default: %(default)s)")
+    _common.add_common_arguments(ap, device="cpu")
     args = ap.parse_args()
     torch.manual_seed(0)
     x = torch.randn(args.batch, 320, 8, 22, device=args.device)

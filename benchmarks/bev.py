@@ -15,52 +15,12 @@ default model in the same run.
 """
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import subprocess
-import sys
-import time
+import _common
+import numpy as np
+import torch
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
-
-from bev2pr.bev import CameraToBEV, DepthBins, VoxelPooling  # noqa: E402
-from bev2pr.data.transforms import ResizeCrop  # noqa: E402
-from bev2pr.geometry import BEVGrid, bev_from_camera  # noqa: E402
-from bev2pr.synth.nuscenes_format import camera_mount_rotation, scaled_intrinsics  # noqa: E402
-
-
-def batch(b: int, w: int, h: int, device: str) -> dict:
-    W0, H0 = 1600, 900
-    K = torch.tensor(scaled_intrinsics(W0, H0), dtype=torch.float32)
-    post_rot, post_tran = ResizeCrop((w, h)).matrices(W0, H0)
-    R = camera_mount_rotation(1.0)
-    T = torch.tensor(bev_from_camera(R, np.array([0.0, 0.0, 1.5])), dtype=torch.float32)
-    return {"image": torch.randint(0, 256, (b, 3, h, w), dtype=torch.uint8, device=device),
-            "cams": [K.expand(b, 3, 3).to(device), torch.tensor(post_rot).float().expand(b, 3, 3).to(device),
-                     torch.tensor(post_tran).float().expand(b, 3).to(device), T.expand(b, 4, 4).to(device)]}
-
-
-def timed(fn, device: str, reps: int = 5) -> float:
-    fn()
-    if device == "cuda":
-        torch.cuda.synchronize()
-    t = time.perf_counter()
-    for _ in range(reps):
-        fn()
-    if device == "cuda":
-        torch.cuda.synchronize()
-    return (time.perf_counter() - t) / reps
-
-
-def macs(fn) -> float:
-    with FlopCounterMode(display=False) as fc:
-        fn()
-    return fc.get_total_flops() / 2
+from bev2pr.bev import CameraToBEV, DepthBins, VoxelPooling
+from bev2pr.geometry import BEVGrid
 
 
 def naive_splat(points: np.ndarray, feats: np.ndarray, grid: BEVGrid) -> np.ndarray:
@@ -73,47 +33,20 @@ def naive_splat(points: np.ndarray, feats: np.ndarray, grid: BEVGrid) -> np.ndar
     return out
 
 
-def proc_status_kib(field: str) -> int:
-    """A memory field of /proc/self/status (Linux), in KiB."""
-    for line in open("/proc/self/status"):
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    raise RuntimeError(f"/proc/self/status has no {field}")
-
-
 def peak_memory_child(args) -> None:
     """In a fresh process: peak memory of one forward (``mode=infer``) or training step (``mode=train``)."""
-    torch.set_num_threads(args.threads)
-    w, h = (int(v) for v in args.size.split("x"))
+    w, h = args.size
     model = CameraToBEV().to(args.device)
-    b = batch(args.batch, w, h, args.device)
-    # Resident now (model and batch built), against the peak after: what the step itself adds. VmHWM, not
-    # ru_maxrss: the latter keeps the forking parent's peak across exec.
-    before = proc_status_kib("VmRSS")
-    if args.device == "cuda":
-        torch.cuda.reset_peak_memory_stats()
+    b = _common.camera_batch(args.batch, w, h, args.device)
+    # Resident now (model and batch built), against the peak after: what the step itself adds.
+    mark = _common.memory_mark(args.device)
     if args.mode == "infer":
         model.eval()
         with torch.no_grad():
             model(b["image"], *b["cams"])
     else:
         model(b["image"], *b["cams"]).mean().backward()
-    if args.device == "cuda":
-        peak = torch.cuda.max_memory_allocated() / 2**20
-    else:
-        peak = (proc_status_kib("VmHWM") - before) / 1024
-    print(json.dumps({"peak_mib": peak}))
-
-
-def cost_arguments(doc: str) -> argparse.ArgumentParser:
-    """The options every cost benchmark takes (and ``--mode`` for its fresh-process memory probe)."""
-    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--batch", type=int, default=4, help="images per batch")
-    ap.add_argument("--size", default="704x256")
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--mode", help=argparse.SUPPRESS)
-    return ap
+    _common.report_peak_memory(args.device, mark)
 
 
 # (5): name → (CameraToBEV keyword arguments, channels-last); the first row is the baseline of the ratios.
@@ -130,8 +63,8 @@ RECIPES = {
 def recipes(args) -> None:
     """(5): the training step (forward, BCE, backward, Adam) of each recipe, interleaved so that drift in the
     machine's speed spreads over all rows."""
-    w, h = (int(v) for v in args.size.split("x"))
-    b = batch(args.batch, w, h, args.device)
+    w, h = args.size
+    b = _common.camera_batch(args.batch, w, h, args.device)
     steps = {}
     for name, (kwargs, channels_last) in RECIPES.items():
         torch.manual_seed(0)
@@ -150,42 +83,40 @@ def recipes(args) -> None:
         steps[name] = step
     times = {name: [] for name in steps}
     for fn in steps.values():
-        timed(fn, args.device, reps=1)
+        _common.timed(fn, args.device, warmup=1, repeats=1)
     for _ in range(3):
         for name, fn in steps.items():
-            times[name].append(timed(fn, args.device, reps=2))
+            times[name].append(_common.timed(fn, args.device, warmup=1, repeats=2))
     base = float(np.median(times[next(iter(times))]))
-    print(f"\n{'training step at ' + args.size + ', batch ' + str(args.batch):<50}{'ms':>8}{'ratio':>8}")
+    print(f"\n{f'training step at {w}x{h}, batch {args.batch}':<50}{'ms':>8}{'ratio':>8}")
     for name, t in times.items():
         print(f"{name:<50}{1e3 * float(np.median(t)):>8.0f}{float(np.median(t)) / base:>8.2f}")
 
 
 def main() -> None:
-    ap = cost_arguments(__doc__)
+    ap = _common.argument_parser(__doc__, "batch", "size", "device", "threads", "mode")
     ap.add_argument("--recipes", action="store_true", help="only (5), the speed options of a short recipe")
-    args = ap.parse_args()
+    args = _common.apply_common_arguments(ap.parse_args())
     if args.mode:
         return peak_memory_child(args)
-    torch.set_num_threads(args.threads)
     if args.recipes:
         return recipes(args)
-    import timm
 
-    w, h = (int(v) for v in args.size.split("x"))
+    w, h = args.size
     dev, B = args.device, args.batch
     model = CameraToBEV().to(dev).eval()
-    plain = timm.create_model("efficientnet_b0", pretrained=False).to(dev).eval()
-    b = batch(B, w, h, dev)
+    plain = _common.timm_efficientnet_b0(dev)
+    b = _common.camera_batch(B, w, h, dev)
     x_float = model.trunk.normalize(b["image"])
-    print(f"CameraToBEV vs timm efficientnet_b0 at {w}x{h}, batch {B}, {dev}"
-          + (f", {args.threads} threads" if dev == "cpu" else f", {torch.cuda.get_device_name()}"))
+    where = _common.device_summary(dev, args.threads)
+    print(f"CameraToBEV vs timm efficientnet_b0 at {w}x{h}, batch {B}, {dev}, {where}")
     with torch.no_grad():
-        t_ours = timed(lambda: model(b["image"], *b["cams"]), dev)
-        t_timm = timed(lambda: plain.forward_features(x_float), dev)
+        t_ours = _common.timed(lambda: model(b["image"], *b["cams"]), dev)
+        t_timm = _common.timed(lambda: plain.forward_features(x_float), dev)
     model.train()
     plain.train()
-    t_ours_tr = timed(lambda: model(b["image"], *b["cams"]).mean().backward(), dev, reps=3)
-    t_timm_tr = timed(lambda: plain.forward_features(x_float).mean().backward(), dev, reps=3)
+    t_ours_tr = _common.timed(lambda: model(b["image"], *b["cams"]).mean().backward(), dev, repeats=3)
+    t_timm_tr = _common.timed(lambda: plain.forward_features(x_float).mean().backward(), dev, repeats=3)
     model.eval()
     print(f"{'':<22}{'CameraToBEV ms':>16}{'timm ms':>12}{'ratio':>8}")
     print(f"{'forward (no grad)':<22}{1e3 * t_ours:>16.1f}{1e3 * t_timm:>12.1f}{t_ours / t_timm:>8.2f}")
@@ -219,18 +150,15 @@ def main() -> None:
         }
         print(f"\n{'part':<30}{'GMAC/img':>10}{'ms/batch':>10}")
         for name, fn in parts.items():
-            print(f"{name:<30}{macs(fn) / B / 1e9:>10.3f}{1e3 * timed(fn, dev, reps=3):>10.1f}")
+            print(f"{name:<30}{_common.macs(fn) / B / 1e9:>10.3f}{1e3 * _common.timed(fn, dev, repeats=3):>10.1f}")
     print(f"(frustum: {P.shape[1]:,} points per image; splat grid {model.splat_grid.shape}; the splat and the lift "
           f"are gathers and scatters, no multiply-adds)")
 
     # Peak memory, each in a fresh process.
     print(f"\n{'peak memory (MiB)':<22}{'forward':>10}{'train step':>12}")
-    peaks = []
-    for mode in ("infer", "train"):
-        out = subprocess.run([sys.executable, __file__, "--mode", mode, "--batch", str(B), "--size", args.size,
-                              "--device", dev, "--threads", str(args.threads)], capture_output=True, text=True)
-        ok = out.returncode == 0
-        peaks.append(json.loads(out.stdout.strip().splitlines()[-1])["peak_mib"] if ok else float("nan"))
+    peaks = [_common.fresh_process_peak_memory([__file__, "--mode", mode, "--batch", str(B), "--size", f"{w}x{h}",
+                                                "--device", dev, "--threads", str(args.threads)])
+             for mode in ("infer", "train")]
     print(f"{'CameraToBEV':<22}{peaks[0]:>10.0f}{peaks[1]:>12.0f}")
 
     # VoxelPooling against the per-point reference.
@@ -241,10 +169,8 @@ def main() -> None:
     feats_np = rng.normal(size=(n, C)).astype(np.float32)
     pool = VoxelPooling(grid)
     tp, tf = torch.from_numpy(pts_np)[None], torch.from_numpy(feats_np)[None]
-    t_fast = timed(lambda: pool(tp, tf), "cpu", reps=20)
-    t0 = time.perf_counter()
-    ref = naive_splat(pts_np, feats_np, grid)
-    t_naive = time.perf_counter() - t0
+    t_fast = _common.timed(lambda: pool(tp, tf), "cpu", repeats=20)
+    ref, t_naive = _common.timed_result(lambda: naive_splat(pts_np, feats_np, grid))
     diff = float(np.abs(pool(tp, tf)[0].numpy() - ref).max())
     print(f"\nVoxelPooling, {n:,} points × {C} channels into {grid.shape}: index_add_ {1e3 * t_fast:.2f} ms, per-point "
           f"reference {1e3 * t_naive:.0f} ms, ratio {t_naive / t_fast:.0f}×, max |diff| {diff:.1e}")

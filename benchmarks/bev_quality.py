@@ -11,22 +11,18 @@ say that Stage I learns, not how it does on real roads.
 """
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import time
 from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+import _common
+import lightning as L
+import numpy as np
+import torch
 
-import lightning as L  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from bev2pr.bev import BEVPretrainModule, DepthBins  # noqa: E402
-from bev2pr.data import BEVPretrainDataModule, IndexConfig, ResizeCrop  # noqa: E402
-from bev2pr.data.datasets import BEVPretrainDataset  # noqa: E402
-from bev2pr.geometry import CLASSES  # noqa: E402
+from bev2pr.bev import BEVPretrainModule, DepthBins
+from bev2pr.data import BEVPretrainDataModule, IndexConfig, ResizeCrop
+from bev2pr.data.datasets import BEVPretrainDataset
+from bev2pr.geometry import CLASSES
 
 
 def iou(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -50,13 +46,9 @@ def floor_iou(dm: BEVPretrainDataModule) -> np.ndarray:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataroot", default="data/synth")
-    ap.add_argument("--index", default="data/synth-index")
-    ap.add_argument("--cache", default="data/cache")
+    ap = _common.argument_parser(__doc__, "dataroot", "index", "cache")
     ap.add_argument("--minutes", type=float, default=20.0)
-    ap.add_argument("--size", default="352x128")
-    ap.add_argument("--batch", type=int, default=4)
+    _common.add_common_arguments(ap, "batch", size="352x128")
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--no-ground-prior", action="store_true")
     ap.add_argument("--context", type=int, default=64)
@@ -67,21 +59,17 @@ def main() -> None:
     ap.add_argument("--channels-last", action="store_true", help="run the convolutions in NHWC (faster on CPU)")
     ap.add_argument("--augment", type=json.loads, help="training image augmentation, ImageAugment fields as JSON, "
                     "e.g. '{\"scale\": [0.9, 1.1], \"flip\": 0.5, \"brightness\": 0.5}'")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--val-fraction", type=float, default=0.15,
-                    help="training scenes left out for validation (the same carve as Stage II)")
-    ap.add_argument("--threads", type=int, default=2)
+    _common.add_common_arguments(ap, "seed", "val_fraction", "threads")
     ap.add_argument("--save", help="write the trained module's checkpoint here")
     ap.add_argument("--resume", help="continue a checkpoint written by --save (same model options) until --minutes "
                                      "of training in all")
     ap.add_argument("--pictures", help="write pictures of a few test samples into this folder")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    args = _common.apply_common_arguments(ap.parse_args())
     if not (Path(args.dataroot) / "v1.0-trainval").is_dir():
         from bev2pr.synth import generate_world
 
         generate_world(args.dataroot)
-    w, h = (int(v) for v in args.size.split("x"))
+    w, h = args.size
     dm = BEVPretrainDataModule(args.dataroot, index_dir=args.index, index=IndexConfig(), transform=ResizeCrop((w, h)),
                                batch_size=args.batch, num_workers=args.workers, pin_memory=False,
                                cache_dir=args.cache, augment=args.augment, seed=args.seed,
@@ -94,9 +82,9 @@ def main() -> None:
                                frustum_upsample=args.upsample, channels_last=args.channels_last)
     trainer = L.Trainer(max_time={"minutes": args.minutes}, max_epochs=1000, logger=False, enable_checkpointing=False,
                         num_sanity_val_steps=0, check_val_every_n_epoch=1000, enable_model_summary=False)
-    t0 = time.perf_counter()
-    trainer.fit(module, datamodule=dm, ckpt_path=args.resume, weights_only=False)
-    minutes = (time.perf_counter() - t0) / 60
+    _, seconds = _common.timed_result(lambda: trainer.fit(module, datamodule=dm, ckpt_path=args.resume,
+                                                          weights_only=False))
+    minutes = seconds / 60
     seen = trainer.global_step * args.batch
     res = trainer.test(module, datamodule=dm, verbose=False)[0]
     model_iou = np.array([res[f"test/iou/{c}"] for c in CLASSES])

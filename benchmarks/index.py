@@ -8,12 +8,11 @@ blocks with numpy; both must give the identical set of pairs.
 """
 from __future__ import annotations
 
-import argparse
-import time
-
+import _common
 import numpy as np
 
-from bev2pr.data.index import angle_between, build_index_arrays, positive_pairs
+from bev2pr.data.index import build_index_arrays
+from bev2pr.protocol import angle_between, positive_pairs
 
 
 def synthetic_poses(n: int, seed: int):
@@ -54,24 +53,18 @@ def brute_force(xy, heading, scene, loc, dist=10.0, angle=30.0, block=2048):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--samples", type=int, default=34149)
-    ap.add_argument("--seed", type=int, default=0)
+    ap = _common.argument_parser(__doc__)
+    ap.add_argument("--samples", type=int, default=34149, help="poses (default: %(default)s)")
+    _common.add_common_arguments(ap, "seed")
     args = ap.parse_args()
     xy, heading, scene, loc = synthetic_poses(args.samples, args.seed)
-    t = time.perf_counter()
-    fast = positive_pairs(xy, heading, scene, loc)
-    t_fast = time.perf_counter() - t
-    t = time.perf_counter()
-    slow = brute_force(xy, heading, scene, loc)
-    t_slow = time.perf_counter() - t
+    fast, t_fast = _common.timed_result(lambda: positive_pairs(xy, heading, scene, loc))
+    slow, t_slow = _common.timed_result(lambda: brute_force(xy, heading, scene, loc))
     n_scenes = len(set(scene))
     cond = np.array(["day", "night", "day_rain", "night_rain"])[np.random.default_rng(1).integers(0, 4, n_scenes)]
     scene_cond = cond[np.array([int(s[-4:]) for s in scene])]
     cam = xy - 25.0 * np.stack([np.cos(heading), np.sin(heading)], 1)
-    t = time.perf_counter()
-    build_index_arrays(scene, loc, scene_cond, cam, heading)
-    t_full = time.perf_counter() - t
+    _, t_full = _common.timed_result(lambda: build_index_arrays(scene, loc, scene_cond, cam, heading))
     print(f"{args.samples} samples, {len(fast)} positive pairs")
     print(f"{'method':<28}{'seconds':>10}{'ratio':>9}")
     print(f"{'k-d tree (positive_pairs)':<28}{t_fast:>10.3f}{1.0:>9.1f}")

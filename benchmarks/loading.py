@@ -8,11 +8,10 @@ DataLoader over the evaluation dataset; the cache stores the 704×256 result as 
 """
 from __future__ import annotations
 
-import argparse
 import tempfile
-import time
 from pathlib import Path
 
+import _common
 import numpy as np
 from torch.utils.data import DataLoader
 
@@ -23,14 +22,12 @@ from bev2pr.data.transforms import ResizeCrop
 
 def rate(ds, workers: int, batch: int = 16) -> float:
     loader = DataLoader(ds, batch_size=batch, num_workers=workers, pin_memory=False)
-    t = time.perf_counter()
-    n = sum(len(b["id"]) for b in loader)
-    return n / (time.perf_counter() - t)
+    n, seconds = _common.timed_result(lambda: sum(len(b["id"]) for b in loader))
+    return n / seconds
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataroot")
+    ap = _common.argument_parser(__doc__, dataroot=None)  # none: a small synthetic world, generated first
     ap.add_argument("--version", default="v1.0-trainval")
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     ap.add_argument("--limit", type=int, default=200)

@@ -19,15 +19,14 @@ says it fits ``--hnsw-budget-s``; otherwise the table says so. faiss runs ``--th
 """
 from __future__ import annotations
 
-import argparse
 import gc
 import math
 import resource
 import shutil
 import tempfile
-import time
 from pathlib import Path
 
+import _common
 import faiss
 import numpy as np
 from tqdm.auto import tqdm
@@ -95,16 +94,15 @@ def latency(db: PlaceDatabase, queries: np.ndarray, batch: int, count: int, repe
     db.search(queries[:batch], 10, **kw)  # warm: first touch of the memory maps
     if batch == 1:
         for i in tqdm(range(count), desc=desc, unit="query", leave=False):
-            t = time.perf_counter()
-            db.search(queries[i:i + 1], 10, **kw)
-            times.append(1000 * (time.perf_counter() - t))
+            times.append(1000 * _common.timed(lambda i=i: db.search(queries[i:i + 1], 10, **kw), warmup=0, repeats=1))
         return np.array(times), None
     for _ in tqdm(range(repeats), desc=desc, unit="pass", leave=False):
         found = []
         for start in range(0, len(queries), batch):
-            t = time.perf_counter()
-            found.append(db.search(queries[start:start + batch], 10, **kw).ids)
-            times.append(1000 * (time.perf_counter() - t))
+            ids, seconds = _common.timed_result(
+                lambda start=start: db.search(queries[start:start + batch], 10, **kw).ids)
+            found.append(ids)
+            times.append(1000 * seconds)
     return np.array(times), np.concatenate(found)
 
 
@@ -112,10 +110,12 @@ def estimate_hnsw(x: np.ndarray, m: int, probe: int) -> tuple[float, float]:
     """Seconds to build HNSW on ``probe`` rows, and the estimate for all rows (insertion cost grows with log n)."""
     probe = min(probe, len(x))
     index = faiss.IndexHNSWFlat(x.shape[1], m)
-    t = time.perf_counter()
-    for start in tqdm(range(0, probe, 10_000), desc=f"hnsw{m}: partial build to estimate", unit="chunk"):
-        index.add(np.ascontiguousarray(x[start:min(probe, start + 10_000)]))
-    spent = time.perf_counter() - t
+
+    def partial_build() -> None:
+        for start in tqdm(range(0, probe, 10_000), desc=f"hnsw{m}: partial build to estimate", unit="chunk"):
+            index.add(np.ascontiguousarray(x[start:min(probe, start + 10_000)]))
+
+    spent = _common.timed(partial_build, warmup=0, repeats=1)
     return spent, spent * (len(x) / probe) * math.log(len(x)) / math.log(max(probe, 2))
 
 
@@ -125,14 +125,15 @@ def run(spec: str, settings: list[dict], x, tokens, queries, exact, place_of_row
     db_dir = folder / spec.replace(",", "_")
     gc.collect()
     first = settings[0]
-    t = time.perf_counter()
-    db = PlaceDatabase.create(db_dir, args.dim, spec, train_size=args.train_size, **first)
-    db.add(x, tokens, progress=True)
-    db.build_index(progress=True)
-    build = time.perf_counter() - t
-    t = time.perf_counter()
-    db.save(progress=True)
-    save = time.perf_counter() - t
+
+    def create() -> PlaceDatabase:
+        db = PlaceDatabase.create(db_dir, args.dim, spec, train_size=args.train_size, **first)
+        db.add(x, tokens, progress=True)
+        db.build_index(progress=True)
+        return db
+
+    db, build = _common.timed_result(create)
+    save = _common.timed(lambda db=db: db.save(progress=True), warmup=0, repeats=1)
     disk = sum(p.stat().st_size for p in db_dir.iterdir()) / 1e9
     del db
     gc.collect()
@@ -156,9 +157,9 @@ def run(spec: str, settings: list[dict], x, tokens, queries, exact, place_of_row
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _common.argument_parser(__doc__)
     ap.add_argument("--n", type=int, default=1_000_000, help="database descriptors")
-    ap.add_argument("--dim", type=int, default=640)
+    _common.add_common_arguments(ap, "dim")
     ap.add_argument("--queries", type=int, default=1000)
     ap.add_argument("--place-spread", type=float, default=0.3, help="std of a place around its area's centre")
     ap.add_argument("--view-noise", type=float, default=0.9, help="std of a view around its place")
@@ -178,20 +179,14 @@ def main() -> None:
     ap.add_argument("--batch-repeats", type=int, default=5, help="passes over the queries at batch 256 (flat: 1)")
     ap.add_argument("--methods", nargs="+", default=["flat", "ivf-flat", "ivf-pq", "hnsw"],
                     choices=["flat", "ivf-flat", "ivf-pq", "hnsw"])
-    ap.add_argument("--threads", type=int, default=2, help="faiss threads")
-    ap.add_argument("--seed", type=int, default=0)
+    _common.add_common_arguments(ap, "threads", "seed")  # --threads: faiss's (this script never loads torch)
     ap.add_argument("--tmp", help="folder for the temporary data (default: the system's temporary folder)")
-    args = ap.parse_args()
-    faiss.omp_set_num_threads(args.threads)
+    args = _common.apply_common_arguments(ap.parse_args(), threads_for=("faiss",))
     folder = Path(tempfile.mkdtemp(prefix="bev2pr-place-db-", dir=args.tmp))
     rows, notes = [], []
     try:
-        t0 = time.perf_counter()
-        x, place_of_row, queries, query_place = generate(args, folder)
-        gen = time.perf_counter() - t0
-        t = time.perf_counter()
-        _, exact = faiss.knn(queries, x, 10)  # the ground truth of NN@k: exact search
-        t_exact = time.perf_counter() - t
+        (x, place_of_row, queries, query_place), gen = _common.timed_result(lambda: generate(args, folder))
+        (_, exact), t_exact = _common.timed_result(lambda: faiss.knn(queries, x, 10))  # NN@k's truth: exact search
         tokens = np.char.add(b"p", np.char.zfill(np.arange(args.n).astype("S"), 7))
         specs = {"flat": ("flat", [{}]),
                  "ivf-flat": (f"ivf{args.nlist},flat", [{"nprobe": n} for n in args.nprobe]),

@@ -7,9 +7,7 @@ every row; both must give the same recalls.
 """
 from __future__ import annotations
 
-import argparse
-import time
-
+import _common
 import numpy as np
 import torch
 
@@ -31,9 +29,9 @@ def brute_force(desc, gt: RetrievalGroundTruth, ks=(1, 5, 10)):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--samples", type=int, default=7265)
-    ap.add_argument("--dim", type=int, default=640)
+    ap = _common.argument_parser(__doc__)
+    ap.add_argument("--samples", type=int, default=7265, help="descriptors (default: %(default)s)")
+    _common.add_common_arguments(ap, "dim")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     n = args.samples
@@ -49,12 +47,8 @@ def main() -> None:
     gt = RetrievalGroundTruth(scene, np.zeros(n, int), difficulty, pos)
     metric = RecallAtK(gt)
     metric.update(torch.from_numpy(desc), torch.arange(n))
-    t = time.perf_counter()
-    out = metric.compute()
-    t_fast = time.perf_counter() - t
-    t = time.perf_counter()
-    ref = brute_force(desc, gt)
-    t_slow = time.perf_counter() - t
+    out, t_fast = _common.timed_result(metric.compute)
+    ref, t_slow = _common.timed_result(lambda: brute_force(desc, gt))
     print(f"{n} x {args.dim}-d descriptors, {int(out['queries'])} queries, torch threads {torch.get_num_threads()}")
     print(f"{'method':<24}{'seconds':>9}{'ratio':>8}{'R@1':>8}{'R@5':>8}{'R@10':>8}")
     print(f"{'RecallAtK (faiss)':<24}{t_fast:>9.3f}{1.0:>8.1f}" + "".join(f"{out[f'recall@{k}']:>8.2f}"

@@ -7,9 +7,7 @@ Also prints the time to build the town and its ground raster, paid once per worl
 """
 from __future__ import annotations
 
-import argparse
-import time
-
+import _common
 import numpy as np
 
 from bev2pr.protocol import CONDITIONS
@@ -19,14 +17,16 @@ from bev2pr.synth.nuscenes_format import CAM_MOUNT, camera_mount_rotation
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=8)
-    ap.add_argument("--seed", type=int, default=0)
+    ap = _common.argument_parser(__doc__)
+    ap.add_argument("--frames", type=int, default=8, help="poses per size and condition (default: %(default)s)")
+    _common.add_common_arguments(ap, "seed")
     args = ap.parse_args()
-    t0 = time.perf_counter()
-    town = build_town(args.seed)
-    renderer = Renderer(town)
-    setup = time.perf_counter() - t0
+
+    def town_and_renderer():
+        town = build_town(args.seed)
+        return town, Renderer(town)
+
+    (town, renderer), setup = _common.timed_result(town_and_renderer)
     plans = plan_scenes(town, 24, args.seed)
     poses = [(p.positions[f], p.headings[f]) for p in plans[: args.frames] for f in (0,)]
     mount = camera_mount_rotation(1.2)
@@ -38,10 +38,12 @@ def main() -> None:
         for cond in CONDITIONS:
             cams = [camera_for(xy, h, mount, CAM_MOUNT, K, size) for xy, h in poses]
             renderer.render(cams[0], cond, heading=poses[0][1])  # warm-up (ray cache)
-            t = time.perf_counter()
-            for cam, (_, h) in zip(cams, poses):
-                renderer.render(cam, cond, seed=1, heading=h)
-            rates.append(len(cams) / (time.perf_counter() - t))
+
+            def render_all(cams=cams, cond=cond):
+                for cam, (_, h) in zip(cams, poses):
+                    renderer.render(cam, cond, seed=1, heading=h)
+
+            rates.append(len(cams) / _common.timed(render_all, warmup=0, repeats=1))
         print(f"{size[0]}x{size[1]:<6}" + "".join(f"{r:>12.2f}" for r in rates) + f"{np.mean(rates):>12.2f}")
 
 

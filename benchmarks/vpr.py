@@ -16,22 +16,14 @@ cached features (``--train-rows`` samples, ``--queries`` tuples; default: the sy
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
-import sys
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+import _common
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(__file__))
-from bev import batch, cost_arguments, macs, proc_status_kib, timed  # noqa: E402
-
-from bev2pr.aggregators import PAPER_640, create_aggregator  # noqa: E402
-from bev2pr.bev import CameraToBEV  # noqa: E402
-from bev2pr.vpr import BEV2PRNet, HardNegativeSampler, MultiHeadTripletLoss, TupleMiner, tuple_labels  # noqa: E402
+from bev2pr.aggregators import PAPER_640, create_aggregator
+from bev2pr.bev import CameraToBEV
+from bev2pr.vpr import BEV2PRNet, HardNegativeSampler, MultiHeadTripletLoss, TupleMiner, tuple_labels
 
 TUPLE = 8  # query, positive, six negatives
 
@@ -57,51 +49,44 @@ def train_step(net: BEV2PRNet, b: dict, n_tuples: int, frozen: dict | None, opt)
 
 
 def peak_memory_child(args) -> None:
-    torch.set_num_threads(args.threads)
-    w, h = (int(v) for v in args.size.split("x"))
+    """In a fresh process: peak memory of one extraction (``mode=infer``) or training step (``mode=train``)."""
+    w, h = args.size
     net = networks(args.device)[args.net]
     n = args.tuples * TUPLE if args.mode == "train" else args.batch
-    b = batch(n, w, h, args.device)
+    b = _common.camera_batch(n, w, h, args.device)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-5)
-    before = proc_status_kib("VmRSS")
-    if args.device == "cuda":
-        torch.cuda.reset_peak_memory_stats()
+    mark = _common.memory_mark(args.device)
     if args.mode == "infer":
         with torch.no_grad():
             net.embed(b["image"], *b["cams"])
     else:
         train_step(net, b, args.tuples, None, opt)
-    peak = (torch.cuda.max_memory_allocated() / 2**20 if args.device == "cuda"
-            else (proc_status_kib("VmHWM") - before) / 1024)
-    print(json.dumps({"peak_mib": peak}))
+    _common.report_peak_memory(args.device, mark)
 
 
 def main() -> None:
-    ap = cost_arguments(__doc__)
+    ap = _common.argument_parser(__doc__, "batch", "size", "device", "threads", "mode")
     ap.add_argument("--tuples", type=int, default=2, help="tuples (of 8 images) per training batch")
     ap.add_argument("--train-rows", type=int, default=480, help="training samples that mining re-describes")
     ap.add_argument("--queries", type=int, default=337, help="training tuples of an epoch (one per query)")
     ap.add_argument("--pool", type=int, default=1000, help="negative_mining.pool")
     ap.add_argument("--net", help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    args = _common.apply_common_arguments(ap.parse_args())
     if args.mode:
         return peak_memory_child(args)
-    torch.set_num_threads(args.threads)
-    import timm
 
-    w, h = (int(v) for v in args.size.split("x"))
+    w, h = args.size
     dev, B = args.device, args.batch
     nets = networks(dev)
     two, one = nets["two-stream"], nets["single-stream"]
-    plain = timm.create_model("efficientnet_b0", pretrained=False).to(dev).eval()
-    b = batch(B, w, h, dev)
+    plain = _common.timm_efficientnet_b0(dev)
+    b = _common.camera_batch(B, w, h, dev)
     x_float = two.stage1.trunk.normalize(b["image"])
-    where = f"{args.threads} threads" if dev == "cpu" else torch.cuda.get_device_name()
-    print(f"BEV2PRNet (Conv-AP, 640-d) at {w}x{h}, batch {B}, {dev}, {where}")
+    print(f"BEV2PRNet (Conv-AP, 640-d) at {w}x{h}, batch {B}, {dev}, {_common.device_summary(dev, args.threads)}")
     with torch.no_grad():
-        t_two = timed(lambda: two.embed(b["image"], *b["cams"]), dev)
-        t_one = timed(lambda: one.embed(b["image"], *b["cams"]), dev)
-        t_timm = timed(lambda: plain.forward_features(x_float), dev)
+        t_two = _common.timed(lambda: two.embed(b["image"], *b["cams"]), dev)
+        t_one = _common.timed(lambda: one.embed(b["image"], *b["cams"]), dev)
+        t_timm = _common.timed(lambda: plain.forward_features(x_float), dev)
     print(f"{'descriptor extraction':<34}{'ms/batch':>10}{'÷ single':>10}{'÷ timm':>8}")
     for name, t in (("two-stream (BEV²PR)", t_two), ("single-stream", t_one), ("timm forward_features", t_timm)):
         print(f"{name:<34}{1e3 * t:>10.1f}{t / t_one:>10.2f}{t / t_timm:>8.2f}")
@@ -128,28 +113,26 @@ def main() -> None:
         print(f"\n{'part':<34}{'GMAC/img':>10}{'ms/batch':>10}{'out KiB/img':>13}")
         for name, (fn, out) in parts.items():
             size = f"{out[0].numel() * 4 / 1024:>13.1f}" if out is not None else f"{'':>13}"
-            print(f"{name:<34}{macs(fn) / B / 1e9:>10.3f}{1e3 * timed(fn, dev, reps=3):>10.1f}{size}")
+            gmac, ms = _common.macs(fn) / B / 1e9, 1e3 * _common.timed(fn, dev, repeats=3)
+            print(f"{name:<34}{gmac:>10.3f}{ms:>10.1f}{size}")
         for name, net in nets.items():
-            print(f"{'whole ' + name:<34}{macs(lambda net=net: net.embed(b['image'], *b['cams'])) / B / 1e9:>10.3f}")
-        print(f"{'timm forward_features':<34}{macs(lambda: plain.forward_features(x_float)) / B / 1e9:>10.3f}")
+            gmac = _common.macs(lambda net=net: net.embed(b["image"], *b["cams"])) / B / 1e9
+            print(f"{'whole ' + name:<34}{gmac:>10.3f}")
+        print(f"{'timm forward_features':<34}{_common.macs(lambda: plain.forward_features(x_float)) / B / 1e9:>10.3f}")
         print(f"(the feature cache holds block 11 and the tap: {(f11[0].numel() + bev[0].numel()) * 2 / 1024:.0f} KiB "
               f"per image in float16)")
 
     # Peak memory, each in a fresh process.
     print(f"\n{'peak memory (MiB)':<34}{'extraction':>12}{'train step':>12}")
     for name in nets:
-        peaks = []
-        for mode in ("infer", "train"):
-            out = subprocess.run([sys.executable, __file__, "--mode", mode, "--net", name, "--batch", str(B),
-                                  "--tuples", str(args.tuples), "--size", args.size, "--device", dev,
-                                  "--threads", str(args.threads)], capture_output=True, text=True)
-            peaks.append(json.loads(out.stdout.strip().splitlines()[-1])["peak_mib"] if out.returncode == 0
-                         else float("nan"))
+        peaks = [_common.fresh_process_peak_memory([__file__, "--mode", mode, "--net", name, "--batch", str(B),
+                                            "--tuples", str(args.tuples), "--size", f"{w}x{h}", "--device", dev,
+                                            "--threads", str(args.threads)]) for mode in ("infer", "train")]
         print(f"{name:<34}{peaks[0]:>12.0f}{peaks[1]:>12.0f}")
 
     # Training step: from images and from cached frozen features.
     n = args.tuples * TUPLE
-    bt = batch(n, w, h, dev)
+    bt = _common.camera_batch(n, w, h, dev)
     times = {}
     for cached in (False, True):
         for name, net in nets.items():
@@ -157,7 +140,7 @@ def main() -> None:
             with torch.no_grad():
                 fro = {k: v.float() for k, v in net.frozen(bt["image"], *bt["cams"]).items()} if cached else None
             step = lambda net=net, fro=fro, opt=opt: train_step(net, bt, args.tuples, fro, opt)  # noqa: E731
-            times[name, cached] = timed(step, dev, reps=2)
+            times[name, cached] = _common.timed(step, dev, repeats=2)
     print(f"\n{f'training step, {args.tuples} tuples × {TUPLE} images':<40}{'ms':>10}{'÷ single from images':>22}")
     for (name, cached), t in times.items():
         label = f"{name}, {'cached features' if cached else 'images'}"
@@ -170,11 +153,12 @@ def main() -> None:
         with torch.no_grad():
             fro = {k: v.float()[:B] for k, v in net.frozen(bt["image"], *bt["cams"]).items()}
             net.eval()
-            describe_s = timed(lambda net=net, fro=fro: net.from_frozen(fro), dev, reps=3) * args.train_rows / B
+            describe_s = (_common.timed(lambda net=net, fro=fro: net.from_frozen(fro), dev, repeats=3)
+                          * args.train_rows / B)
         desc = torch.randn(args.train_rows + args.pool, net.descriptor_dim).numpy()
         sampler, cand = HardNegativeSampler(desc, args.pool), torch.arange(1, len(desc)).numpy()
         rng = np.random.default_rng(0)
-        rank_s = timed(lambda s=sampler, c=cand, r=rng: s(0, c, 6, r), "cpu", reps=20) * args.queries
+        rank_s = _common.timed(lambda s=sampler, c=cand, r=rng: s(0, c, 6, r), "cpu", repeats=20) * args.queries
         print(f"{name + ', describe + rank':<40}{describe_s + rank_s:>10.2f}{(describe_s + rank_s) / epoch_s:>20.2f}")
 
     x = torch.rand(32, 320, 8, 22, device=dev, requires_grad=True)
@@ -190,7 +174,7 @@ def main() -> None:
            "GeM with pow(tensor p)": pow_gem}
     t_spoc = None
     for name, fn in fns.items():
-        t = timed(lambda fn=fn: fn().sum().backward(), dev, reps=10)
+        t = _common.timed(lambda fn=fn: fn().sum().backward(), dev, repeats=10)
         t_spoc = t if t_spoc is None else t_spoc
         print(f"{name:<34}{1e3 * t:>12.2f}{t / t_spoc:>8.1f}")
 

@@ -25,23 +25,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
-import time
 from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+import _common
+import cv2
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 
-import cv2  # noqa: E402
-import lightning as L  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from lightning.pytorch.callbacks import ModelCheckpoint  # noqa: E402
-
-from bev2pr.aggregators import PAPER_640  # noqa: E402
-from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule  # noqa: E402
-from bev2pr.eval import RecallAtK, RetrievalGroundTruth  # noqa: E402
-from bev2pr.vpr import BEV2PRModule  # noqa: E402
+from bev2pr.aggregators import PAPER_640
+from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule
+from bev2pr.eval import RecallAtK, RetrievalGroundTruth
+from bev2pr.vpr import BEV2PRModule
 
 COLUMNS = [("recall@1", "R@1"), ("recall@5", "R@5"), ("recall@10", "R@10"), ("easy/recall@1", "E@1"),
            ("semi_hard/recall@1", "SH@1"), ("hard/recall@1", "H@1"), ("hard/recall@5", "H@5")]
@@ -84,7 +81,7 @@ def bev_rasters(bdm: BEVPretrainDataModule, rows: np.ndarray) -> np.ndarray:
 def predicted_bev(stage1_path: str, bdm: BEVPretrainDataModule, rows: np.ndarray) -> np.ndarray:
     """Stage I's predicted BEV probabilities, pooled like the ground truth, L2: the signal the frozen
     structural stream starts from, before any Stage II training."""
-    from bev2pr.vpr.module import load_stage1
+    from bev2pr.vpr.checkpoint import load_stage1
 
     model, _ = load_stage1(stage1_path)
     model.eval()
@@ -154,9 +151,7 @@ def train_and_test(args, variant: str, seed: int, workdir: Path,
     history = ValidationHistory()
     trainer = L.Trainer(max_epochs=args.epochs, logger=False, callbacks=[ckpt, history], enable_progress_bar=False,
                         enable_model_summary=False, num_sanity_val_steps=0, log_every_n_steps=10)
-    t0 = time.perf_counter()
-    trainer.fit(module, datamodule=dm)
-    train_s = time.perf_counter() - t0
+    _, train_s = _common.timed_result(lambda: trainer.fit(module, datamodule=dm))
     print(f"[seed {seed}] {variant}: {history.line()}", flush=True)
     out = trainer.test(module, datamodule=dm, ckpt_path=ckpt.best_model_path, verbose=False, weights_only=False)[0]
     res = {k.removeprefix("test/"): float(v) for k, v in out.items()}
@@ -201,15 +196,11 @@ def mean_std_row(name: str, runs: list[dict[str, float]], prefix: str = "") -> s
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _common.argument_parser(__doc__)
     ap.add_argument("--stage1", required=True, help="Stage I checkpoint (bev2pr bev fit on the same town)")
-    ap.add_argument("--dataroot", default="data/synth")
-    ap.add_argument("--index", default="data/synth-index")
-    ap.add_argument("--cache", default="data/cache")
-    ap.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(352, 128))
+    _common.add_common_arguments(ap, "dataroot", "index", "cache", size="352x128")
     ap.add_argument("--epochs", type=int, default=3, help="epochs of each run: the same work on any machine")
-    ap.add_argument("--val-fraction", type=float, default=0.15,
-                    help="training scenes carved off for epoch selection (Stage I must have left the same out)")
+    _common.add_common_arguments(ap, "val_fraction")
     ap.add_argument("--monitor", default="val/balanced/recall@1", help="the validation score that selects the epoch")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=["t4-2", "t4-4"],
@@ -221,7 +212,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--new-lr", type=float, default=1e-3, help="learning rate of the randomly initialised parts")
     ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
-    ap.add_argument("--threads", type=int, default=2)
+    _common.add_common_arguments(ap, "threads")
     ap.add_argument("--visual-head", action=argparse.BooleanOptionalAction, default=True,
                     help="the visual stream ends at conv_head (paper §IV-B; --no-visual-head: block 16)")
     ap.add_argument("--bev-tap", default="bottleneck", choices=["bottleneck", "splat", "decoder", "map"],
@@ -248,8 +239,7 @@ def main() -> None:
     ap.add_argument("--no-references", action="store_true", help="skip the floor, ceiling and untrained pooling")
     ap.add_argument("--save-descriptors", help="folder for each BEV run's test descriptors (visual, structural)")
     ap.add_argument("--json", help="write every run's numbers here")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    args = _common.apply_common_arguments(ap.parse_args())
     if not Path(args.stage1).is_file():
         raise SystemExit(f"--stage1 {args.stage1} does not exist: train Stage I first "
                          "(bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml)")

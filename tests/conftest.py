@@ -1,3 +1,15 @@
+"""Shared fixtures of the suite; constants and helpers are in ``tests/helpers.py`` (``from helpers import ...``).
+
+The layout: ``tests/<room>/`` holds the tests of ``src/bev2pr/<room>/`` (aggregators, bev, vpr, data, eval, synth,
+place, app, utils); the project-wide checks (layout, docstrings, packaging, README, notebooks) sit in ``tests/``
+itself. Test file names are unique across the folders (there are no ``__init__.py`` files).
+
+Bad input, the contract: every class of it gets one clear error and leaves the user's files as they were. Each
+case goes through the real CLI or the public API and asserts on the message and on what is left on disk. The
+cases live next to their area, in ``tests/<room>/test_bad_input_<room>.py`` (``tests/app/test_bad_input_cli.py``
+for the command-line flags, ``tests/utils/test_bad_input_io.py`` for output folders and interruptions); every
+new command adds its cases to the file of its area, and a new area starts its own.
+"""
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -11,10 +23,9 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 from bev2pr.synth import WorldConfig, generate_world  # noqa: E402
+from helpers import SIZE, TINY, TINY_MODEL  # noqa: E402
 
 torch.set_num_threads(min(2, torch.get_num_threads()))
-
-TINY = WorldConfig(scenes=8, seed=3, image_size=(480, 270), frames_per_scene=6)
 
 
 @pytest.fixture(scope="session")
@@ -52,3 +63,29 @@ def fake_plugins(tmp_path, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         aggs.load_plugins(reload=True)
+
+
+@pytest.fixture(scope="module")
+def vpr_data(tiny_root, tmp_path_factory):
+    """The tiny world's VPRDataModule, set up for fit (no validation scenes); one per test module."""
+    from bev2pr.data import ResizeCrop, VPRDataModule
+
+    dm = VPRDataModule(str(tiny_root), index_dir=str(tmp_path_factory.mktemp("vpr") / "index"),
+                       transform=ResizeCrop(SIZE), batch_size=2, n_negatives=3, num_workers=0, pin_memory=False,
+                       val_fraction=0.0)
+    dm.setup("fit")
+    return dm
+
+
+@pytest.fixture(scope="module")
+def stage1_ckpt(vpr_data, tmp_path_factory):
+    """A (randomly initialised) tiny Stage I checkpoint in Lightning's format."""
+    from bev2pr.bev import BEVPretrainModule
+    from bev2pr.data import RasterConfig
+
+    torch.manual_seed(0)
+    module = BEVPretrainModule(RasterConfig().grid(vpr_data.index.config.ahead_m), **TINY_MODEL, pictures=0)
+    path = tmp_path_factory.mktemp("stage1") / "stage1.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": {"val_fraction": 0.0}}, path)
+    return path

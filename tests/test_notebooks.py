@@ -20,8 +20,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError  # noqa: E402
 
-from conftest import TINY  # noqa: E402
-from test_vpr import _cli_args, vpr_data  # noqa: E402, F401 - the fixture used by trained_runs
+from helpers import TINY, _cli_args  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
@@ -107,10 +106,10 @@ def shared_index(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def trained_runs(tiny_root, vpr_data, tmp_path_factory) -> dict:  # noqa: F811 - the imported fixture
+def trained_runs(tiny_root, vpr_data, tmp_path_factory) -> dict:
     """What ``make demo`` leaves, on the tiny world through the same CLI: a Stage I run with its test-split maps
     and Conv-AP without / with BEV, each trained for a step and with its test-split descriptors."""
-    from bev2pr.cli import main as cli_main
+    from bev2pr.app.cli import main as cli_main
 
     work = tmp_path_factory.mktemp("nb-runs")
     cwd = os.getcwd()

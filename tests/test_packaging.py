@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from bev2pr.cli import main as cli_main
-from bev2pr.config_files import list_configs
+from bev2pr.app.cli import main as cli_main
+from bev2pr.app.config_files import list_configs
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE_CONFIGS = sorted(p.relative_to(ROOT / "src/bev2pr").as_posix()
@@ -51,7 +51,7 @@ def test_installed_wheel_lists_and_copies_configs_without_a_clone(dist, tmp_path
                           str(site), str(wheel)], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     env = {**os.environ, "PYTHONPATH": str(site)}
-    code = ("import bev2pr, sys; from bev2pr.cli import main; print(bev2pr.__file__);"
+    code = ("import bev2pr, sys; from bev2pr.app.cli import main; print(bev2pr.__file__);"
             "sys.exit(main(['configs', 'copy', 'synthetic/vpr_convap_bev', 'vpr/table3_gem', 'out']))")
     run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                          timeout=120)
@@ -98,7 +98,7 @@ def test_configs_copy_a_folder(tmp_path):
 def test_help_does_not_import_the_heavy_modules():
     """`bev2pr --help` and `bev2pr synth --help` answer without torch, Lightning, cv2 or scipy (the cost of
     each import is what made the help take seconds)."""
-    code = ("import sys, contextlib, io\nfrom bev2pr.cli import main\n"
+    code = ("import sys, contextlib, io\nfrom bev2pr.app.cli import main\n"
             "for argv in (['--help'], ['synth', '--help'], ['index', '--help'], ['configs', '--help']):\n"
             "    with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
             "        main(argv)\n"

@@ -6,7 +6,7 @@
 * ``bash`` lines: ``bev2pr synth`` runs on a tiny world (a few scenes and frames appended), ``bev2pr index`` and
   ``bev2pr configs`` run as written; the LightningCLI commands (``bev2pr bev|vpr …``) run with
   ``--print_config`` appended, which parses the config and every option (their training is what ``make demo``
-  and tests/test_vpr.py run); the lines ``make demo`` runs must appear in its recipe (``make -n demo``).
+  and tests/vpr/test_vpr.py run); the lines ``make demo`` runs must appear in its recipe (``make -n demo``).
 * The option table of "Configs and options" matches the CLI's own defaults.
 """
 import re
@@ -19,9 +19,9 @@ import pytest
 import torch
 import yaml
 
-from bev2pr.cli import main as cli_main
+from bev2pr.app.cli import main as cli_main
 from bev2pr.data import RasterConfig, build_index, read_front_camera
-from test_bev_model import TINY_MODEL
+from helpers import TINY_MODEL, write_tiny_stage2
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -51,7 +51,6 @@ def workdir(default_poses_root, tmp_path_factory):
                 "datamodule_hyper_parameters": {"val_fraction": 0.15}}, ckpt)
     # A tiny Stage II run where the README's export command reads it, and its export where its snippet does.
     from bev2pr.export import export_descriptor_model
-    from test_export import write_tiny_stage2
 
     stage2 = work / "runs" / "demo" / "vpr_convap_bev" / "version_0" / "checkpoints" / "last.ckpt"
     write_tiny_stage2(stage2, ckpt)

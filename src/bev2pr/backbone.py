@@ -25,6 +25,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from bev2pr.errors import Bev2prError
+
 MODEL_NAME = "efficientnet_b0"
 SPLIT_STAGE = 5  # blocks[0:5] = blocks 1–11 | blocks[5:] = blocks 12–16
 BOTTOM_CHANNELS, TOP_CHANNELS, HEAD_CHANNELS = 112, 320, 1280
@@ -32,7 +34,7 @@ BOTTOM_STRIDE, TOP_STRIDE = 16, 32
 HUB = ("huggingface.co", 443)
 
 
-class WeightsError(ValueError):
+class WeightsError(Bev2prError):
     """Backbone weights that cannot be had: the message says what was asked and what would work."""
 
 

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bev2pr.errors import Bev2prError
+
 IMAGE_AHEAD_M = 25.0
 
 #: BEV classes in channel order: 0 lane divider (``lane_divider`` + ``road_divider``), 1 pedestrian
@@ -37,14 +39,15 @@ def check_classes(classes) -> tuple[str, ...]:
     classes = tuple(classes)
     bad = [c for c in classes if c not in CLASSES]
     if bad or not classes or len(set(classes)) != len(classes):
-        raise ValueError(f"classes must be a non-empty subset of {', '.join(CLASSES)} without repeats, got "
-                         f"{list(classes)}")
+        raise Bev2prError(f"classes must be a non-empty subset of {', '.join(CLASSES)} without repeats, got "
+                          f"{list(classes)}")
     return tuple(c for c in CLASSES if c in classes)
 
 
 @dataclass(frozen=True)
 class BEVGrid:
-    """The BEV raster: ``x`` forward from ``x_min`` to ``x_max``, ``y`` left in ``[-y_half, y_half)`` (metres).
+    """The BEV raster: ``x`` forward in ``[x_min, x_max)``, ``y`` left in ``[-y_half, y_half)`` (metres), in
+    half-open cells ``[lo, hi)`` along both (:meth:`cell_index`).
 
     Args:
         x_max: far edge, m ahead of the camera's ground point (row 0).
@@ -62,9 +65,9 @@ class BEVGrid:
         for name in ("x_max", "x_min", "y_half", "resolution"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
-                raise ValueError(f"BEVGrid.{name} must be a finite number, got {v!r}")
+                raise Bev2prError(f"BEVGrid.{name} must be a finite number, got {v!r}")
         if not (self.resolution > 0 and self.y_half > 0 and self.x_max > self.x_min):
-            raise ValueError(f"BEVGrid needs resolution > 0, y_half > 0 and x_max > x_min; got {self}")
+            raise Bev2prError(f"BEVGrid needs resolution > 0, y_half > 0 and x_max > x_min; got {self}")
 
     @classmethod
     def ahead(cls, ahead_m: float = IMAGE_AHEAD_M, size_m: float = 50.0, resolution: float = 0.25) -> BEVGrid:
@@ -87,13 +90,48 @@ class BEVGrid:
                 int(round(2 * self.y_half / self.resolution)))
 
     def to_cells(self, xy: np.ndarray) -> np.ndarray:
-        """BEV-frame ``(N, 2)`` metres → continuous ``(row, col)`` (cell centres at half-integers + ½)."""
+        """BEV-frame ``(N, 2)`` metres → continuous ``(row, col)`` ``((x_max − x) / res, (y_half − y) / res)``:
+        cell centres at half-integers, cell ``r`` spans ``(r, r + 1]`` of it (``[lo, hi)`` in metres, which
+        run the other way), so ``floor`` of it is *not* the cell of a point on an edge: use :meth:`cell_index`."""
         xy = np.asarray(xy, dtype=np.float64)
         return np.stack([(self.x_max - xy[..., 0]) / self.resolution, (self.y_half - xy[..., 1]) / self.resolution],
                         axis=-1)
 
+    def cell_rows_cols(self, x, y, floor=np.floor):
+        """Row and column (integer-valued floats, not yet bounded) of BEV-frame ``x``, ``y`` metres: numpy arrays,
+        or torch tensors with ``floor=torch.floor`` (the splat's own lookup, :class:`bev2pr.bev.VoxelPooling`).
+
+        Cells are half-open ``[lo, hi)`` in metres: row ``r`` holds ``x_max − (r+1)·res ≤ x < x_max − r·res``,
+        column ``c`` holds ``y_half − (c+1)·res ≤ y < y_half − c·res``: ``r = ⌈(x_max − x)/res⌉ − 1``, computed
+        as ``x_max/res − 1 − ⌊x/res⌋`` (and ``c`` alike) so that no difference is rounded: for a grid whose
+        edges are multiples of a power-of-two resolution (0.25 m, 0.5 m, …) it is exact for every float32 or
+        float64 point; otherwise to the rounding of ``x/res``. Rows ``∉ [0, H)`` or columns ``∉ [0, W)`` are
+        outside the grid (``x < x_min``, ``x ≥ x_max``, ``y < −y_half``, ``y ≥ y_half``, NaN).
+        """
+        res = self.resolution
+        out = []
+        for coord, edge in ((x, self.x_max), (y, self.y_half)):
+            q = edge / res
+            n = round(q)
+            frac = q - n if abs(q - n) > 1e-9 else 0.0  # 0 for an edge on the lattice of cells through 0
+            out.append((n - 1) - floor(coord / res - frac) if frac else (n - 1) - floor(coord / res))
+        return out[0], out[1]
+
+    def cell_index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """BEV-frame ``(..., 2)`` metres → integer ``(..., 2)`` ``(row, col)`` and the mask of points inside.
+
+        Half-open cells ``[lo, hi)`` (:meth:`cell_rows_cols`): ``x = x_min`` and ``y = −y_half`` are inside,
+        ``x = x_max`` and ``y = y_half`` outside. Points outside (or NaN) get ``(-1, -1)``.
+        """
+        xy = np.asarray(xy, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            rc = np.stack(self.cell_rows_cols(xy[..., 0], xy[..., 1]), axis=-1)
+            h, w = self.shape
+            inside = (rc[..., 0] >= 0) & (rc[..., 0] < h) & (rc[..., 1] >= 0) & (rc[..., 1] < w)
+            return np.where(inside[..., None], rc, -1).astype(np.int64), inside
+
     def cell_centres(self) -> np.ndarray:
-        """``(H, W, 2)`` BEV-frame (x, y) of every cell centre."""
+        """``(H, W, 2)`` BEV-frame (x, y) of every cell centre (:meth:`cell_index` maps each back to its cell)."""
         h, w = self.shape
         r, c = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
         return np.stack([self.x_max - r * self.resolution, self.y_half - c * self.resolution], axis=-1)
@@ -149,3 +187,44 @@ def apply_post(post_rot, post_tran, uvd):
 def undo_post(post_rot, post_tran, uvd):
     """Transformed-image ``(u', v', d)`` → original-image ``(u, v, d)``: the inverse of :func:`apply_post`."""
     return (_inverse(post_rot) @ (uvd - post_tran)[..., None])[..., 0]
+
+
+# --- the camera input of the BEV stream ---------------------------------------------------------------------
+
+#: The four camera tensors a BEV model takes after the image, in its ``forward`` order.
+CAMERA_KEYS = ("intrinsics", "post_rot", "post_tran", "bev_from_camera")
+
+
+def rotation_matrices(q: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` rotation matrices of ``(N, 4)`` quaternions ``(w, x, y, z)`` (normalised first)."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=1)
+
+
+def quaternions(rotations: np.ndarray) -> np.ndarray:
+    """``(N, 4)`` unit quaternions ``(w, x, y, z)`` of ``(N, 3, 3)`` rotation matrices (the inverse of
+    :func:`rotation_matrices`, up to the sign of ``q``)."""
+    from pyquaternion import Quaternion  # numpy only
+
+    return np.array([Quaternion(matrix=R, rtol=1e-6, atol=1e-6).elements for R in np.asarray(rotations)],
+                    dtype=np.float64).reshape(-1, 4)
+
+
+def camera_tensors(intrinsics: np.ndarray, rotation: np.ndarray, translation: np.ndarray, post_rot: np.ndarray,
+                   post_tran: np.ndarray) -> dict:
+    """The camera input of one image, float32 torch tensors keyed by :data:`CAMERA_KEYS`: ``intrinsics``
+    ``(3, 3)`` (pixels of the original image), ``post_rot`` ``(3, 3)`` and ``post_tran`` ``(3,)`` (its resize and
+    crop; ``ResizeCrop.matrices`` gives them), ``bev_from_camera`` ``(4, 4)`` camera frame → BEV frame of the
+    camera's ``rotation`` ``(3, 3)`` and ``translation`` ``(3,)`` in a frame whose z = 0 is the ground. The one
+    builder of this input: the DataModules, KITTI, ``bev2pr place`` and ``bev2pr export`` call it."""
+    import torch  # the bottom of the house imports numpy only; torch is needed only here, when called
+
+    arrays = (np.asarray(intrinsics), np.asarray(post_rot), np.asarray(post_tran),
+              bev_from_camera(np.asarray(rotation, dtype=np.float64), np.asarray(translation, dtype=np.float64)))
+    return {k: torch.as_tensor(np.asarray(a, dtype=np.float32)) for k, a in zip(CAMERA_KEYS, arrays)}
+

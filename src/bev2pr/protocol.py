@@ -8,7 +8,10 @@ it imports numpy only.
 * Pair difficulty, paper Table 1: same light and weather → Easy; same light, other weather →
   Semi-Hard; other light → Hard. A query is Easy if any positive is Easy, else Semi-Hard if any is
   Semi-Hard, else Hard (:data:`DIFFICULTIES` in that precedence; ``none`` without positives).
-* Splits: ``train``, ``test`` (scene-disjoint) and ``bev_only`` (isolated scenes, Stage I only).
+* Splits: ``train``, ``test`` (scene-disjoint) and ``bev_only`` (isolated scenes, Stage I only); both stages
+  validate on :data:`DEFAULT_VAL_FRACTION` of the training scenes by default.
+* The same place: image positions closer than 10 m and views within 30° (:func:`same_place` for one pair,
+  :func:`positive_pairs` for all positives of a dataset, which also need different scenes of one location).
 """
 from __future__ import annotations
 
@@ -17,9 +20,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from bev2pr.errors import Bev2prError
+
 CONDITIONS = ("day", "night", "day_rain", "night_rain")
 DIFFICULTIES = ("easy", "semi_hard", "hard")
 SPLITS = ("train", "test", "bev_only")
+#: The share of the training scenes both stages validate on (``data.val_fraction``), carved from train.
+DEFAULT_VAL_FRACTION = 0.15
 #: The 13 tables of a nuScenes version folder, all of which nuscenes-devkit needs.
 NUSCENES_TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
                    "log", "scene", "sample", "sample_data", "sample_annotation", "map")
@@ -54,7 +61,7 @@ def pair_difficulty(query_condition: str, positive_condition: str) -> str:
     """Table 1: same light and weather → easy; same light, other weather → semi_hard; other light → hard."""
     for c in (query_condition, positive_condition):
         if c not in CONDITIONS:
-            raise ValueError(f"unknown condition {c!r}; valid: {', '.join(CONDITIONS)}")
+            raise Bev2prError(f"unknown condition {c!r}; valid: {', '.join(CONDITIONS)}")
     q_night, p_night = query_condition.startswith("night"), positive_condition.startswith("night")
     if q_night != p_night:
         return "hard"
@@ -90,3 +97,47 @@ def difficulties_from_pairs(n: int, cond: np.ndarray, pairs: np.ndarray) -> np.n
     has = best < 3
     out[has] = np.array(DIFFICULTIES)[best[has]]
     return out
+
+
+# --- the same place ---------------------------------------------------------------------------------------
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Absolute angle (radians, in [0, π]) between headings ``a`` and ``b``."""
+    return np.abs((np.asarray(a) - np.asarray(b) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def positive_pairs(xy: np.ndarray, heading: np.ndarray, scene: np.ndarray, location: np.ndarray,
+                   dist_m: float = 10.0, angle_deg: float = 30.0) -> np.ndarray:
+    """All unordered positive pairs ``(P, 2)`` with ``i < j``, found with a k-d tree (not O(n²)).
+
+    Args:
+        xy: ``(N, 2)`` image positions (global). heading: ``(N,)`` view directions ψ (radians).
+        scene, location: ``(N,)`` labels; pairs need different scenes and the same location.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    heading = np.asarray(heading, dtype=np.float64)
+    scene, location = np.asarray(scene), np.asarray(location)
+    if len(xy) < 2:
+        return np.zeros((0, 2), np.int64)
+    from scipy.spatial import cKDTree  # here, not at import: `bev2pr --help` reads IndexConfig
+
+    pairs = cKDTree(xy).query_pairs(r=dist_m, output_type="ndarray").astype(np.int64)
+    if len(pairs) == 0:
+        return np.zeros((0, 2), np.int64)
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = (np.linalg.norm(xy[i] - xy[j], axis=1) < dist_m)
+    keep &= angle_between(heading[i], heading[j]) < np.deg2rad(angle_deg)
+    keep &= (scene[i] != scene[j]) & (location[i] == location[j])
+    pairs = np.sort(pairs[keep], axis=1)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+def same_place(xy_a: Sequence[float], xy_b: Sequence[float], heading_a: float | None = None,
+               heading_b: float | None = None, dist_m: float = 10.0, angle_deg: float = 30.0) -> bool:
+    """The rule of :func:`positive_pairs` for one pair: image positions ``(2,)`` (metres) closer than ``dist_m``
+    and, where both headings (radians) are known and finite, views within ``angle_deg``. Scene and location are
+    the caller's to compare."""
+    close = float(np.hypot(*(np.asarray(xy_a, np.float64) - np.asarray(xy_b, np.float64)))) < dist_m
+    if heading_a is None or heading_b is None or not (np.isfinite(heading_a) and np.isfinite(heading_b)):
+        return close
+    return close and float(angle_between(heading_a, heading_b)) < np.deg2rad(angle_deg)

@@ -39,26 +39,23 @@ from bev2pr.aggregators.netvlad import NetVLAD
 from bev2pr.aggregators.registry import (
     ENTRY_POINT_GROUP,
     AggregatorNotFoundError,
+    aggregator_title,
+    builtin_aggregators,
     create_aggregator,
     get_aggregator_class,
     is_aggregator,
     list_aggregators,
     load_plugins,
+    paper_640_options,
     plugin_errors,
     register_aggregator,
 )
 from bev2pr.aggregators.spoc import SPoC
 
-#: Options that give the paper's 640-d descriptor from an EfficientNet-B0 map at 256×704 input
-#: (8×22, 320 or 1280 channels): ``create_aggregator(name, C, out_dim=640, **PAPER_640[name])``.
-PAPER_640: dict[str, dict] = {
-    "spoc": {},
-    "gem": {},
-    "netvlad": {"num_clusters": 10, "local_dim": 64},
-    "convap": {"s1": 2, "s2": 2},
-    "eigenplaces": {},
-    "mixvpr": {"in_h": 8, "in_w": 22, "out_rows": 4},
-}
+#: The built-ins' options that give the paper's 640-d descriptor (each class's ``paper_640``, set where it
+#: registers): ``create_aggregator(name, C, out_dim=640, **PAPER_640[name])``; for any name, plugins
+#: included, :func:`paper_640_options`.
+PAPER_640: dict[str, dict] = {name: dict(cls.paper_640) for name, cls in builtin_aggregators().items()}
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -70,12 +67,15 @@ __all__ = [
     "MixVPR",
     "NetVLAD",
     "SPoC",
+    "aggregator_title",
+    "builtin_aggregators",
     "create_aggregator",
     "gem_pool",
     "get_aggregator_class",
     "is_aggregator",
     "list_aggregators",
     "load_plugins",
+    "paper_640_options",
     "plugin_errors",
     "register_aggregator",
 ]

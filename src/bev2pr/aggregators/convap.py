@@ -7,9 +7,10 @@ from torch import nn
 
 from bev2pr.aggregators._common import check_map, l2n
 from bev2pr.aggregators.registry import register_aggregator
+from bev2pr.errors import Bev2prError
 
 
-@register_aggregator("convap")
+@register_aggregator("convap", title="Conv-AP", paper_640={"s1": 2, "s2": 2})
 class ConvAP(nn.Module):
     """``AAP_{s1×s2}(Conv1×1(X))`` flattened and L2-normalised: ``(B, C, H, W) → (B, d·s1·s2)``.
 
@@ -27,7 +28,7 @@ class ConvAP(nn.Module):
             if out_dim is None:
                 out_channels = 512
             elif out_dim % (s1 * s2):
-                raise ValueError(f"ConvAP: out_dim={out_dim} is not a multiple of s1*s2={s1 * s2}")
+                raise Bev2prError(f"ConvAP: out_dim={out_dim} is not a multiple of s1*s2={s1 * s2}")
             else:
                 out_channels = out_dim // (s1 * s2)
         self.in_channels = in_channels
@@ -35,7 +36,7 @@ class ConvAP(nn.Module):
         self.channel_pool = nn.Conv2d(in_channels, out_channels, kernel_size=1)
         self.out_dim = out_channels * s1 * s2
         if out_dim is not None and out_dim != self.out_dim:
-            raise ValueError(f"ConvAP: out_channels*s1*s2 = {self.out_dim} differs from out_dim={out_dim}")
+            raise Bev2prError(f"ConvAP: out_channels*s1*s2 = {self.out_dim} differs from out_dim={out_dim}")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         check_map(x, self.in_channels, "ConvAP")

@@ -9,7 +9,7 @@ from bev2pr.aggregators.gem import gem_pool
 from bev2pr.aggregators.registry import register_aggregator
 
 
-@register_aggregator("eigenplaces")
+@register_aggregator("eigenplaces", title="EigenPlaces", paper_640={})
 class EigenPlaces(nn.Module):
     """Channel-wise L2 of the map (as the original), GeM (p=3, learnable), Linear to ``out_dim``, L2.
 

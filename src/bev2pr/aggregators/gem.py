@@ -19,7 +19,7 @@ def gem_pool(x: torch.Tensor, p: torch.Tensor | float, eps: float = 1e-6) -> tor
     return powered.mean(dim=(2, 3)).pow(1.0 / p)
 
 
-@register_aggregator("gem")
+@register_aggregator("gem", title="GeM", paper_640={})
 class GeM(nn.Module):
     """GeM pooling with one learnable exponent ``p`` (initial 3), optional projection, L2.
 

@@ -6,6 +6,7 @@ from torch import nn
 
 from bev2pr.aggregators._common import l2n
 from bev2pr.aggregators.registry import register_aggregator
+from bev2pr.errors import Bev2prError
 
 
 class FeatureMixer(nn.Module):
@@ -24,7 +25,7 @@ class FeatureMixer(nn.Module):
         return x + self.mix(x)
 
 
-@register_aggregator("mixvpr")
+@register_aggregator("mixvpr", title="MixVPR", paper_640={"in_h": 8, "in_w": 22, "out_rows": 4})
 class MixVPR(nn.Module):
     """Feature mixing over ``H·W``, then channel projection and row projection, flattened, L2.
 
@@ -56,7 +57,7 @@ class MixVPR(nn.Module):
             if out_dim is None:
                 out_channels = 512
             elif out_dim % out_rows:
-                raise ValueError(f"MixVPR: out_dim={out_dim} is not a multiple of out_rows={out_rows}")
+                raise Bev2prError(f"MixVPR: out_dim={out_dim} is not a multiple of out_rows={out_rows}")
             else:
                 out_channels = out_dim // out_rows
         self.in_channels = in_channels
@@ -66,13 +67,13 @@ class MixVPR(nn.Module):
         self.mlp_ratio = mlp_ratio
         self.out_dim = out_channels * out_rows
         if out_dim is not None and out_dim != self.out_dim:
-            raise ValueError(f"MixVPR: out_channels*out_rows = {self.out_dim} differs from out_dim={out_dim}")
+            raise Bev2prError(f"MixVPR: out_channels*out_rows = {self.out_dim} differs from out_dim={out_dim}")
         self.channel_proj = nn.Linear(in_channels, out_channels)
         self.in_hw: tuple[int, int] | None = None
         self.mix: nn.Sequential | None = None
         self.row_proj: nn.Linear | None = None
         if (in_h is None) != (in_w is None):
-            raise ValueError("MixVPR: give both in_h and in_w, or neither")
+            raise Bev2prError("MixVPR: give both in_h and in_w, or neither")
         if in_h is not None and in_w is not None:
             self._build(in_h, in_w)
 
@@ -84,12 +85,12 @@ class MixVPR(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 4 or x.shape[1] != self.in_channels:
-            raise ValueError(f"MixVPR expects a (B, {self.in_channels}, H, W) feature map, got {tuple(x.shape)}")
+            raise Bev2prError(f"MixVPR expects a (B, {self.in_channels}, H, W) feature map, got {tuple(x.shape)}")
         h, w = x.shape[2:]
         if self.in_hw is None:
             self._build(h, w, x.device)
         elif (h, w) != self.in_hw:
-            raise ValueError(
+            raise Bev2prError(
                 f"MixVPR was built for {self.in_hw[0]}x{self.in_hw[1]} feature maps (in_h, in_w) but got {h}x{w}; "
                 f"build it with in_h={h}, in_w={w} or feed inputs of the original size"
             )

@@ -10,9 +10,10 @@ from torch import nn
 
 from bev2pr.aggregators._common import OptionalProjection, check_map, l2n
 from bev2pr.aggregators.registry import register_aggregator
+from bev2pr.errors import Bev2prError
 
 
-@register_aggregator("netvlad")
+@register_aggregator("netvlad", title="NetVLAD", paper_640={"num_clusters": 10, "local_dim": 64})
 class NetVLAD(nn.Module):
     """Soft-assignment VLAD: ``V_r = Σ_i softmax_r(w_r·x_i + b_r) (x_i − c_r)``.
 
@@ -40,7 +41,7 @@ class NetVLAD(nn.Module):
         super().__init__()
         for name, v in (("num_clusters", num_clusters), ("local_dim", local_dim)):
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-                raise ValueError(f"NetVLAD {name} must be a positive integer, got {v!r}")
+                raise Bev2prError(f"NetVLAD {name} must be a positive integer, got {v!r}")
         self.in_channels = in_channels
         self.num_clusters = num_clusters
         self.normalize_input = normalize_input
@@ -92,7 +93,7 @@ class NetVLAD(nn.Module):
         local = self.local_features(features.to(self.centroids.device, self.centroids.dtype))
         desc = local.permute(0, 2, 3, 1).reshape(-1, self.local_dim)
         if desc.shape[0] < self.num_clusters:
-            raise ValueError(
+            raise Bev2prError(
                 f"NetVLAD.init_clusters needs at least num_clusters={self.num_clusters} local descriptors, "
                 f"the feature maps hold {desc.shape[0]}"
             )

@@ -9,6 +9,7 @@ from typing import Any, TypeVar
 
 from torch import nn
 
+from bev2pr.errors import Bev2prError
 from bev2pr.utils.warn import warn
 
 ENTRY_POINT_GROUP = "bev2pr.aggregators"
@@ -22,7 +23,7 @@ _FAILED: dict[str, str] = {}  # name → why the plugin of that name is unavaila
 _plugins_loaded = False
 
 
-class AggregatorNotFoundError(KeyError):
+class AggregatorNotFoundError(Bev2prError, KeyError):
     """An aggregator name that is not available; the message says why and lists the valid names."""
 
     def __str__(self) -> str:  # KeyError would quote the whole message
@@ -36,21 +37,57 @@ def _normalise(name: str) -> str:
     return name.strip().lower().replace("-", "_")
 
 
-def register_aggregator(name: str) -> Callable[[T], T]:
-    """Class decorator: register an aggregator under ``name`` (case-insensitive).
+def register_aggregator(name: str, title: str | None = None, paper_640: dict | None = None) -> Callable[[T], T]:
+    """Class decorator: register an aggregator under ``name`` (case-insensitive), with its metadata.
 
-    Used by bev2pr's built-ins; plugins use the ``bev2pr.aggregators`` entry point group instead.
+    Args:
+        name: the registry name (``create_aggregator(name, ...)``, a config's ``aggregator:``).
+        title: how tables name it (the paper's spelling, e.g. ``"Conv-AP"``); stored as the class attribute
+            ``title``. Default: ``name``.
+        paper_640: the options that give the paper's 640-d descriptor from EfficientNet-B0's map at 256×704
+            input (8×22, 320 or 1280 channels); stored as the class attribute ``paper_640``. Default: ``{}``.
+
+    Used by bev2pr's built-ins; plugins use the ``bev2pr.aggregators`` entry point group instead and may set
+    the same two class attributes (:func:`aggregator_title`, :func:`paper_640_options` read them).
     Registering a name twice is an error.
     """
     key = _normalise(name)
 
     def decorator(cls: T) -> T:
         if key in _BUILTINS and _BUILTINS[key] is not cls:
-            raise ValueError(f"aggregator name {key!r} is already registered to {_BUILTINS[key].__qualname__}")
+            raise Bev2prError(f"aggregator name {key!r} is already registered to {_BUILTINS[key].__qualname__}")
+        if title is not None:
+            cls.title = title
+        if paper_640 is not None:
+            cls.paper_640 = dict(paper_640)
         _BUILTINS[key] = cls
         return cls
 
     return decorator
+
+
+def builtin_aggregators() -> dict[str, type[nn.Module]]:
+    """``{name: class}`` of bev2pr's own aggregators, sorted by name (no plugin is loaded)."""
+    return dict(sorted(_BUILTINS.items()))
+
+
+def aggregator_title(name: str) -> str:
+    """How tables name the aggregator ``name``: its class attribute ``title`` (the paper's spelling for the
+    built-ins, e.g. ``Conv-AP``), else ``name`` itself (also for a name that is not available)."""
+    cls = _all().get(_normalise(name)) if isinstance(name, str) else None
+    title = getattr(cls, "title", None)
+    return title if isinstance(title, str) and title else str(name)
+
+
+def paper_640_options(name: str) -> dict:
+    """The options of ``name`` that give the paper's 640-d descriptor: its class attribute ``paper_640`` (a
+    copy), else ``{}``: ``create_aggregator(name, C, out_dim=640, **paper_640_options(name))``.
+
+    Raises:
+        AggregatorNotFoundError: an unknown name (as :func:`get_aggregator_class`).
+    """
+    options = getattr(get_aggregator_class(name), "paper_640", None)
+    return dict(options) if isinstance(options, dict) else {}
 
 
 def _distribution(ep) -> str:
@@ -209,9 +246,9 @@ def create_aggregator(name: str, in_channels: int, out_dim: int | None = None, *
     """
     cls = get_aggregator_class(name)
     if isinstance(in_channels, bool) or not isinstance(in_channels, int) or in_channels <= 0:
-        raise ValueError(f"in_channels must be a positive int, got {in_channels!r}")
+        raise Bev2prError(f"in_channels must be a positive int, got {in_channels!r}")
     if out_dim is not None and (isinstance(out_dim, bool) or not isinstance(out_dim, int) or out_dim <= 0):
-        raise ValueError(f"out_dim must be a positive int or None (the aggregator's natural size), got {out_dim!r}")
+        raise Bev2prError(f"out_dim must be a positive int or None (the aggregator's natural size), got {out_dim!r}")
     try:
         module = cls(in_channels, out_dim=out_dim, **kwargs)
     except TypeError as err:
@@ -227,5 +264,5 @@ def create_aggregator(name: str, in_channels: int, out_dim: int | None = None, *
             f"see the contract in bev2pr.aggregators"
         )
     if out_dim is not None and dim != out_dim:
-        raise ValueError(f"aggregator {name!r} was asked for out_dim={out_dim} but produces {dim}")
+        raise Bev2prError(f"aggregator {name!r} was asked for out_dim={out_dim} but produces {dim}")
     return module

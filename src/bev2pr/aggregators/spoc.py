@@ -8,7 +8,7 @@ from bev2pr.aggregators._common import OptionalProjection, check_map, l2n
 from bev2pr.aggregators.registry import register_aggregator
 
 
-@register_aggregator("spoc")
+@register_aggregator("spoc", title="SPoC", paper_640={})
 class SPoC(nn.Module):
     """Average pooling over space, optional linear projection, L2.
 

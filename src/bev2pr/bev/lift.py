@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from bev2pr.errors import Bev2prError
 from bev2pr.geometry import BEVGrid, undo_post
 
 
@@ -33,7 +34,7 @@ class DepthBins:
 
     def __post_init__(self) -> None:
         if not (0 < self.start < self.stop and self.step > 0):
-            raise ValueError(f"DepthBins need 0 < start < stop and step > 0, got {self}")
+            raise Bev2prError(f"DepthBins need 0 < start < stop and step > 0, got {self}")
 
     def values(self, device=None, dtype=torch.float32) -> Tensor:
         """``(D,)`` depths ``start, start + step, … < stop``, m."""
@@ -74,11 +75,13 @@ def lift(points_uvd: Tensor, intrinsics: Tensor, post_rot: Tensor, post_tran: Te
 class VoxelPooling(nn.Module):
     """The splat: sum the features of points into the BEV cells they fall in (all heights of a cell together).
 
-    A point at BEV-frame ``(x, y, z)`` lands in row ``⌊(x_max − x) / res⌋`` and column
-    ``⌊(y_half − y) / res⌋`` of ``grid`` — the raster's half-open cells: row ``r`` holds
-    ``x_max − (r+1)·res < x ≤ x_max − r·res`` — and points outside the grid or outside ``z_range`` are
-    dropped (``floor``, not truncation: a point just past an edge is out, not in the edge cell). Implemented as one
-    ``index_add_`` over the kept points, whose gradient (a gather) is exact.
+    A point at BEV-frame ``(x, y, z)`` lands in row ``⌈(x_max − x) / res⌉ − 1`` and column
+    ``⌈(y_half − y) / res⌉ − 1`` of ``grid`` — the grid's half-open cells ``[lo, hi)``
+    (:meth:`BEVGrid.cell_rows_cols`, exact on a 0.25 m grid): row ``r`` holds
+    ``x_max − (r+1)·res ≤ x < x_max − r·res``, column ``c`` holds ``y_half − (c+1)·res ≤ y < y_half − c·res``,
+    so ``x = x_min`` and ``y = −y_half`` are in and ``x = x_max`` and ``y = y_half`` out — and points outside the
+    grid or outside ``z_range`` are dropped (``floor``, not truncation: a point just past an edge is out, not in
+    the edge cell). Implemented as one ``index_add_`` over the kept points, whose gradient (a gather) is exact.
 
     Args:
         grid: the cells to pool into.
@@ -94,10 +97,8 @@ class VoxelPooling(nn.Module):
         ``(B·N,)`` mask of which points are kept."""
         B, N, _ = points.shape
         H, W = self.grid.shape
-        res = self.grid.resolution
         p = points.reshape(B * N, 3)
-        row = torch.floor((self.grid.x_max - p[:, 0]) / res)
-        col = torch.floor((self.grid.y_half - p[:, 1]) / res)
+        row, col = self.grid.cell_rows_cols(p[:, 0], p[:, 1], torch.floor)  # [lo, hi) cells, as BEVGrid.cell_index
         keep = (row >= 0) & (row < H) & (col >= 0) & (col < W) & (p[:, 2] >= self.z_range[0]) & \
                (p[:, 2] < self.z_range[1])
         batch = torch.arange(B, device=points.device).repeat_interleave(N)

@@ -24,7 +24,8 @@ resolution, see its docstring.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -32,7 +33,9 @@ from torch import Tensor, nn
 
 from bev2pr.backbone import BOTTOM_CHANNELS, BOTTOM_STRIDE, TOP_CHANNELS, EfficientNetTrunk
 from bev2pr.bev.lift import DepthBins, VoxelPooling, frustum, lift
+from bev2pr.errors import Bev2prError
 from bev2pr.geometry import CLASSES, BEVGrid, check_classes
+from bev2pr.utils.config import as_config, init_args
 
 GROUND_SIGMA_M = 0.5
 
@@ -117,7 +120,7 @@ class BEVHead(nn.Module):
         self.conv = nn.Conv2d(in_channels, n_classes * factor * factor, 1)
         if prior is not None:
             if not 0.0 < prior < 1.0:
-                raise ValueError(f"head_prior must be a probability in (0, 1) or None, got {prior!r}")
+                raise Bev2prError(f"head_prior must be a probability in (0, 1) or None, got {prior!r}")
             nn.init.constant_(self.conv.bias, math.log(prior / (1.0 - prior)))
 
     def forward(self, x: Tensor) -> Tensor:
@@ -159,14 +162,14 @@ class CameraToBEV(nn.Module):
                  ground_prior: bool = True, frustum_upsample: int = 2, head_prior: float | None = 0.02) -> None:
         super().__init__()
         if frustum_upsample not in (1, 2, 4, 8, 16):
-            raise ValueError(f"frustum_upsample must be one of 1, 2, 4, 8, 16 (a divisor of the feature stride "
-                             f"16), got {frustum_upsample!r}")
+            raise Bev2prError(f"frustum_upsample must be one of 1, 2, 4, 8, 16 (a divisor of the feature stride "
+                              f"16), got {frustum_upsample!r}")
         self.frustum_upsample = frustum_upsample
         self.grid, self.classes = grid, check_classes(classes)
         H, W = grid.shape
         if splat_factor < 1 or H % splat_factor or W % splat_factor:
-            raise ValueError(f"splat_factor must be a positive divisor of the grid shape {grid.shape}, "
-                             f"got {splat_factor}")
+            raise Bev2prError(f"splat_factor must be a positive divisor of the grid shape {grid.shape}, "
+                              f"got {splat_factor}")
         self.depth = depth
         self.register_buffer("depths", depth.values(), persistent=False)
         self.trunk = EfficientNetTrunk(weights, with_head=False)
@@ -177,6 +180,25 @@ class CameraToBEV(nn.Module):
         self.head = BEVHead(self.encoder.out_channels, len(self.classes), splat_factor, head_prior)
         self.ground_prior = ground_prior
         self.prior_scale = nn.Parameter(torch.ones(())) if ground_prior else None
+
+    @classmethod
+    def from_hparams(cls, hparams: Mapping[str, Any], weights: str | None = None) -> CameraToBEV:
+        """An untrained model shaped by Stage I's hyper-parameters: a checkpoint's ``hyper_parameters``, i.e.
+        :class:`~bev2pr.bev.BEVPretrainModule`'s arguments (those this class does not take are ignored; with
+        ``channels_last`` the model is made channels-last, as the module makes it). ``weights`` replaces the
+        recorded trunk weights, e.g. ``"none"`` where a state dict brings every weight."""
+        kwargs = {k: hparams[k] for k in init_args(cls) if k in hparams}
+        if "grid" in kwargs:
+            kwargs["grid"] = as_config(BEVGrid, kwargs["grid"], "grid")
+        if "depth" in kwargs:
+            kwargs["depth"] = as_config(DepthBins, kwargs["depth"], "depth")
+        for k in ("encoder_channels", "z_range"):
+            if k in kwargs:
+                kwargs[k] = tuple(kwargs[k])
+        if weights is not None:
+            kwargs["weights"] = weights
+        model = cls(**kwargs)
+        return model.to(memory_format=torch.channels_last) if hparams.get("channels_last") else model
 
     # --- the parts, for Stage II and for benchmarks ---------------------------------------------------
     def lift_points(self, feat_hw: tuple[int, int], intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
@@ -212,7 +234,7 @@ class CameraToBEV(nn.Module):
 
     def _check_tap(self, tap: str) -> None:
         if tap not in self.BEV_TAPS:
-            raise ValueError(f"tap must be one of {', '.join(self.BEV_TAPS)}, got {tap!r}")
+            raise Bev2prError(f"tap must be one of {', '.join(self.BEV_TAPS)}, got {tap!r}")
 
     def tap_channels(self, tap: str) -> int:
         """Channels of :meth:`bev_features` at ``tap``."""

@@ -29,11 +29,10 @@ from torchmetrics.classification import MultilabelJaccardIndex
 from bev2pr.bev.lift import DepthBins
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.bev.visualize import draw_bev, draw_bev_on_image
-from bev2pr.geometry import CLASSES, BEVGrid
+from bev2pr.errors import Bev2prError
+from bev2pr.geometry import CAMERA_KEYS, CLASSES, BEVGrid
 from bev2pr.utils.config import as_config, init_args, plain
 from bev2pr.utils.io import write_image_atomic
-
-CAMERA_KEYS = ("intrinsics", "post_rot", "post_tran", "bev_from_camera")
 
 
 class BEVPretrainModule(L.LightningModule):
@@ -92,8 +91,8 @@ class BEVPretrainModule(L.LightningModule):
         """The ground truth of the module's classes, float ``(B, len(classes), H, W)``."""
         gt = batch["gt"].index_select(1, self.channels).float()
         if gt.shape[-2:] != self.model.grid.shape:
-            raise ValueError(f"ground truth is {tuple(gt.shape[-2:])} cells but the model's grid is "
-                             f"{self.model.grid.shape}: build the module with the DataModule's bev_grid")
+            raise Bev2prError(f"ground truth is {tuple(gt.shape[-2:])} cells but the model's grid is "
+                              f"{self.model.grid.shape}: build the module with the DataModule's bev_grid")
         return gt
 
     def loss(self, logits: Tensor, gt: Tensor) -> Tensor:
@@ -105,8 +104,8 @@ class BEVPretrainModule(L.LightningModule):
         dm = getattr(self.trainer, "datamodule", None)
         grid = getattr(dm, "bev_grid", None)
         if grid is not None and grid != self.model.grid:
-            raise ValueError(f"the DataModule's bev_grid {grid} differs from the model's grid {self.model.grid}; "
-                             f"build BEVPretrainModule(grid=datamodule.bev_grid, ...)")
+            raise Bev2prError(f"the DataModule's bev_grid {grid} differs from the model's grid {self.model.grid}; "
+                              f"build BEVPretrainModule(grid=datamodule.bev_grid, ...)")
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         loss = self.loss(self(batch), self.targets(batch))

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from bev2pr.errors import Bev2prError
 from bev2pr.geometry import CLASSES, BEVGrid, apply_post
 
 #: RGB colour of each class.
@@ -20,7 +21,7 @@ COLORS = {"lane_divider": (255, 160, 0), "ped_crossing": (40, 120, 255), "lane_b
 def _as_mask(bev: np.ndarray, classes: Sequence[str], threshold: float) -> np.ndarray:
     bev = np.asarray(bev, dtype=np.float32)
     if bev.ndim != 3 or bev.shape[0] != len(classes):
-        raise ValueError(f"BEV maps are ({len(classes)}, H, W) with channels {tuple(classes)}, got {bev.shape}")
+        raise Bev2prError(f"BEV maps are ({len(classes)}, H, W) with channels {tuple(classes)}, got {bev.shape}")
     return bev >= threshold
 
 

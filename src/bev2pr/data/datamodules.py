@@ -33,6 +33,7 @@ from bev2pr.data.reading import FrontCameraSamples, check_dataroot, read_front_c
 from bev2pr.data.transforms import ImageAugment, ResizeCrop
 from bev2pr.eval.recall import RetrievalGroundTruth
 from bev2pr.geometry import BEVGrid
+from bev2pr.protocol import DEFAULT_VAL_FRACTION
 from bev2pr.utils.config import as_config, init_args, plain
 from bev2pr.utils.io import check_output_dir
 
@@ -48,7 +49,7 @@ def default_num_workers() -> int:
 
 def _check_int(name: str, value, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+        raise DatasetError(f"{name} must be an integer ≥ {low}, got {value!r}")
 
 
 class _NuScenesData(L.LightningDataModule):
@@ -57,11 +58,11 @@ class _NuScenesData(L.LightningDataModule):
     def __init__(self, dataroot: str, version: str = "v1.0-trainval", index_dir: str | None = None,
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(), batch_size: int = 8,
                  num_workers: int | None = None, pin_memory: bool | None = None, cache_dir: str | None = None,
-                 strict_conditions: bool = False, val_fraction: float = 0.15) -> None:
+                 strict_conditions: bool = False, val_fraction: float = DEFAULT_VAL_FRACTION) -> None:
         super().__init__()
         _check_int("batch_size", batch_size, 1)
         if not (isinstance(val_fraction, (int, float)) and math.isfinite(val_fraction) and 0 <= val_fraction < 1):
-            raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
+            raise DatasetError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
         self.val_fraction = float(val_fraction)
         if num_workers is None:
             num_workers = default_num_workers()
@@ -187,7 +188,8 @@ class BEVPretrainDataModule(_NuScenesData):
                  index: IndexConfig = IndexConfig(), transform: ResizeCrop = ResizeCrop(),
                  raster: RasterConfig = RasterConfig(), batch_size: int = 8, num_workers: int | None = None,
                  pin_memory: bool | None = None, cache_dir: str | None = None, strict_conditions: bool = False,
-                 augment: ImageAugment | None = None, seed: int = 0, val_fraction: float = 0.15) -> None:
+                 augment: ImageAugment | None = None, seed: int = 0,
+                 val_fraction: float = DEFAULT_VAL_FRACTION) -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
                          cache_dir, strict_conditions, val_fraction)
         self.raster = as_config(RasterConfig, raster, "raster")
@@ -279,7 +281,7 @@ class VPRDataModule(_NuScenesData):
                  num_workers: int | None = None, pin_memory: bool | None = None, cache_dir: str | None = None,
                  strict_conditions: bool = False, n_positives: int = 1, n_negatives: int = 6,
                  eval_batch_size: int | None = None, seed: int = 0, negative_min_dist_m: float = 0.0,
-                 val_fraction: float = 0.15, load_images: bool = True, predict_split: str = "test",
+                 val_fraction: float = DEFAULT_VAL_FRACTION, load_images: bool = True, predict_split: str = "test",
                  hard_positive_fraction: float = 0.0, val_against_train: bool = True) -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
                          cache_dir, strict_conditions, val_fraction)
@@ -288,11 +290,11 @@ class VPRDataModule(_NuScenesData):
         if eval_batch_size is not None:
             _check_int("eval_batch_size", eval_batch_size, 1)
         if not (math.isfinite(negative_min_dist_m) and negative_min_dist_m >= 0):
-            raise ValueError(f"negative_min_dist_m must be a finite number ≥ 0, got {negative_min_dist_m!r}")
+            raise DatasetError(f"negative_min_dist_m must be a finite number ≥ 0, got {negative_min_dist_m!r}")
         if not (math.isfinite(hard_positive_fraction) and 0 <= hard_positive_fraction <= 1):
-            raise ValueError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
+            raise DatasetError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
         if predict_split not in self.PREDICT_SPLITS:
-            raise ValueError(f"predict_split must be one of {', '.join(self.PREDICT_SPLITS)}, got {predict_split!r}")
+            raise DatasetError(f"predict_split must be one of {', '.join(self.PREDICT_SPLITS)}, got {predict_split!r}")
         self.predict_split = predict_split
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
         self.negative_min_dist_m, self.hard_positive_fraction = negative_min_dist_m, hard_positive_fraction

@@ -16,7 +16,7 @@ from bev2pr.data.ground_truth import BEVGroundTruth
 from bev2pr.data.index import VPRIndex
 from bev2pr.data.reading import FrontCameraSamples
 from bev2pr.data.transforms import ImageAugment, ResizeCrop, to_tensor
-from bev2pr.geometry import bev_from_camera
+from bev2pr.geometry import camera_tensors
 from bev2pr.protocol import is_night
 from bev2pr.utils.io import write_bytes_atomic
 
@@ -102,10 +102,7 @@ class FrontCameraImages:
         else:
             post_rot, post_tran = self.transform.matrices(int(s.width[i]), int(s.height[i]))
         out = {"image": to_tensor(img)} if image else {}
-        out.update(intrinsics=torch.from_numpy(s.intrinsics[i]).float(),
-                   post_rot=torch.from_numpy(post_rot).float(), post_tran=torch.from_numpy(post_tran).float(),
-                   bev_from_camera=torch.from_numpy(bev_from_camera(s.rotation[i], s.translation[i])).float())
-        return out
+        return out | camera_tensors(s.intrinsics[i], s.rotation[i], s.translation[i], post_rot, post_tran)
 
 
 def _read_whole_jpeg(path: Path) -> np.ndarray | None:
@@ -202,9 +199,9 @@ class VPRTupleDataset(Dataset):
                  load_images: bool = True, split_name: str | None = None,
                  hard_positive_fraction: float = 0.0) -> None:
         if n_positives < 1 or n_negatives < 1:
-            raise ValueError(f"need n_positives ≥ 1 and n_negatives ≥ 1, got {n_positives}, {n_negatives}")
+            raise DatasetError(f"need n_positives ≥ 1 and n_negatives ≥ 1, got {n_positives}, {n_negatives}")
         if not 0 <= hard_positive_fraction <= 1:
-            raise ValueError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
+            raise DatasetError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
         self.hard_positive_fraction = float(hard_positive_fraction)
         self.night = is_night(index["condition"])
         self.index, self.images, self.load_images = index, images, load_images
@@ -228,8 +225,8 @@ class VPRTupleDataset(Dataset):
         if self.negative_min_dist_m > 0:
             span = float(np.linalg.norm(np.ptp(self.xy[split_rows], axis=0)))
             if self.negative_min_dist_m > span:
-                raise ValueError(f"negative_min_dist_m = {self.negative_min_dist_m:g} m exceeds the {span:.0f} m "
-                                 f"that the {split} split spans: no sample could be a negative")
+                raise DatasetError(f"negative_min_dist_m = {self.negative_min_dist_m:g} m exceeds the {span:.0f} m "
+                                   f"that the {split} split spans: no sample could be a negative")
 
     def set_epoch(self, epoch: int) -> None:
         """The epoch of items indexed by ``item`` alone (an ``(item, epoch)`` index brings its own)."""

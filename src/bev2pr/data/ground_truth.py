@@ -108,7 +108,7 @@ class RasterConfig:
         for name in ("line_width_m", "size_m", "resolution"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
-                raise ValueError(f"RasterConfig.{name} must be a finite number > 0, got {v!r}")
+                raise DatasetError(f"RasterConfig.{name} must be a finite number > 0, got {v!r}")
 
     def grid(self, ahead_m: float = 25.0) -> BEVGrid:
         """The BEV grid of a map centred ``ahead_m`` ahead of the camera."""
@@ -144,6 +144,8 @@ def rasterize_bev(geometry: MapGeometry, rotation: np.ndarray, translation: np.n
 
         def px(local_xy: np.ndarray) -> np.ndarray:
             # local x (forward from the patch centre) → row, local y (left) → column; pixel centres at integers.
+            # Cell (r, c) is the ss × ss block of pixels from (r·ss, c·ss): the grid's cell [lo, hi) of
+            # BEVGrid.cell_index (drawn by area, so which side owns an edge makes no difference here).
             col = (grid.y_half - local_xy[:, 1]) / grid.resolution * ss - 0.5
             row = (half_x - local_xy[:, 0]) / grid.resolution * ss - 0.5
             return np.round(np.stack([col, row], axis=1) * 8).astype(np.int32)

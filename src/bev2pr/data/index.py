@@ -24,12 +24,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pyquaternion import Quaternion
 
 from bev2pr.data.errors import DatasetError
 from bev2pr.data.reading import FrontCameraSamples
-from bev2pr.geometry import camera_heading, image_position
-from bev2pr.protocol import CONDITIONS, DIFFICULTIES, SPLITS, difficulties_from_pairs, is_night
+from bev2pr.geometry import camera_heading, image_position, quaternions, rotation_matrices
+from bev2pr.protocol import CONDITIONS, DIFFICULTIES, SPLITS, difficulties_from_pairs, is_night, positive_pairs
 from bev2pr.utils.io import atomic_output_dir
 
 INDEX_FILES = ("samples.csv", "positives.csv", "meta.json")
@@ -40,37 +39,6 @@ SAMPLE_COLUMNS = ("sample_data_token", "sample_token", "scene_name", "location",
                   "cam_x", "cam_y", "cam_z", "qw", "qx", "qy", "qz", "fx", "fy", "cx", "cy", "skew")
 EXACT_COLUMNS = ("cam_x", "cam_y", "cam_z", "qw", "qx", "qy", "qz", "fx", "fy", "cx", "cy", "skew")
 INDEX_FORMAT = 2  # bumped when the files change; an index of another format is rebuilt
-
-
-def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Absolute angle (radians, in [0, π]) between headings ``a`` and ``b``."""
-    return np.abs((np.asarray(a) - np.asarray(b) + np.pi) % (2 * np.pi) - np.pi)
-
-
-def positive_pairs(xy: np.ndarray, heading: np.ndarray, scene: np.ndarray, location: np.ndarray,
-                   dist_m: float = 10.0, angle_deg: float = 30.0) -> np.ndarray:
-    """All unordered positive pairs ``(P, 2)`` with ``i < j``, found with a k-d tree (not O(n²)).
-
-    Args:
-        xy: ``(N, 2)`` image positions (global). heading: ``(N,)`` view directions ψ (radians).
-        scene, location: ``(N,)`` labels; pairs need different scenes and the same location.
-    """
-    xy = np.asarray(xy, dtype=np.float64)
-    heading = np.asarray(heading, dtype=np.float64)
-    scene, location = np.asarray(scene), np.asarray(location)
-    if len(xy) < 2:
-        return np.zeros((0, 2), np.int64)
-    from scipy.spatial import cKDTree  # here, not at import: `bev2pr --help` reads IndexConfig
-
-    pairs = cKDTree(xy).query_pairs(r=dist_m, output_type="ndarray").astype(np.int64)
-    if len(pairs) == 0:
-        return np.zeros((0, 2), np.int64)
-    i, j = pairs[:, 0], pairs[:, 1]
-    keep = (np.linalg.norm(xy[i] - xy[j], axis=1) < dist_m)
-    keep &= angle_between(heading[i], heading[j]) < np.deg2rad(angle_deg)
-    keep &= (scene[i] != scene[j]) & (location[i] == location[j])
-    pairs = np.sort(pairs[keep], axis=1)
-    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
 @dataclass(frozen=True)
@@ -91,9 +59,9 @@ class IndexConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) \
                     or not ok(v):
-                raise ValueError(f"{name} must be a finite number {want}, got {v!r}")
+                raise DatasetError(f"{name} must be a finite number {want}, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
+            raise DatasetError(f"seed must be an integer ≥ 0, got {self.seed!r}")
 
 
 def scene_graph(pairs: np.ndarray, scene_ids: np.ndarray, n_scenes: int) -> np.ndarray:
@@ -184,7 +152,7 @@ def carve_validation(index: VPRIndex, fraction: float, seed: int = 0) -> np.ndar
     """
     split = np.asarray(index["split"]).astype("<U8").copy()
     if not 0 <= fraction < 1:
-        raise ValueError(f"val_fraction must lie in [0, 1), got {fraction!r}")
+        raise DatasetError(f"val_fraction must lie in [0, 1), got {fraction!r}")
     rows = index.rows("train")
     if fraction == 0 or not len(rows):
         return split
@@ -233,7 +201,7 @@ class VPRIndex:
         splits = [split] if isinstance(split, str) else list(split)
         bad = [s for s in splits if s not in SPLITS]
         if bad:
-            raise ValueError(f"unknown split(s) {bad}; valid: {', '.join(SPLITS)}")
+            raise DatasetError(f"unknown split(s) {bad}; valid: {', '.join(SPLITS)}")
         return np.nonzero(np.isin(self.columns["split"], splits))[0]
 
     def samples(self, dataroot: str | os.PathLike) -> FrontCameraSamples:
@@ -369,17 +337,6 @@ def _fmt(v, exact: bool = False) -> str:
     return str(v)
 
 
-def rotation_matrices(q: np.ndarray) -> np.ndarray:
-    """``(N, 3, 3)`` rotation matrices of ``(N, 4)`` quaternions ``(w, x, y, z)`` (normalised first)."""
-    q = np.asarray(q, dtype=np.float64)
-    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=1)
-
-
 INT_COLUMNS = ("timestamp", "width", "height")
 FLOAT_COLUMNS = ("x", "y", "heading_deg", *EXACT_COLUMNS)
 ALLOWED_VALUES = {"condition": CONDITIONS, "split": SPLITS, "difficulty": (*DIFFICULTIES, "none")}
@@ -472,7 +429,7 @@ def build_index_arrays(scene: np.ndarray, location: np.ndarray, condition: np.nd
     heading = np.asarray(heading, dtype=np.float64)
     bad = sorted(set(condition) - set(CONDITIONS))
     if bad:
-        raise ValueError(f"unknown condition(s) {bad}; valid: {', '.join(CONDITIONS)}")
+        raise DatasetError(f"unknown condition(s) {bad}; valid: {', '.join(CONDITIONS)}")
     xy = image_position(np.asarray(cam_xy, dtype=np.float64), np.asarray(heading, dtype=np.float64), config.ahead_m)
     names, scene_ids = np.unique(scene, return_inverse=True)
     pairs = positive_pairs(xy, heading, scene, location, config.dist_m, config.angle_deg)
@@ -507,7 +464,7 @@ def build_index(samples: FrontCameraSamples, config: IndexConfig = IndexConfig()
             f"no sample of {samples.dataroot / samples.version} has a positive (another scene's sample within "
             f"{config.dist_m} m and {config.angle_deg}°): place recognition needs revisits of the same places")
     K = samples.intrinsics
-    quats = np.array([Quaternion(matrix=R, rtol=1e-6, atol=1e-6).elements for R in samples.rotation])
+    quats = quaternions(samples.rotation)
     columns = {
         "sample_data_token": samples.token, "sample_token": samples.sample_token, "scene_name": samples.scene,
         "location": samples.location, "timestamp": samples.timestamp, "condition": samples.condition,

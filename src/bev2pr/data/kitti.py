@@ -50,7 +50,7 @@ from bev2pr.data.datamodules import default_num_workers
 from bev2pr.data.errors import DatasetError
 from bev2pr.data.transforms import ResizeCrop, to_tensor
 from bev2pr.eval.recall import RetrievalGroundTruth
-from bev2pr.geometry import bev_from_camera
+from bev2pr.geometry import bev_from_camera, camera_tensors
 from bev2pr.utils.config import as_config, init_args, plain
 
 #: BEVPlace's split points: frames before them are the database, the rest the queries.
@@ -69,7 +69,7 @@ def sequence_name(value: str | int) -> str:
     """A KITTI sequence name: ``5``, ``"5"`` and ``"05"`` are ``"05"`` (two digits, as the folders are named)."""
     text = str(value).strip()
     if isinstance(value, bool) or not text.isdigit():
-        raise ValueError(f"a KITTI sequence is a number such as 00 or 5 (folder sequences/05), got {value!r}")
+        raise DatasetError(f"a KITTI sequence is a number such as 00 or 5 (folder sequences/05), got {value!r}")
     return f"{int(text):02d}"
 
 
@@ -155,16 +155,19 @@ def database_positives(positions: np.ndarray, split: int, radius_m: float, chunk
     return np.concatenate(pairs).astype(np.int64) if pairs else np.zeros((0, 2), np.int64)
 
 
-def level_camera_bev_from_camera(height_m: float = KITTI_CAMERA_HEIGHT_M) -> np.ndarray:
-    """4×4 camera frame (OpenCV: x right, y down, z forward) → BEV frame (x forward, y left, z up, origin on
-    the ground below the camera) of a level camera ``height_m`` above a flat ground.
-
-    Built with :func:`bev2pr.geometry.bev_from_camera`, as nuScenes cameras are: the camera → ground-frame
-    rotation has the camera's axes as columns (x right → −y, y down → −z, z forward → +x), its centre
-    is at ``(0, 0, height_m)``.
-    """
+def level_camera_pose(height_m: float = KITTI_CAMERA_HEIGHT_M) -> tuple[np.ndarray, np.ndarray]:
+    """``(rotation (3, 3), translation (3,))`` of a level camera ``height_m`` above a flat ground, camera frame
+    (OpenCV: x right, y down, z forward) → a ground frame (x forward, y left, z up, z = 0 on the ground), as
+    nuScenes' cameras are given: the rotation has the camera's axes as columns (x right → −y, y down → −z,
+    z forward → +x), the centre is at ``(0, 0, height_m)``."""
     rotation = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    return bev_from_camera(rotation, np.array([0.0, 0.0, float(height_m)]))
+    return rotation, np.array([0.0, 0.0, float(height_m)])
+
+
+def level_camera_bev_from_camera(height_m: float = KITTI_CAMERA_HEIGHT_M) -> np.ndarray:
+    """4×4 camera frame → BEV frame (origin on the ground below the camera) of :func:`level_camera_pose`, built
+    with :func:`bev2pr.geometry.bev_from_camera` as nuScenes cameras are."""
+    return bev_from_camera(*level_camera_pose(height_m))
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -251,17 +254,13 @@ class KITTIFrames(Dataset):
     """
 
     def __init__(self, rows: np.ndarray, sequences: Sequence[KITTISequence], sequence_index: np.ndarray,
-                 frame: np.ndarray, transform: ResizeCrop, bev_from_camera: np.ndarray) -> None:
+                 frame: np.ndarray, transform: ResizeCrop, camera_height_m: float = KITTI_CAMERA_HEIGHT_M) -> None:
         self.rows = np.asarray(rows, dtype=np.int64)
         self.sequences, self.sequence_index, self.frame = list(sequences), sequence_index, frame
         self.transform = transform
-        self.bev_from_camera = torch.from_numpy(np.asarray(bev_from_camera)).float()
-        self._cams = []
-        for seq in self.sequences:
-            post_rot, post_tran = transform.matrices(*seq.image_size)
-            self._cams.append({"intrinsics": torch.from_numpy(seq.intrinsics).float(),
-                               "post_rot": torch.from_numpy(post_rot).float(),
-                               "post_tran": torch.from_numpy(post_tran).float()})
+        pose = level_camera_pose(camera_height_m)
+        self._cams = [camera_tensors(seq.intrinsics, *pose, *transform.matrices(*seq.image_size))
+                      for seq in self.sequences]
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -278,13 +277,13 @@ class KITTIFrames(Dataset):
             raise DatasetError(f"{path} is {img.shape[1]}x{img.shape[0]} but sequence {seq.name}'s images are "
                                f"{seq.image_size[0]}x{seq.image_size[1]} (its first frame): one size per sequence")
         out, _, _ = self.transform(np.ascontiguousarray(img[..., ::-1]))
-        return {"image": to_tensor(out), **self._cams[int(self.sequence_index[row])],
-                "bev_from_camera": self.bev_from_camera, "id": torch.tensor(row), "token": f"{seq.name}/{frame:06d}"}
+        return {"image": to_tensor(out), **self._cams[int(self.sequence_index[row])], "id": torch.tensor(row),
+                "token": f"{seq.name}/{frame:06d}"}
 
 
 def _check_int(name: str, value, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+        raise DatasetError(f"{name} must be an integer ≥ {low}, got {value!r}")
 
 
 class KITTIOdometryDataModule(L.LightningDataModule):
@@ -321,18 +320,18 @@ class KITTIOdometryDataModule(L.LightningDataModule):
             sequences = [sequences]
         names = [sequence_name(s) for s in sequences]
         if not names or len(set(names)) != len(names):
-            raise ValueError(f"sequences must name at least one KITTI sequence, each once; got {list(sequences)}")
+            raise DatasetError(f"sequences must name at least one KITTI sequence, each once; got {list(sequences)}")
         given = {sequence_name(k): v for k, v in (split_points or {}).items()}
         splits = {**BEVPLACE_SPLIT_POINTS, **given}
         for s in names:
             if s not in splits:
-                raise ValueError(f"sequence {s} has no split point: give split_points={{'{s}': N}} (frames before N "
-                                 f"are the database); BEVPlace's are "
-                                 f"{', '.join(f'{k}: {v}' for k, v in BEVPLACE_SPLIT_POINTS.items())}")
+                raise DatasetError(f"sequence {s} has no split point: give split_points={{'{s}': N}} (frames before N "
+                                   f"are the database); BEVPlace's are "
+                                   f"{', '.join(f'{k}: {v}' for k, v in BEVPLACE_SPLIT_POINTS.items())}")
             _check_int(f"split_points[{s!r}]", splits[s], 1)
         for name, v in (("positive_radius_m", positive_radius_m), ("camera_height_m", camera_height_m)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0 (metres), got {v!r}")
+                raise DatasetError(f"{name} must be a finite number > 0 (metres), got {v!r}")
         _check_int("batch_size", batch_size, 1)
         if num_workers is None:
             num_workers = default_num_workers()
@@ -394,7 +393,7 @@ class KITTIOdometryDataModule(L.LightningDataModule):
         if which == "test":
             return np.nonzero(self.role != "left_out")[0]
         if which not in ("database", "query", "left_out"):
-            raise ValueError(f"rows() takes database, query, left_out, test or all; got {which!r}")
+            raise DatasetError(f"rows() takes database, query, left_out, test or all; got {which!r}")
         return np.nonzero(self.role == which)[0]
 
     def retrieval_ground_truth(self) -> RetrievalGroundTruth:
@@ -441,7 +440,7 @@ class KITTIOdometryDataModule(L.LightningDataModule):
     # --- loaders --------------------------------------------------------------------------------------------
     def _dataset(self, rows: np.ndarray) -> KITTIFrames:
         return KITTIFrames(rows, self.sequences, self.sequence_index, self.frame, self.transform,
-                           self.bev_from_camera)
+                           self.camera_height_m)
 
     def image_loader(self, rows: np.ndarray, batch_size: int | None = None) -> DataLoader:
         """Images and cameras of any frame rows (e.g. to precompute a model's frozen features)."""
@@ -458,4 +457,5 @@ class KITTIOdometryDataModule(L.LightningDataModule):
 
 __all__ = ["BEVPLACE_SPLIT_POINTS", "KITTIFrames", "KITTIOdometryDataModule", "KITTISequence", "TABLE6_SEQUENCES",
            "camera_from_projection", "database_positives", "ground_positions", "level_camera_bev_from_camera",
+           "level_camera_pose",
            "read_calib", "read_poses", "read_sequence", "sequence_name"]

@@ -13,6 +13,8 @@ import cv2
 import numpy as np
 import torch
 
+from bev2pr.data.errors import DatasetError
+
 
 @dataclass(frozen=True)
 class ResizeCrop:
@@ -35,12 +37,13 @@ class ResizeCrop:
         size = tuple(self.size) if isinstance(self.size, (tuple, list)) else ()
         if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0
                                      for v in size):
-            raise ValueError(f"image size must be (width, height) in positive pixels, e.g. (704, 256); got "
-                             f"{self.size!r}")
+            raise DatasetError(f"image size must be (width, height) in positive pixels, e.g. (704, 256); got "
+                               f"{self.size!r}")
         object.__setattr__(self, "size", (int(size[0]), int(size[1])))
         if isinstance(self.crop_bottom, bool) or not isinstance(self.crop_bottom, (int, np.integer)) \
                 or self.crop_bottom < 0:
-            raise ValueError(f"crop_bottom must be an integer ≥ 0 (rows kept below the crop), got {self.crop_bottom!r}")
+            raise DatasetError(f"crop_bottom must be an integer ≥ 0 (rows kept below the crop), "
+                               f"got {self.crop_bottom!r}")
 
     def params(self, width: int, height: int) -> tuple[float, int, int, tuple[int, int]]:
         """``(scale, crop_x, crop_y, resized (w, h))`` for an input of ``width × height``."""
@@ -50,8 +53,8 @@ class ResizeCrop:
         crop_x = (rw - out_w) // 2
         crop_y = rh - out_h - self.crop_bottom
         if crop_y < 0 or self.crop_bottom < 0:
-            raise ValueError(f"crop_bottom={self.crop_bottom} does not fit: a {width}x{height} image resized to "
-                             f"{rw}x{rh} has {rh - out_h} rows to crop; use 0 ≤ crop_bottom ≤ {rh - out_h}")
+            raise DatasetError(f"crop_bottom={self.crop_bottom} does not fit: a {width}x{height} image resized to "
+                               f"{rw}x{rh} has {rh - out_h} rows to crop; use 0 ≤ crop_bottom ≤ {rh - out_h}")
         return s, crop_x, crop_y, (rw, rh)
 
     def matrices(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -80,7 +83,7 @@ def to_tensor(image: np.ndarray) -> torch.Tensor:
 
 def _check_range(name: str, value, low: float, high: float) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
-        raise ValueError(f"{name} must be a number in [{low:g}, {high:g}], got {value!r}")
+        raise DatasetError(f"{name} must be a number in [{low:g}, {high:g}], got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -115,8 +118,8 @@ class ImageAugment:
         scale = tuple(self.scale) if isinstance(self.scale, (tuple, list)) else ()
         if len(scale) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in scale) \
                 or not 0 < scale[0] <= scale[1] < float("inf"):
-            raise ValueError(f"augment scale must be (low, high) with 0 < low ≤ high, e.g. (0.9, 1.1); "
-                             f"got {self.scale!r}")
+            raise DatasetError(f"augment scale must be (low, high) with 0 < low ≤ high, e.g. (0.9, 1.1); "
+                               f"got {self.scale!r}")
         object.__setattr__(self, "scale", (float(scale[0]), float(scale[1])))
         _check_range("augment rotate_deg", self.rotate_deg, 0, 180)
         _check_range("augment shift", self.shift, 0, 1)

@@ -10,6 +10,8 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from bev2pr.errors import Bev2prError
+
 RIGHT, WRONG, QUERY = (40, 200, 80), (230, 50, 50), (255, 255, 255)
 UNKNOWN = (150, 150, 150)  # a match whose rightness is not known (a query without a pose)
 
@@ -17,7 +19,7 @@ UNKNOWN = (150, 150, 150)  # a match whose rightness is not known (a query witho
 def _tile(image: np.ndarray, height: int, color: tuple[int, int, int], label: str, border: int) -> np.ndarray:
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"images must be RGB (H, W, 3) uint8 arrays, got {image.shape} {image.dtype}")
+        raise Bev2prError(f"images must be RGB (H, W, 3) uint8 arrays, got {image.shape} {image.dtype}")
     w = max(1, int(round(image.shape[1] * height / image.shape[0])))
     tile = cv2.resize(image, (w, height), interpolation=cv2.INTER_AREA)
     tile = cv2.copyMakeBorder(tile, border, border, border, border, cv2.BORDER_CONSTANT, value=color)
@@ -42,7 +44,7 @@ def draw_retrievals(query: np.ndarray, matches: Sequence[np.ndarray], correct: S
         height: tile height in pixels (widths keep each image's aspect ratio).
     """
     if len(matches) != len(correct):
-        raise ValueError(f"one correct flag per match: {len(matches)} matches, {len(correct)} flags")
+        raise Bev2prError(f"one correct flag per match: {len(matches)} matches, {len(correct)} flags")
     labels = list(labels) if labels is not None else [f"#{i + 1}" for i in range(len(matches))]
     tiles = [_tile(query, height, QUERY, query_label, border)]
     tiles += [_tile(m, height, UNKNOWN if ok is None else RIGHT if ok else WRONG, lab, border)

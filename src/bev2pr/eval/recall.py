@@ -10,6 +10,7 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
+from bev2pr.errors import Bev2prError
 from bev2pr.protocol import CONDITIONS, DIFFICULTIES, difficulties_from_pairs
 
 
@@ -55,45 +56,45 @@ class RetrievalGroundTruth:
         for name in ("split", "difficulty", "condition", "database", "group", "query"):
             v = getattr(self, name)
             if v is not None and len(v) != n:
-                raise ValueError(f"RetrievalGroundTruth.{name} has {len(v)} entries but scene has {n}: one per sample")
+                raise Bev2prError(f"RetrievalGroundTruth.{name} has {len(v)} entries but scene has {n}: one per sample")
         for name, valid in (("difficulty", (*DIFFICULTIES, "none")), ("condition", CONDITIONS)):
             v = getattr(self, name)
             if v is not None:
                 bad = sorted(set(np.asarray(v).astype(str)) - set(valid))
                 if bad:
-                    raise ValueError(f"RetrievalGroundTruth.{name} holds {', '.join(map(repr, bad[:3]))}; valid: "
-                                     f"{', '.join(valid)}")
+                    raise Bev2prError(f"RetrievalGroundTruth.{name} holds {', '.join(map(repr, bad[:3]))}; valid: "
+                                      f"{', '.join(valid)}")
         pos = np.asarray(self.positives)
         if pos.size and (pos.ndim != 2 or pos.shape[1] != 2 or not np.issubdtype(pos.dtype, np.integer)):
-            raise ValueError(f"RetrievalGroundTruth.positives must be (P, 2) integer sample ids, got {pos.dtype} "
-                             f"{pos.shape}")
+            raise Bev2prError(f"RetrievalGroundTruth.positives must be (P, 2) integer sample ids, got {pos.dtype} "
+                              f"{pos.shape}")
         if pos.size and (pos.min() < 0 or pos.max() >= n):
-            raise ValueError(f"RetrievalGroundTruth.positives name sample ids outside [0, {n})")
+            raise Bev2prError(f"RetrievalGroundTruth.positives name sample ids outside [0, {n})")
         if self.database is not None:
             db = np.asarray(self.database)
             if db.dtype != bool:
-                raise ValueError(f"RetrievalGroundTruth.database must be a (N,) bool mask (True: a database sample), "
-                                 f"got {db.dtype}")
+                raise Bev2prError(f"RetrievalGroundTruth.database must be a (N,) bool mask (True: a database sample), "
+                                  f"got {db.dtype}")
             if pos.size and (not db[pos[:, 1]].all() or db[pos[:, 0]].any()):
                 bad = pos[np.argmax(~db[pos[:, 1]] | db[pos[:, 0]])]
-                raise ValueError(f"RetrievalGroundTruth.positives must pair a query outside the database with a "
-                                 f"database sample; ({bad[0]}, {bad[1]}) does not")
+                raise Bev2prError(f"RetrievalGroundTruth.positives must pair a query outside the database with a "
+                                  f"database sample; ({bad[0]}, {bad[1]}) does not")
         if self.query is not None and np.asarray(self.query).dtype != bool:
-            raise ValueError(f"RetrievalGroundTruth.query must be a (N,) bool mask (True: may be a query), got "
-                             f"{np.asarray(self.query).dtype}")
+            raise Bev2prError(f"RetrievalGroundTruth.query must be a (N,) bool mask (True: may be a query), got "
+                              f"{np.asarray(self.query).dtype}")
         if self.group is not None:
             names = sorted(set(np.asarray(self.group).astype(str)))
             bad = [g for g in names if "/" in g or not g or g in ("mean", *DIFFICULTIES)]
             if bad:
-                raise ValueError(f"RetrievalGroundTruth.group holds {bad[0]!r}: a group name must be non-empty, "
-                                 f"hold no '/' and be none of mean, {', '.join(DIFFICULTIES)} (e.g. seq00)")
+                raise Bev2prError(f"RetrievalGroundTruth.group holds {bad[0]!r}: a group name must be non-empty, "
+                                  f"hold no '/' and be none of mean, {', '.join(DIFFICULTIES)} (e.g. seq00)")
         if pos.size:
             same = np.asarray(self.scene)[pos[:, 0]] == np.asarray(self.scene)[pos[:, 1]]
             if same.any():
                 q, p = pos[np.argmax(same)]
-                raise ValueError(f"RetrievalGroundTruth.positives pair samples of one scene (e.g. {q} and {p}): "
-                                 f"frames of the query's own scene are excluded from its ranking, so such a "
-                                 f"positive could never be found")
+                raise Bev2prError(f"RetrievalGroundTruth.positives pair samples of one scene (e.g. {q} and {p}): "
+                                  f"frames of the query's own scene are excluded from its ranking, so such a "
+                                  f"positive could never be found")
 
     @classmethod
     def from_index(cls, index, split: np.ndarray | None = None,
@@ -184,7 +185,7 @@ class RecallAtK(Metric):
         self.gt = ground_truth
         ks = (k,) if isinstance(k, (int, np.integer)) else tuple(k)
         if not ks or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1 for v in ks):
-            raise ValueError(f"k must be positive integers, e.g. (1, 5, 10); got {k!r}")
+            raise Bev2prError(f"k must be positive integers, e.g. (1, 5, 10); got {k!r}")
         self.k = tuple(sorted({int(v) for v in ks}))
         self._dim: int | None = None  # descriptor length, fixed by the first update
         n = len(ground_truth)
@@ -208,21 +209,22 @@ class RecallAtK(Metric):
         if ids.is_floating_point() or ids.is_complex() or ids.dtype == torch.bool:
             raise TypeError(f"ids must be an integer tensor (sample ids, e.g. batch['id']), got {ids.dtype}")
         if descriptors.ndim != 2 or ids.ndim != 1 or len(descriptors) != len(ids):
-            raise ValueError(f"update expects descriptors (B, D) and ids (B,), got {tuple(descriptors.shape)} "
-                             f"and {tuple(ids.shape)}")
+            raise Bev2prError(f"update expects descriptors (B, D) and ids (B,), got {tuple(descriptors.shape)} "
+                              f"and {tuple(ids.shape)}")
         if descriptors.shape[1] == 0 or (self._dim is not None and descriptors.shape[1] != self._dim):
-            raise ValueError(f"descriptors must keep one positive length D across updates; got D = "
-                             f"{descriptors.shape[1]}" + (f" after D = {self._dim}" if self._dim is not None else ""))
+            raise Bev2prError(f"descriptors must keep one positive length D across updates; got D = "
+                              f"{descriptors.shape[1]}" + (f" after D = {self._dim}" if self._dim is not None else ""))
         finite = torch.isfinite(descriptors)
         if not bool(finite.all()):
             bad_rows = (~finite).any(dim=1)
             first = ids[bad_rows][:5].tolist()
-            raise ValueError(f"descriptors hold {int((~finite).sum())} NaN or infinite values in {int(bad_rows.sum())} "
-                             f"of {len(ids)} rows (sample ids {first}{'…' if int(bad_rows.sum()) > 5 else ''}); "
-                             f"recall of such descriptors is meaningless: check the model (diverged training? "
-                             f"a broken checkpoint?)")
+            raise Bev2prError(f"descriptors hold {int((~finite).sum())} NaN or infinite values in "
+                              f"{int(bad_rows.sum())} "
+                              f"of {len(ids)} rows (sample ids {first}{'…' if int(bad_rows.sum()) > 5 else ''}); "
+                              f"recall of such descriptors is meaningless: check the model (diverged training? "
+                              f"a broken checkpoint?)")
         if len(ids) and (int(ids.min()) < 0 or int(ids.max()) >= len(self.gt)):
-            raise ValueError(f"sample ids must lie in [0, {len(self.gt)}), got {int(ids.min())}..{int(ids.max())}")
+            raise Bev2prError(f"sample ids must lie in [0, {len(self.gt)}), got {int(ids.min())}..{int(ids.max())}")
         self._dim = int(descriptors.shape[1])
         self.descriptors.append(descriptors.detach().float())
         self.ids.append(ids.detach().long())
@@ -233,7 +235,7 @@ class RecallAtK(Metric):
 
     def compute(self) -> dict[str, Tensor]:
         if isinstance(self.ids, list) and not self.ids:  # after a DDP sync the state is one tensor
-            raise ValueError("RecallAtK.compute() called before any update()")
+            raise Bev2prError("RecallAtK.compute() called before any update()")
         desc = dim_zero_cat(self.descriptors).cpu().numpy().astype(np.float32)
         ids = dim_zero_cat(self.ids).cpu().numpy().astype(np.int64)
         ids, first = np.unique(ids, return_index=True)
@@ -251,7 +253,7 @@ class RecallAtK(Metric):
         k) candidates after the same-scene exclusion, whether each is a positive, and the query's difficulty.
         For pictures of retrieval results and for curves (recall@N for every N ≤ k)."""
         if isinstance(self.ids, list) and not self.ids:
-            raise ValueError("RecallAtK.rankings() called before any update()")
+            raise Bev2prError("RecallAtK.rankings() called before any update()")
         desc = dim_zero_cat(self.descriptors).cpu().numpy().astype(np.float32)
         ids = dim_zero_cat(self.ids).cpu().numpy().astype(np.int64)
         ids, first = np.unique(ids, return_index=True)
@@ -303,8 +305,8 @@ class RecallAtK(Metric):
             hits_all.append(hit)
             diff_all.append(difficulty[q_ids])
         if not hits_all:
-            raise ValueError("no evaluated sample has a positive among the evaluated samples of its split: "
-                             "recall is undefined (evaluate a split that has queries)")
+            raise Bev2prError("no evaluated sample has a positive among the evaluated samples of its split: "
+                              "recall is undefined (evaluate a split that has queries)")
         width = max(h.shape[1] for h in hits_all)
 
         def pad(blocks: list[np.ndarray], value) -> np.ndarray:

@@ -31,16 +31,27 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import shutil
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import faiss
 import numpy as np
 from tqdm.auto import tqdm
 
+from bev2pr.place.errors import PlaceDatabaseError
+from bev2pr.place.index_type import IndexType, new_faiss_index, parse_index_type
+from bev2pr.place.records import (
+    FIELD_ORDER,
+    STRING_FIELDS,
+    as_float32_rows,
+    block_rows,
+    concat_places,
+    encode_strings,
+    gather_rows,
+    places_dtype,
+)
+from bev2pr.place.search import SearchResult, exact_rerank, flat_search
 from bev2pr.utils.io import OUTPUT_MARKER, atomic_output_dir, check_output_dir, write_text_atomic
 from bev2pr.utils.warn import warn
 
@@ -50,117 +61,7 @@ COMMAND = "place"
 DB_FORMAT = 1
 DESCRIPTORS, PLACES, INDEX, MANIFEST = "descriptors.npy", "places.npy", "index.faiss", "manifest.json"
 #: String fields of ``places.npy`` (UTF-8 bytes), then the numeric ones.
-STRING_FIELDS = ("token", "scene", "location", "image")
-NUMERIC_FIELDS = (("x", "<f8"), ("y", "<f8"), ("heading_deg", "<f8"), ("timestamp", "<i8"), ("source", "<i4"))
-FIELD_ORDER = ("token", "x", "y", "heading_deg", "scene", "location", "timestamp", "image", "source")
-INDEX_TYPES = "flat, ivf<nlist>,flat, ivf<nlist>,pq<m>, hnsw<M> (e.g. ivf1024,pq64, hnsw32)"
 ADD_CHUNK = 65536  # rows handed to faiss per call: a progress bar step, and bounded temporary memory
-
-
-class PlaceDatabaseError(ValueError):
-    """A database folder, index type or addition that cannot be used; the message says what would do."""
-
-
-@dataclass(frozen=True)
-class IndexType:
-    """A parsed index type: ``kind`` is ``flat``, ``ivf_flat``, ``ivf_pq`` or ``hnsw``.
-
-    Attributes:
-        nlist: inverted lists (IVF kinds).
-        m: PQ sub-quantizers (``ivf_pq``; must divide the descriptor size) or HNSW links per node (``hnsw``).
-    """
-
-    kind: str
-    nlist: int | None = None
-    m: int | None = None
-
-    def __str__(self) -> str:
-        return {"flat": "flat", "ivf_flat": f"ivf{self.nlist},flat", "ivf_pq": f"ivf{self.nlist},pq{self.m}",
-                "hnsw": f"hnsw{self.m}"}[self.kind]
-
-    @property
-    def is_ivf(self) -> bool:
-        """Whether the index has inverted lists (``nprobe`` applies)."""
-        return self.kind in ("ivf_flat", "ivf_pq")
-
-
-def parse_index_type(text: str, dim: int | None = None) -> IndexType:
-    """``"flat"``, ``"ivf<nlist>,flat"``, ``"ivf<nlist>,pq<m>"`` or ``"hnsw<M>"`` (case and spaces ignored).
-
-    Raises:
-        PlaceDatabaseError: another string, a zero size, or (given ``dim``) a PQ ``m`` that does not divide it.
-    """
-    s = re.sub(r"\s+", "", str(text)).lower()
-    want = f"valid index types: {INDEX_TYPES}"
-    if s == "flat":
-        return IndexType("flat")
-    m = re.fullmatch(r"ivf(\d+),(flat|pq(\d+))", s)
-    if m:
-        nlist = int(m.group(1))
-        if nlist < 1:
-            raise PlaceDatabaseError(f"index type {text!r}: nlist must be ≥ 1; {want}")
-        if m.group(2) == "flat":
-            return IndexType("ivf_flat", nlist=nlist)
-        pq = int(m.group(3))
-        if pq < 1 or (dim is not None and dim % pq):
-            divisors = [d for d in (8, 16, 32, 40, 64, 80, 128, 160) if dim and dim % d == 0]
-            raise PlaceDatabaseError(f"index type {text!r}: pq<m> needs m ≥ 1 dividing the descriptor size "
-                                     f"{dim}" + (f" (e.g. {', '.join(map(str, divisors))})" if divisors else ""))
-        return IndexType("ivf_pq", nlist=nlist, m=pq)
-    m = re.fullmatch(r"hnsw(\d+)", s)
-    if m and int(m.group(1)) >= 2:
-        return IndexType("hnsw", m=int(m.group(1)))
-    raise PlaceDatabaseError(f"unknown index type {text!r}; {want}")
-
-
-@dataclass
-class SearchResult:
-    """Nearest places of each query: ``distances`` ``(Q, k)`` float32 Euclidean (``inf`` where fewer than
-    ``k`` places exist) and ``ids`` ``(Q, k)`` int64 database rows, nearest first (``-1`` where none)."""
-
-    distances: np.ndarray
-    ids: np.ndarray
-
-
-def _encode(values: Sequence | np.ndarray | None, n: int, name: str) -> np.ndarray:
-    if values is None:
-        return np.zeros(n, "S1")
-    arr = np.asarray(values)
-    if arr.shape != (n,):
-        raise PlaceDatabaseError(f"{name} must hold one value per descriptor: {n} descriptors, got shape {arr.shape}")
-    if arr.dtype.kind == "S":
-        return arr
-    return np.array([str(v).encode() for v in arr.tolist()], dtype="S") if n else np.zeros(0, "S1")
-
-
-def _places_dtype(widths: dict[str, int]) -> np.dtype:
-    kinds = dict(NUMERIC_FIELDS)
-    return np.dtype([(f, f"S{max(1, widths.get(f, 1))}" if f in STRING_FIELDS else kinds[f]) for f in FIELD_ORDER])
-
-
-def _concat_places(parts: Sequence[np.ndarray]) -> np.ndarray:
-    """Structured place arrays of possibly different string widths, one after the other."""
-    widths = {f: max((p.dtype[f].itemsize for p in parts), default=1) for f in STRING_FIELDS}
-    out = np.zeros(sum(len(p) for p in parts), _places_dtype(widths))
-    at = 0
-    for p in parts:
-        for f in FIELD_ORDER:
-            out[f][at:at + len(p)] = p[f]
-        at += len(p)
-    return out
-
-
-def _as_float32_rows(descriptors, dim: int | None, what: str) -> np.ndarray:
-    arr = descriptors if isinstance(descriptors, np.memmap) else np.asarray(descriptors)
-    if arr.ndim != 2:
-        raise PlaceDatabaseError(f"{what} must be an (N, D) array, got shape {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise PlaceDatabaseError(f"{what} must be floating point (float32), got {arr.dtype}")
-    if dim is not None and arr.shape[1] != dim:
-        raise PlaceDatabaseError(f"{what} are {arr.shape[1]}-d but the database holds {dim}-d descriptors")
-    if arr.dtype != np.float32 or not arr.flags.c_contiguous:
-        arr = np.ascontiguousarray(arr, dtype=np.float32)
-    return arr
 
 
 class PlaceDatabase:
@@ -320,8 +221,8 @@ class PlaceDatabase:
     def places(self) -> np.ndarray:
         """``(N,)`` structured array (fields :data:`FIELD_ORDER`; strings as UTF-8 bytes)."""
         if not self._places:
-            return np.zeros(0, _places_dtype({}))
-        return self._places[0] if len(self._places) == 1 else _concat_places(self._places)
+            return np.zeros(0, places_dtype({}))
+        return self._places[0] if len(self._places) == 1 else concat_places(self._places)
 
     @property
     def poses(self) -> np.ndarray:
@@ -400,9 +301,9 @@ class PlaceDatabase:
                 f"{self.folder}, whose descriptors come from model {str(mine)[:12] if mine else 'none'}"
                 + (f" ({self.model.get('checkpoint')})" if self.model and self.model.get("checkpoint") else "")
                 + ": distances between two models' descriptors mean nothing; build a new database for that model")
-        desc = _as_float32_rows(descriptors, self.dim, "descriptors")
+        desc = as_float32_rows(descriptors, self.dim, "descriptors")
         n = len(desc)
-        tok = _encode(list(tokens) if not isinstance(tokens, np.ndarray) else tokens, n, "tokens")
+        tok = encode_strings(list(tokens) if not isinstance(tokens, np.ndarray) else tokens, n, "tokens")
         bad = sum(int((~np.isfinite(desc[a:a + ADD_CHUNK]).all(axis=1)).sum()) for a in range(0, n, ADD_CHUNK))
         if bad:
             raise PlaceDatabaseError(f"{bad} of {n} descriptors hold NaN or infinite values; a place needs a finite "
@@ -425,8 +326,8 @@ class PlaceDatabase:
         if poses.ndim != 2 or poses.shape[0] != n or poses.shape[1] not in (2, 3):
             raise PlaceDatabaseError(f"poses must be (N, 2) x, y or (N, 3) x, y, heading_deg with N = {n}, got shape "
                                      f"{poses.shape}")
-        strings = {"token": tok, "scene": _encode(scene, n, "scene"), "location": _encode(location, n, "location"),
-                   "image": _encode(image, n, "image")}
+        strings = {"token": tok, "scene": encode_strings(scene, n, "scene"),
+                   "location": encode_strings(location, n, "location"), "image": encode_strings(image, n, "image")}
         ts = np.full(n, -1, np.int64) if timestamp is None else np.asarray(timestamp, dtype=np.int64)
         if ts.shape != (n,):
             raise PlaceDatabaseError(f"timestamp must hold one value per descriptor: {n}, got shape {ts.shape}")
@@ -438,7 +339,7 @@ class PlaceDatabase:
                 json.dumps(source)  # a record the manifest can hold
                 sources.append(source)
         k = int(new.sum())
-        places = np.zeros(k, _places_dtype({f: strings[f].dtype.itemsize for f in STRING_FIELDS}))
+        places = np.zeros(k, places_dtype({f: strings[f].dtype.itemsize for f in STRING_FIELDS}))
         for f in STRING_FIELDS:
             places[f] = strings[f][new]
         places["x"], places["y"] = poses[new, 0], poses[new, 1]
@@ -460,42 +361,6 @@ class PlaceDatabase:
         return rows
 
     # --- the index ----------------------------------------------------------------------------------------------
-    def _rows(self, start: int, stop: int) -> np.ndarray:
-        """``(stop − start, D)`` descriptors of consecutive rows (a view when they lie in one block)."""
-        out, at = [], 0
-        for p in self._parts:
-            lo, hi = max(start - at, 0), min(stop - at, len(p))
-            if lo < hi:
-                out.append(p[lo:hi])
-            at += len(p)
-        if len(out) == 1:
-            return np.ascontiguousarray(out[0])
-        return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
-
-    def _gather(self, ids: np.ndarray) -> np.ndarray:
-        """``(len(ids), D)`` descriptors of any rows (``ids`` ≥ 0)."""
-        out = np.empty((len(ids), self.dim), np.float32)
-        at = 0
-        for p in self._parts:
-            sel = (ids >= at) & (ids < at + len(p))
-            if sel.any():
-                local = ids[sel] - at
-                order = np.argsort(local, kind="stable")  # sorted reads of a memory map
-                out[np.nonzero(sel)[0][order]] = p[local[order]]
-            at += len(p)
-        return out
-
-    def _new_index(self):
-        kind, d = self.index_type, self.dim
-        if kind.kind == "hnsw":
-            index = faiss.IndexHNSWFlat(d, kind.m)
-            index.hnsw.efConstruction = int(self.manifest["index"]["ef_construction"])
-            return index
-        quantizer = faiss.IndexFlatL2(d)
-        if kind.kind == "ivf_flat":
-            return faiss.IndexIVFFlat(quantizer, d, kind.nlist)
-        return faiss.IndexIVFPQ(quantizer, d, kind.nlist, kind.m, 8)
-
     def build_index(self, progress: bool = False) -> None:
         """Train the index if it is new (IVF: on a seeded sample) and add the rows it lacks; :meth:`search` and
         :meth:`save` call it. Nothing to do for ``flat``.
@@ -507,7 +372,7 @@ class PlaceDatabase:
         if kind.kind == "flat" or (self._index is not None and self._index_rows == n):
             return
         if self._index is None:
-            self._index = self._new_index()
+            self._index = new_faiss_index(self.index_type, self.dim, self.manifest["index"]["ef_construction"])
             self._index_rows = 0
         if self._mmapped:  # a memory-mapped index is read-only: read it into memory to extend it
             self._index = faiss.read_index(str(self.folder / INDEX))
@@ -532,14 +397,14 @@ class PlaceDatabase:
                     warn(f"training the {kind} index on {size} descriptors; faiss advises at least {advised} (39 per "
                          f"centroid), so its lists or codebooks may be poor: for a database this small use flat, or "
                          f"ivf<nlist>,flat with nlist ≤ {max(1, size // 39)}", RuntimeWarning)
-            self._index.train(self._gather(sample))
+            self._index.train(gather_rows(self._parts, sample))
             meta["trained_on"] = int(size)
         bar = tqdm(total=n - self._index_rows, desc=f"bev2pr place: indexing ({kind})", unit="desc",
                    disable=not progress, unit_scale=True)
         chunk = 10_000 if kind.kind == "hnsw" else ADD_CHUNK
         while self._index_rows < n:
             stop = min(n, self._index_rows + chunk)
-            self._index.add(self._rows(self._index_rows, stop))
+            self._index.add(block_rows(self._parts, self._index_rows, stop))
             bar.update(stop - self._index_rows)
             self._index_rows = stop
         bar.close()
@@ -558,7 +423,7 @@ class PlaceDatabase:
         Raises:
             PlaceDatabaseError: queries of another size, a ``k`` < 1, or an option the index type does not have.
         """
-        q = _as_float32_rows(queries, self.dim, "queries")
+        q = as_float32_rows(queries, self.dim, "queries")
         kind = self.index_type
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise PlaceDatabaseError(f"k must be a positive integer, got {k!r}")
@@ -579,7 +444,7 @@ class PlaceDatabase:
             return SearchResult(dist, ids)
         defaults = self.manifest["search"]
         if kind.kind == "flat":
-            d2, found = self._flat_search(q, min(k, n))
+            d2, found = flat_search(self._parts, q, min(k, n))
         else:
             self.build_index()
             if kind.is_ivf:
@@ -590,7 +455,7 @@ class PlaceDatabase:
             if kind.kind == "ivf_pq":
                 width = min(max(int(rerank or defaults["rerank"]), k), n)
                 _, cand = self._index.search(q, width, params=params)
-                d2, found = self._rerank(q, cand, min(k, n))
+                d2, found = exact_rerank(self._parts, q, cand, min(k, n))
             else:
                 d2, found = self._index.search(q, min(k, n), params=params)
         found = np.asarray(found, np.int64)
@@ -598,42 +463,6 @@ class PlaceDatabase:
         dist[:, :found.shape[1]] = np.where(ok, np.sqrt(np.maximum(d2, 0)), np.inf)
         ids[:, :found.shape[1]] = found
         return SearchResult(dist, ids)
-
-    def _flat_search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Exact squared distances and rows over every descriptor block (blocks merged by distance)."""
-        best_d, best_i, at = [], [], 0
-        for p in self._parts:
-            kk = min(k, len(p))
-            d, i = faiss.knn(q, p, kk)
-            best_d.append(d)
-            best_i.append(np.where(i >= 0, i + at, -1))
-            at += len(p)
-        d, i = np.concatenate(best_d, axis=1), np.concatenate(best_i, axis=1)
-        if len(self._parts) == 1:
-            return d, i
-        order = np.argsort(d, axis=1, kind="stable")[:, :k]
-        return np.take_along_axis(d, order, 1), np.take_along_axis(i, order, 1)
-
-    def _rerank(self, q: np.ndarray, cand: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Exact squared distances of each query to its candidates (``-1`` padding dropped), best ``k``.
-
-        faiss's ``fvec_L2sqr_by_idx`` reads the candidates' rows in place: straight from the memory map when the
-        descriptors are one block, else from a gathered copy of the candidates.
-        """
-        valid = cand >= 0
-        if len(self._parts) == 1:
-            base, rows = self._parts[0], np.where(valid, cand, 0)
-        else:
-            uniq, inverse = np.unique(np.where(valid, cand, 0), return_inverse=True)
-            base, rows = self._gather(uniq), inverse.reshape(cand.shape)
-        rows = np.ascontiguousarray(rows, dtype=np.int64)
-        d2 = np.empty(cand.shape, np.float32)
-        faiss.fvec_L2sqr_by_idx(faiss.swig_ptr(d2), faiss.swig_ptr(q), faiss.swig_ptr(base), faiss.swig_ptr(rows),
-                                self.dim, len(q), cand.shape[1])
-        d2[~valid] = np.inf
-        order = np.argsort(d2, axis=1, kind="stable")[:, :k]
-        d2, found = np.take_along_axis(d2, order, 1), np.take_along_axis(cand, order, 1)
-        return d2, np.where(np.isfinite(d2), found, -1)
 
     # --- writing ------------------------------------------------------------------------------------------------
     def save(self, progress: bool = False) -> Path:
@@ -650,7 +479,7 @@ class PlaceDatabase:
                        disable=not progress)
             for start in range(0, n, ADD_CHUNK):
                 stop = min(n, start + ADD_CHUNK)
-                out[start:stop] = self._rows(start, stop)
+                out[start:stop] = block_rows(self._parts, start, stop)
                 bar.update(stop - start)
             bar.close()
             out.flush()
@@ -681,5 +510,4 @@ class PlaceDatabase:
         return "\n".join(lines)
 
 
-__all__ = ["COMMAND", "DB_FORMAT", "IndexType", "PlaceDatabase", "PlaceDatabaseError", "SearchResult",
-           "parse_index_type"]
+__all__ = ["COMMAND", "DB_FORMAT", "PlaceDatabase"]

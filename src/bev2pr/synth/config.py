@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bev2pr.errors import Bev2prError
+
 #: The four map names nuscenes-devkit's ``NuScenesMap`` accepts.
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 MAX_IMAGE_SIDE = 4096
@@ -29,31 +31,31 @@ class WorldConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first invalid field and what would be valid."""
         if self.location not in LOCATIONS:
-            raise ValueError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
+            raise Bev2prError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
         for name in ("scenes", "seed", "frames_per_scene"):
             if not _is_int(getattr(self, name)):
-                raise ValueError(f"{name} must be an integer, got {getattr(self, name)!r}")
+                raise Bev2prError(f"{name} must be an integer, got {getattr(self, name)!r}")
         if not (len(self.image_size) == 2 and all(_is_int(v) for v in self.image_size)):
-            raise ValueError(f"image_size must be (width, height) in pixels, got {self.image_size!r}")
+            raise Bev2prError(f"image_size must be (width, height) in pixels, got {self.image_size!r}")
         w, h = self.image_size
         if w < 64 or h < 36 or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
-            raise ValueError(f"image size {w}x{h} is out of range; use 64x36 up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} "
-                             f"(WIDTHxHEIGHT; nuScenes is 1600x900)")
+            raise Bev2prError(f"image size {w}x{h} is out of range; use 64x36 up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} "
+                              f"(WIDTHxHEIGHT; nuScenes is 1600x900)")
         if self.scenes < 1:
-            raise ValueError(f"scenes must be ≥ 1, got {self.scenes}")
+            raise Bev2prError(f"scenes must be ≥ 1, got {self.scenes}")
         if self.seed < 0:
-            raise ValueError(f"seed must be ≥ 0, got {self.seed}")
+            raise Bev2prError(f"seed must be ≥ 0, got {self.seed}")
         if self.frames_per_scene < 2:
-            raise ValueError(f"frames_per_scene must be ≥ 2, got {self.frames_per_scene}")
+            raise Bev2prError(f"frames_per_scene must be ≥ 2, got {self.frames_per_scene}")
         if self.scenes * self.frames_per_scene > MAX_IMAGES:
-            raise ValueError(f"{self.scenes} scenes × {self.frames_per_scene} frames = "
-                             f"{self.scenes * self.frames_per_scene:,} images is more than {MAX_IMAGES:,}; ask for "
-                             f"fewer scenes or frames")
+            raise Bev2prError(f"{self.scenes} scenes × {self.frames_per_scene} frames = "
+                              f"{self.scenes * self.frames_per_scene:,} images is more than {MAX_IMAGES:,}; ask for "
+                              f"fewer scenes or frames")
         if not (len(self.grid) == 2 and all(_is_int(v) and v >= 2 for v in self.grid)):
-            raise ValueError(f"grid must be two integers ≥ 2 (column and row streets), got {self.grid!r}")
+            raise Bev2prError(f"grid must be two integers ≥ 2 (column and row streets), got {self.grid!r}")
         if not VERSION_NAME.fullmatch(self.version) or self.version in (".", "..", *RESERVED_FOLDERS):
-            raise ValueError(f"version {self.version!r} is not a table folder name; use letters, digits, '.', '_' "
-                             f"and '-' (e.g. v1.0-trainval), not {', '.join(RESERVED_FOLDERS)}")
+            raise Bev2prError(f"version {self.version!r} is not a table folder name; use letters, digits, '.', '_' "
+                              f"and '-' (e.g. v1.0-trainval), not {', '.join(RESERVED_FOLDERS)}")
 
 
 def _is_int(v) -> bool:

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
+from bev2pr.errors import Bev2prError
 from bev2pr.protocol import CONDITIONS, NUSCENES_TABLES
 from bev2pr.synth.config import (
     MAX_IMAGE_SIDE,
@@ -99,7 +100,8 @@ def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), 
     """
     config.validate()
     if workers is not None and (not _is_int(workers) or not 1 <= workers <= MAX_WORKERS):
-        raise ValueError(f"workers must be an integer from 1 to {MAX_WORKERS} (or None for all cores), got {workers!r}")
+        raise Bev2prError(f"workers must be an integer from 1 to {MAX_WORKERS} (or None for all cores), "
+                          f"got {workers!r}")
     with atomic_output_dir(out, "synth", overwrite) as tmp:
         _write(tmp, config, workers, progress)
     return Path(out).absolute()
@@ -220,7 +222,7 @@ def check_preview_path(out_png: str | os.PathLike, overwrite: bool = False) -> P
     """Raise unless ``out_png`` names a ``.png`` file that may be written (an existing one only with overwrite)."""
     out_png = Path(out_png)
     if out_png.suffix.lower() != ".png":
-        raise ValueError(f"--preview {out_png} must name a .png file")
+        raise Bev2prError(f"--preview {out_png} must name a .png file")
     if out_png.is_symlink():
         raise FileExistsError(f"--preview {out_png} is a symbolic link (to {os.readlink(out_png)}); name the file "
                               f"itself")
@@ -243,7 +245,7 @@ def render_preview(out_png: str | os.PathLike, config: WorldConfig = WorldConfig
     config.validate()
     out_png = check_preview_path(out_png, overwrite)
     if not _is_int(width) or not 64 <= width <= MAX_IMAGE_SIDE // 2:
-        raise ValueError(f"preview width must be an integer from 64 to {MAX_IMAGE_SIDE // 2}, got {width!r}")
+        raise Bev2prError(f"preview width must be an integer from 64 to {MAX_IMAGE_SIDE // 2}, got {width!r}")
     town, plans, _ = _town_and_drives(config)
     plan = plans[scene % len(plans)]
     frame = _straightest_frame(plan) if frame is None else min(frame, len(plan.positions) - 1)

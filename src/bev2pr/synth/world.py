@@ -14,6 +14,8 @@ from shapely.geometry import Polygon
 from shapely.geometry.polygon import orient
 from shapely.ops import unary_union
 
+from bev2pr.errors import Bev2prError
+
 LANE_WIDTH = 3.5  # m
 SIDEWALK_WIDTH = 3.0  # m
 CROSSING_DEPTH = 3.0  # m along the street
@@ -155,7 +157,7 @@ def build_town(seed: int = 0, nx: int = 4, ny: int = 3) -> Town:
     Deterministic: the same arguments give the same town.
     """
     if nx < 2 or ny < 2:
-        raise ValueError(f"a town needs at least 2x2 streets, got nx={nx}, ny={ny}")
+        raise Bev2prError(f"a town needs at least 2x2 streets, got nx={nx}, ny={ny}")
     rng = np.random.default_rng(seed)
     xs = _block_sizes(rng, nx) + MARGIN
     ys = _block_sizes(rng, ny) + MARGIN

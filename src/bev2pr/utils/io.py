@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bev2pr.errors import Bev2prError
 from bev2pr.utils.warn import warn
 
 #: Written last into every output folder: ``{"command", "entries", "bev2pr"}``.
@@ -42,7 +43,7 @@ OUTPUT_MARKER = ".bev2pr-output.json"
 PARTIAL_MARKER = ".bev2pr-partial.json"
 
 
-class OutputExistsError(FileExistsError):
+class OutputExistsError(Bev2prError, FileExistsError):
     """An output path that bev2pr refuses to write or replace; the message says what it found."""
 
 
@@ -319,7 +320,7 @@ def write_image_atomic(path: Path, image: np.ndarray, params: list[int] | None =
 
     ok, buf = cv2.imencode(path.suffix, image, params or [])
     if not ok:
-        raise ValueError(f"cannot encode an image of shape {image.shape} as {path.suffix}")
+        raise Bev2prError(f"cannot encode an image of shape {image.shape} as {path.suffix}")
     return write_bytes_atomic(path, buf.tobytes(), strict)
 
 

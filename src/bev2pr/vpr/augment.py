@@ -18,12 +18,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from bev2pr.errors import Bev2prError
 from bev2pr.geometry import BEVGrid
 
 
 def _check_metres(name: str, value) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < 1e6:
-        raise ValueError(f"bev_augment: {name} must be a number ≥ 0, got {value!r}")
+        raise Bev2prError(f"bev_augment: {name} must be a number ≥ 0, got {value!r}")
 
 
 class BEVMotionAugment(nn.Module):
@@ -40,7 +41,7 @@ class BEVMotionAugment(nn.Module):
         _check_metres("shift_m", shift_m)
         _check_metres("yaw_deg", yaw_deg)
         if yaw_deg > 180:
-            raise ValueError(f"bev_augment: yaw_deg must lie in [0, 180], got {yaw_deg}")
+            raise Bev2prError(f"bev_augment: yaw_deg must lie in [0, 180], got {yaw_deg}")
         self.shift_m, self.yaw_deg = float(shift_m), float(yaw_deg)
         hx, hy = (grid.x_max - grid.x_min) / 2, grid.y_half
         # BEV metres p = S·n + c for grid_sample's normalised n = (u, v): u along columns (+y_half → −1),
@@ -101,7 +102,7 @@ class BEVRangeCut(nn.Module):
         super().__init__()
         _check_metres("range_m", range_m)
         if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p <= 1:
-            raise ValueError(f"bev_augment: range_p must lie in [0, 1], got {p!r}")
+            raise Bev2prError(f"bev_augment: range_p must lie in [0, 1], got {p!r}")
         self.grid, self.range_m, self.p = grid, float(range_m), float(p)
         self.far_m = math.hypot(max(abs(grid.x_max), abs(grid.x_min)), grid.y_half)
         self._distances: dict[tuple, Tensor] = {}  # per map shape and device: the same every step
@@ -150,8 +151,8 @@ class BEVAugment(nn.Module):
                  range_m: float | None = None, range_p: float | None = None) -> None:
         super().__init__()
         if range_m is None and range_p is not None:
-            raise ValueError("bev_augment: range_p is the chance of the range cut, which needs range_m (the "
-                             "shortest visible range, e.g. 10)")
+            raise Bev2prError("bev_augment: range_p is the chance of the range cut, which needs range_m (the "
+                              "shortest visible range, e.g. 10)")
         self.motion = BEVMotionAugment(grid, shift_m, yaw_deg)
         self.cut = BEVRangeCut(grid, range_m, 0.5 if range_p is None else range_p) if range_m is not None else None
 

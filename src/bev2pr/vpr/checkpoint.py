@@ -1,12 +1,15 @@
-"""One reader of Stage II checkpoints (``bev2pr vpr fit``), and the network rebuilt from one.
+"""The one reader of bev2pr checkpoints: Stage I (``bev2pr bev fit``) and Stage II (``bev2pr vpr fit``).
 
-:func:`read_stage2_checkpoint` reads the file (``torch.load(..., weights_only=True)``) into a
-:class:`Stage2Checkpoint`, refusing with one :class:`~bev2pr.vpr.CheckpointError` a missing file, a folder, an
-unreadable file, a file that is not a Lightning checkpoint, a Stage I checkpoint and anything else.
-:meth:`Stage2Checkpoint.network` rebuilds the :class:`~bev2pr.vpr.BEV2PRNet` (what ``bev2pr export`` exports),
-:meth:`Stage2Checkpoint.module` the whole :class:`~bev2pr.vpr.BEV2PRModule` (what ``bev2pr place`` and
-``bev2pr query`` run): both from the stored hyper-parameters alone — Stage I's shape from ``stage1_hparams``, so
-the Stage I file is not needed, and no ImageNet file, since the state dict brings every weight.
+:func:`read_stage1_checkpoint` and :func:`read_stage2_checkpoint` read a file (``torch.load(...,
+weights_only=True)``, on the CPU) into a :class:`Stage1Checkpoint` / :class:`Stage2Checkpoint`, refusing with one
+:class:`CheckpointError` a missing file, a folder, an unreadable file, a file that is not a Lightning checkpoint,
+a checkpoint of the other stage and anything else. The networks are rebuilt from the stored hyper-parameters by
+their own classes (:meth:`bev2pr.bev.CameraToBEV.from_hparams`, :class:`~bev2pr.vpr.BEV2PRNet`), never through a
+training LightningModule: :meth:`Stage1Checkpoint.network` is the trained ``CameraToBEV``,
+:meth:`Stage2Checkpoint.network` the ``BEV2PRNet`` (what ``bev2pr export`` exports), and
+:meth:`bev2pr.vpr.BEV2PRModule.from_checkpoint` the whole module (what ``bev2pr place`` and ``bev2pr query``
+run). A Stage II checkpoint holds Stage I's shape (``stage1_hparams``) and every weight, so neither the Stage I
+file nor an ImageNet file is needed.
 
 Models know no ``bev2pr.data``: the DataModule's image transform comes back as the plain values the checkpoint
 stores (:meth:`Stage2Checkpoint.transform_params`); the caller makes its ``ResizeCrop``.
@@ -24,19 +27,20 @@ import torch
 from torch import nn
 
 from bev2pr.bev.model import CameraToBEV
+from bev2pr.errors import Bev2prError, first_line
 from bev2pr.utils.config import init_args
 from bev2pr.utils.io import file_sha256
 from bev2pr.vpr.cache import state_dict_sha256
-from bev2pr.vpr.module import BEV2PRModule, CheckpointError, load_stage1, stage1_from_hparams
 from bev2pr.vpr.net import BEV2PRNet
 
+
+class CheckpointError(Bev2prError):
+    """A checkpoint that is not what was asked for; the message says what it is and what would do."""
+
+
 #: What would do, in the messages about a file that is not a usable checkpoint.
+STAGE1_FIX = "give a checkpoint of `bev2pr bev fit` (runs/<name>/version_<n>/checkpoints/*.ckpt)"
 STAGE2_FIX = "give a Stage II checkpoint of `bev2pr vpr fit` (runs/<name>/version_<n>/checkpoints/*.ckpt)"
-
-
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip()
-    return f"{type(err).__name__}: {text.splitlines()[0][:300]}" if text else type(err).__name__
 
 
 @dataclass
@@ -112,37 +116,21 @@ class Stage2Checkpoint:
             CheckpointError: a network that cannot be rebuilt (no record of Stage I, an aggregator that is not
                 installed, …) or weights that do not fit it.
         """
-        self._check_stage1_recorded()
+        self.check_rebuildable()
         kwargs = {k: self.hparams[k] for k in init_args(BEV2PRNet) if k in self.hparams and k != "stage1"}
         kwargs["visual_weights"] = "none"  # the state dict holds the weights: no ImageNet file needed
-        with self._rebuilding():
+        with rebuilding(self.path):
             net = BEV2PRNet(self._stage1(), **kwargs)
-        self._load(net, {k.removeprefix("net."): v for k, v in self.state_dict.items() if k.startswith("net.")})
+        load_weights(net, {k.removeprefix("net."): v for k, v in self.state_dict.items() if k.startswith("net.")},
+                     self.path)
         return net.eval()
-
-    def module(self) -> BEV2PRModule:
-        """The :class:`BEV2PRModule` with the checkpoint's weights, in eval mode on the CPU, without a feature
-        cache (``feature_cache_dir=None``) or pictures (``pictures=0``).
-
-        Raises:
-            CheckpointError: as :meth:`network`.
-        """
-        self._check_stage1_recorded()
-        names = init_args(BEV2PRModule)
-        hp = {k: v for k, v in self.hparams.items() if k in names}
-        hp |= {"feature_cache_dir": None, "pictures": 0, "visual_weights": "none"}
-        if hp.get("stage1_hparams") is not None:  # Stage I's trunk weights come from our state dict too
-            hp["stage1_hparams"] = {**hp["stage1_hparams"], "weights": "none"}
-        with self._rebuilding():
-            module = BEV2PRModule(**hp)
-        self._load(module, self.state_dict)
-        return module.eval()
 
     # --- rebuilding -------------------------------------------------------------------------------------------
     def _needs_stage1(self) -> bool:
         return bool(self.hparams.get("structural", True) or self.hparams.get("share_bottom", True))
 
-    def _check_stage1_recorded(self) -> None:
+    def check_rebuildable(self) -> None:
+        """Raise :class:`CheckpointError` unless the checkpoint records what rebuilding its network needs."""
         if self._needs_stage1() and self.hparams.get("stage1_hparams") is None \
                 and not self.hparams.get("stage1_checkpoint"):
             raise CheckpointError(f"{self.path} records neither Stage I's hyper-parameters nor its checkpoint; it "
@@ -154,23 +142,115 @@ class Stage2Checkpoint:
         if not self._needs_stage1():
             return None
         if self.hparams.get("stage1_hparams") is not None:
-            return stage1_from_hparams({**self.hparams["stage1_hparams"], "weights": "none"})
-        return load_stage1(self.hparams["stage1_checkpoint"])[0]
+            return CameraToBEV.from_hparams(self.hparams["stage1_hparams"], weights="none")
+        return read_stage1_checkpoint(self.hparams["stage1_checkpoint"]).network()
 
-    @contextmanager
-    def _rebuilding(self) -> Iterator[None]:
-        try:
-            yield
-        except (CheckpointError, ValueError, TypeError, KeyError) as err:  # e.g. a plugin aggregator not installed
-            raise CheckpointError(f"cannot rebuild the network of {self.path}: {_first_line(err)}") from None
 
-    def _load(self, model: nn.Module, state: dict) -> None:
-        try:
-            model.load_state_dict(state)
-        except RuntimeError as err:  # its first line names no key: the missing and unexpected ones follow
-            what = " ".join(str(err).split())
-            raise CheckpointError(f"the weights of {self.path} do not fit the network its hyper-parameters "
-                                  f"describe ({what[:300] + ' …' if len(what) > 300 else what})") from None
+
+@contextmanager
+def rebuilding(path: Path) -> Iterator[None]:
+    """Rebuilding the network of the checkpoint ``path``: a bev2pr error (e.g. a plugin aggregator that is not
+    installed) is raised with the checkpoint named; hyper-parameters its class does not take are a
+    :class:`CheckpointError`."""
+    try:
+        yield
+    except Bev2prError as err:
+        raise err.within(f"cannot rebuild the network of {path}") from None
+    except (TypeError, KeyError) as err:
+        raise CheckpointError(f"cannot rebuild the network of {path}: {first_line(err)}") from None
+
+
+def load_weights(model: nn.Module, state: dict, path: Path) -> None:
+    """``model.load_state_dict(state)``; weights that do not fit are one :class:`CheckpointError` naming them."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:  # its first line names no key: the missing and unexpected ones follow
+        what = " ".join(str(err).split())
+        raise CheckpointError(f"the weights of {path} do not fit the network its hyper-parameters "
+                              f"describe ({what[:300] + ' …' if len(what) > 300 else what})") from None
+
+
+def _torch_load(p: Path, fix: str) -> dict:
+    """The Lightning checkpoint dict of ``p`` (``weights_only``), or one :class:`CheckpointError`."""
+    if not p.exists():
+        raise CheckpointError(f"checkpoint {p} does not exist; {fix}")
+    if not p.is_file():
+        raise CheckpointError(f"checkpoint {p} is a folder; {fix}, e.g. "
+                              f"{p / 'checkpoints' / 'last.ckpt'}")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - unpickling, zip and weights_only errors all mean "not ours"
+        raise CheckpointError(f"{p} is not a readable torch checkpoint ({first_line(err)}); {fix}") from None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
+        raise CheckpointError(f"{p} is not a Lightning checkpoint (no state_dict); {fix}")
+    return ckpt
+
+
+# --- Stage I --------------------------------------------------------------------------------------------------
+
+@dataclass
+class Stage1Checkpoint:
+    """A Stage I checkpoint as :func:`read_stage1_checkpoint` read it.
+
+    Attributes:
+        path: the file.
+        hparams: ``BEVPretrainModule``'s hyper-parameters (:meth:`CameraToBEV.from_hparams` takes them).
+        carve: the validation carve it left out of its training, ``{val_fraction, val_scenes, tables_sha256}`` as
+            its DataModule recorded it (``{val_fraction}`` alone from a checkpoint that saved only the
+            DataModule's hyper-parameters; ``None`` when it records neither: trained by a bev2pr that validated
+            Stage I on test, or without a :class:`bev2pr.data.BEVPretrainDataModule`).
+        state_dict: the module's weights (``model.*``), CPU tensors.
+    """
+
+    path: Path
+    hparams: dict
+    carve: dict | None
+    state_dict: dict = field(repr=False)
+
+    def network(self) -> CameraToBEV:
+        """The trained :class:`CameraToBEV` (trunk weights from the state dict, no ImageNet file read)."""
+        with rebuilding(self.path):
+            model = CameraToBEV.from_hparams(self.hparams, weights="none")
+        load_weights(model, {k.removeprefix("model."): v for k, v in self.state_dict.items()
+                             if k.startswith("model.")}, self.path)
+        return model
+
+
+def recorded_carve(ckpt: dict) -> dict | None:
+    """The validation carve a Lightning checkpoint's DataModule recorded (see :class:`Stage1Checkpoint`)."""
+    for value in ckpt.values():  # Lightning saves a DataModule's state_dict under its class name
+        if isinstance(value, dict) and isinstance(value.get("carve"), dict):
+            return dict(value["carve"])
+    val_fraction = dict(ckpt.get("datamodule_hyper_parameters") or {}).get("val_fraction")
+    return None if val_fraction is None else {"val_fraction": float(val_fraction)}
+
+
+def read_stage1_checkpoint(path: str | os.PathLike) -> Stage1Checkpoint:
+    """Read a Stage I checkpoint of ``bev2pr bev fit`` (``torch.load(..., weights_only=True)``, on the CPU).
+
+    Raises:
+        CheckpointError: a missing file, a folder, an unreadable file, a file that is not a Lightning checkpoint,
+            a Stage II checkpoint or one of something else; the message names the file and what would do.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise CheckpointError(f"Stage I checkpoint {p} does not exist; train one with `bev2pr bev fit` (its "
+                              f"checkpoints are in runs/<name>/version_<n>/checkpoints/)")
+    ckpt = _torch_load(p, STAGE1_FIX)
+    keys = list(ckpt["state_dict"])
+    if not any(k.startswith("model.trunk.") for k in keys):
+        what = "a Stage II (bev2pr vpr) checkpoint" if any(k.startswith("net.") for k in keys) else "not Stage I"
+        raise CheckpointError(f"{p} is {what}; stage1_checkpoint needs a checkpoint of `bev2pr bev fit`")
+    return Stage1Checkpoint(p, dict(ckpt.get("hyper_parameters") or {}), recorded_carve(ckpt), ckpt["state_dict"])
+
+
+def load_stage1(path: str | os.PathLike) -> tuple[CameraToBEV, dict]:
+    """The trained :class:`CameraToBEV` of a Stage I checkpoint and its hyper-parameters."""
+    ck = read_stage1_checkpoint(path)
+    return ck.network(), ck.hparams
+
+
+# --- Stage II -------------------------------------------------------------------------------------------------
 
 
 def read_stage2_checkpoint(path: str | os.PathLike, reader: str | None = None) -> Stage2Checkpoint:
@@ -188,17 +268,7 @@ def read_stage2_checkpoint(path: str | os.PathLike, reader: str | None = None) -
     """
     p = Path(path)
     want = f"{reader} takes a Stage II checkpoint of bev2pr vpr fit" if reader else STAGE2_FIX
-    if not p.exists():
-        raise CheckpointError(f"checkpoint {p} does not exist; {STAGE2_FIX}")
-    if not p.is_file():
-        raise CheckpointError(f"checkpoint {p} is a folder; give a Stage II checkpoint file of `bev2pr vpr fit`, "
-                              f"e.g. {p / 'checkpoints' / 'last.ckpt'}")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - unpickling, zip and weights_only errors all mean "not ours"
-        raise CheckpointError(f"{p} is not a readable torch checkpoint ({_first_line(err)}); {STAGE2_FIX}") from None
-    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
-        raise CheckpointError(f"{p} is not a Lightning checkpoint (no state_dict); {STAGE2_FIX}")
+    ckpt = _torch_load(p, STAGE2_FIX)
     state, hparams = ckpt["state_dict"], dict(ckpt.get("hyper_parameters") or {})
     if "aggregator" not in hparams or not any(k.startswith("net.") for k in state):
         if any(k.startswith("model.") for k in state):

@@ -24,6 +24,8 @@ from pytorch_metric_learning.miners import BaseMiner
 from pytorch_metric_learning.utils import loss_and_miner_utils as lmu
 from torch import Tensor, nn
 
+from bev2pr.errors import Bev2prError
+
 
 class TupleMiner(BaseMiner):
     """The data's own triplets: in each tuple of ``tuple_size`` consecutive embeddings (query, then
@@ -35,7 +37,7 @@ class TupleMiner(BaseMiner):
     def __init__(self, tuple_size: int = 8, n_positives: int = 1, **kwargs) -> None:
         super().__init__(**kwargs)
         if not 1 <= n_positives < tuple_size:
-            raise ValueError(f"TupleMiner needs 1 ≤ n_positives < tuple_size, got {n_positives}, {tuple_size}")
+            raise Bev2prError(f"TupleMiner needs 1 ≤ n_positives < tuple_size, got {n_positives}, {tuple_size}")
         self.tuple_size, self.n_positives = tuple_size, n_positives
 
     def mine(self, embeddings: Tensor, labels: Tensor, ref_emb: Tensor, ref_labels: Tensor):
@@ -44,7 +46,7 @@ class TupleMiner(BaseMiner):
         T, P = self.tuple_size, self.n_positives
         n = len(embeddings)
         if n % T:
-            raise ValueError(f"TupleMiner: {n} embeddings are not whole tuples of {T}")
+            raise Bev2prError(f"TupleMiner: {n} embeddings are not whole tuples of {T}")
         start = torch.arange(0, n, T, device=embeddings.device)
         pos = torch.arange(1, 1 + P, device=embeddings.device)
         neg = torch.arange(1 + P, T, device=embeddings.device)
@@ -111,10 +113,10 @@ class MultiHeadTripletLoss(nn.Module):
     def __init__(self, margin: float = 0.5, weights: Sequence[float] = (1.0, 1.0, 1.0), reducer: str = "mean") -> None:
         super().__init__()
         if reducer not in ("mean", "nonzero"):
-            raise ValueError(f"reducer must be 'mean' or 'nonzero', got {reducer!r}")
+            raise Bev2prError(f"reducer must be 'mean' or 'nonzero', got {reducer!r}")
         self.margin, self.weights = float(margin), tuple(float(w) for w in weights)
         if len(self.weights) != 3:
-            raise ValueError(f"weights are (alpha, beta, gamma), got {weights!r}")
+            raise Bev2prError(f"weights are (alpha, beta, gamma), got {weights!r}")
         make = reducers.MeanReducer if reducer == "mean" else reducers.AvgNonZeroReducer
         self.losses = nn.ModuleList(
             losses.TripletMarginLoss(margin=margin, distance=distances.LpDistance(normalize_embeddings=False, p=2),
@@ -129,7 +131,7 @@ class MultiHeadTripletLoss(nn.Module):
         out: dict[str, Tensor] = {}
         given = [d for d in descriptors if d is not None]
         if not given:
-            raise ValueError("MultiHeadTripletLoss needs at least one descriptor (fused, visual or structural)")
+            raise Bev2prError("MultiHeadTripletLoss needs at least one descriptor (fused, visual or structural)")
         total = given[0].new_zeros(())
         for name, emb, weight, fn in zip(self.HEADS, descriptors, self.weights, self.losses):
             if emb is None:

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bev2pr.errors import Bev2prError
+
 
 class HardNegativeSampler:
     """The ``count`` candidates nearest to the query (L2 on ``descriptors``) among a random pool of ``pool``.
@@ -45,7 +47,7 @@ def mining_options(options: dict | None) -> dict | None:
     valid = {"pool": 1000, "refresh_every": 1}
     unknown = sorted(set(options) - set(valid))
     if unknown:
-        raise ValueError(f"negative_mining: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
+        raise Bev2prError(f"negative_mining: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
     out = {**valid, **options}
     for name, value in out.items():
         _check_count(name, value)
@@ -54,4 +56,4 @@ def mining_options(options: dict | None) -> dict | None:
 
 def _check_count(name: str, value) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"negative_mining.{name} must be an integer ≥ 1, got {value!r}")
+        raise Bev2prError(f"negative_mining.{name} must be an integer ≥ 1, got {value!r}")

@@ -29,72 +29,19 @@ from pytorch_metric_learning import miners as pml_miners
 from torch import Tensor
 
 from bev2pr.bev.model import CameraToBEV
-from bev2pr.bev.module import BEVPretrainModule
+from bev2pr.errors import Bev2prError
 from bev2pr.eval import Rankings, RecallAtK, RetrievalGroundTruth
 from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.recall import group_table
+from bev2pr.geometry import CAMERA_KEYS
 from bev2pr.utils.config import init_args, plain
 from bev2pr.utils.io import write_image_atomic, write_text_atomic
 from bev2pr.vpr.augment import BEVAugment
 from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
+from bev2pr.vpr.checkpoint import CheckpointError, Stage2Checkpoint, load_weights, read_stage1_checkpoint, rebuilding
 from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
 from bev2pr.vpr.mining import HardNegativeSampler, mining_options
 from bev2pr.vpr.net import BEV2PRNet, Descriptors
-
-CAMERA_KEYS = ("intrinsics", "post_rot", "post_tran", "bev_from_camera")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is not what was asked for; the message says what it is and what would do."""
-
-
-def read_stage1(path: str) -> tuple[CameraToBEV, dict, dict | None]:
-    """One read of a Stage I checkpoint (``weights_only``): its trained :class:`CameraToBEV`, its hyper-parameters,
-    and the validation carve it left out of its training: ``{val_fraction, val_scenes, tables_sha256}`` as its
-    DataModule recorded it (``{val_fraction}`` alone from a checkpoint that saved only the DataModule's
-    hyper-parameters; ``None`` when it records neither: trained by a bev2pr that validated Stage I on test, or
-    without a :class:`bev2pr.data.BEVPretrainDataModule`)."""
-    p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"Stage I checkpoint {p} does not exist; train one with `bev2pr bev fit` (its "
-                              f"checkpoints are in runs/<name>/version_<n>/checkpoints/)")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as err:  # unpickling, zip or weights_only errors all mean "not what we can read"
-        raise CheckpointError(f"{p} is not a readable torch checkpoint ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0] if str(err) else ''}); give a checkpoint of "
-                              f"`bev2pr bev fit`") from None
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise CheckpointError(f"{p} is not a Lightning checkpoint (no state_dict); give a Stage I checkpoint of "
-                              f"`bev2pr bev fit`")
-    keys = list(ckpt["state_dict"])
-    if not any(k.startswith("model.trunk.") for k in keys):
-        what = "a Stage II (bev2pr vpr) checkpoint" if any(k.startswith("net.") for k in keys) else "not Stage I"
-        raise CheckpointError(f"{p} is {what}; stage1_checkpoint needs a checkpoint of `bev2pr bev fit`")
-    hparams = dict(ckpt.get("hyper_parameters", {}))
-    model = stage1_from_hparams(hparams)
-    model.load_state_dict({k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()
-                           if k.startswith("model.")})
-    return model, hparams, recorded_carve(ckpt)
-
-
-def recorded_carve(ckpt: dict) -> dict | None:
-    """The validation carve a Lightning checkpoint's DataModule recorded (see :func:`read_stage1`)."""
-    for value in ckpt.values():  # Lightning saves a DataModule's state_dict under its class name
-        if isinstance(value, dict) and isinstance(value.get("carve"), dict):
-            return dict(value["carve"])
-    val_fraction = dict(ckpt.get("datamodule_hyper_parameters") or {}).get("val_fraction")
-    return None if val_fraction is None else {"val_fraction": float(val_fraction)}
-
-
-def load_stage1(path: str) -> tuple[CameraToBEV, dict]:
-    """The trained :class:`CameraToBEV` of a Stage I checkpoint and its hyper-parameters (:func:`read_stage1`)."""
-    return read_stage1(path)[:2]
-
-
-def stage1_from_hparams(hparams: dict) -> CameraToBEV:
-    """An untrained :class:`CameraToBEV` shaped like a Stage I checkpoint's (its weights come from ours)."""
-    return BEVPretrainModule(**{k: v for k, v in hparams.items() if k != "pictures"}, pictures=0).model
 
 
 class BEV2PRModule(L.LightningModule):
@@ -177,18 +124,19 @@ class BEV2PRModule(L.LightningModule):
         # The frozen parts stay in eval mode by design (batch-norm statistics never move).
         warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode at the start of training")
         if feature_cache_dtype not in ("float16", "float32"):
-            raise ValueError(f"feature_cache_dtype must be float16 or float32, got {feature_cache_dtype!r}")
+            raise Bev2prError(f"feature_cache_dtype must be float16 or float32, got {feature_cache_dtype!r}")
         stage1 = None
         if structural or share_bottom:
             if stage1_hparams is not None:  # restoring a Stage II checkpoint: our state_dict holds the weights
-                stage1 = stage1_from_hparams(stage1_hparams)
+                stage1 = CameraToBEV.from_hparams(stage1_hparams, weights="none")
             elif stage1_checkpoint is None:
                 raise CheckpointError("structural=True or share_bottom=True needs stage1_checkpoint (a checkpoint "
                                       "of `bev2pr bev fit`); for a single-stream baseline set both to false")
             else:
-                stage1, stage1_hparams, recorded = read_stage1(stage1_checkpoint)
+                ck = read_stage1_checkpoint(stage1_checkpoint)
+                stage1, stage1_hparams = ck.network(), ck.hparams
                 if stage1_carve is None:
-                    stage1_carve = recorded
+                    stage1_carve = ck.carve
         self.negative_mining = mining_options(negative_mining)
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
@@ -203,16 +151,36 @@ class BEV2PRModule(L.LightningModule):
         self.cache: FrozenFeatureCache | None = None
         self.triplet_filter: TripletFilter | None = None
 
+    @classmethod
+    def from_checkpoint(cls, ck: Stage2Checkpoint) -> BEV2PRModule:
+        """The module of a Stage II checkpoint (:func:`bev2pr.vpr.read_stage2_checkpoint`) with its weights, in
+        eval mode on the CPU: built from the stored hyper-parameters alone (no Stage I file, no ImageNet file),
+        without a feature cache (``feature_cache_dir=None``) or pictures (``pictures=0``).
+
+        Raises:
+            CheckpointError: a module that cannot be rebuilt (no record of Stage I, an aggregator that is not
+                installed, …) or weights that do not fit it.
+        """
+        ck.check_rebuildable()
+        hp = {k: v for k, v in ck.hparams.items() if k in init_args(cls)}
+        hp |= {"feature_cache_dir": None, "pictures": 0, "visual_weights": "none"}
+        if hp.get("stage1_hparams") is not None:  # Stage I's trunk weights come from our state dict too
+            hp["stage1_hparams"] = {**hp["stage1_hparams"], "weights": "none"}
+        with rebuilding(ck.path):
+            module = cls(**hp)
+        load_weights(module, ck.state_dict, ck.path)
+        return module.eval()
+
     @staticmethod
     def _make_bev_augment(options: dict | None, stage1: CameraToBEV | None) -> BEVAugment | None:
         if not options:
             return None
         if stage1 is None:
-            raise ValueError("bev_augment changes the structural stream's BEV features: it needs structural=True")
+            raise Bev2prError("bev_augment changes the structural stream's BEV features: it needs structural=True")
         valid = init_args(BEVAugment)[1:]  # its options, after the grid
         unknown = sorted(set(options) - set(valid))
         if unknown:
-            raise ValueError(f"bev_augment: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
+            raise Bev2prError(f"bev_augment: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
         return BEVAugment(stage1.grid, **options)
 
     @staticmethod
@@ -222,7 +190,8 @@ class BEV2PRModule(L.LightningModule):
         cls = getattr(pml_miners, name, None)
         if not (isinstance(cls, type) and issubclass(cls, pml_miners.BaseMiner)):
             valid = sorted(n for n in dir(pml_miners) if n.endswith("Miner") and n != "BaseMiner")
-            raise ValueError(f"miner {name!r} is not a pytorch-metric-learning miner; valid: tuple, {', '.join(valid)}")
+            raise Bev2prError(f"miner {name!r} is not a pytorch-metric-learning miner; valid: tuple, "
+                              f"{', '.join(valid)}")
         return cls(**kwargs)
 
     # --- set-up from the DataModule --------------------------------------------------------------------
@@ -231,15 +200,15 @@ class BEV2PRModule(L.LightningModule):
         if dm is not None and hasattr(dm, "retrieval_ground_truth") and not hasattr(dm, "index"):
             # An evaluation DataModule with a protocol of its own (KITTI): its ground truth, no training tuples.
             if stage == "fit":
-                raise ValueError(f"{type(dm).__name__} has no training tuples (no VPR index): it evaluates "
-                                 f"(`bev2pr vpr test`); fit on bev2pr.data.VPRDataModule")
+                raise Bev2prError(f"{type(dm).__name__} has no training tuples (no VPR index): it evaluates "
+                                  f"(`bev2pr vpr test`); fit on bev2pr.data.VPRDataModule")
             gt = dm.retrieval_ground_truth()
             self.val_recall = RecallAtK(gt, k=self.hparams.k)
             self.test_recall = RecallAtK(gt, k=self.hparams.k)
             return
         if dm is None or not hasattr(dm, "index"):
-            raise ValueError("BEV2PRModule needs its DataModule (bev2pr.data.VPRDataModule) to know the index: "
-                             "call Trainer.fit/validate/test(module, datamodule=dm)")
+            raise Bev2prError("BEV2PRModule needs its DataModule (bev2pr.data.VPRDataModule) to know the index: "
+                              "call Trainer.fit/validate/test(module, datamodule=dm)")
         if dm.index is None:
             dm.setup(stage)
         if stage in ("fit", "validate"):
@@ -379,7 +348,7 @@ class BEV2PRModule(L.LightningModule):
             return {k: v.reshape(-1, *v.shape[ids.ndim:])
                     for k, v in self.cache.lookup(ids, self.device, names=names).items()}
         if "image" not in batch and "images" not in batch:
-            raise ValueError("the batch holds no images (load_images=False) and the module has no feature_cache_dir")
+            raise Bev2prError("the batch holds no images (load_images=False) and the module has no feature_cache_dir")
         images = batch["image"] if single else batch["images"].flatten(0, 1)
         cams = [batch[k] if single else batch[k].flatten(0, 1) for k in CAMERA_KEYS] if self.net.structural else []
         return self.net.frozen(images, *cams)
@@ -440,8 +409,8 @@ class BEV2PRModule(L.LightningModule):
             limit = getattr(self.trainer, f"limit_{prefix}_batches", 1.0)
             if limit == 1.0:
                 raise
-            raise ValueError(f"{err}; {prefix} ran on part of its split (limit_{prefix}_batches={limit}): "
-                             f"let it see the whole split") from None
+            raise Bev2prError(f"{err}; {prefix} ran on part of its split (limit_{prefix}_batches={limit}): "
+                              f"let it see the whole split") from None
         self.log_dict({f"{prefix}/{k}": v.float() for k, v in res.items() if not torch.isnan(v)})
         self.log(f"{prefix}/R@1", res["recall@1"].float(), prog_bar=True, logger=False)
         metric.reset()

@@ -40,6 +40,7 @@ from torch import Tensor, nn
 from bev2pr.aggregators import create_aggregator
 from bev2pr.backbone import HEAD_CHANNELS, TOP_CHANNELS, EfficientNetTrunk, normalize_images
 from bev2pr.bev.model import CameraToBEV
+from bev2pr.errors import Bev2prError
 from bev2pr.vpr.refinement import MOBILESAL_STAGES, FeatureRefinement
 
 #: Stride of the refinement's first four stages for each Stage I tap (see :class:`FeatureRefinement`).
@@ -107,12 +108,12 @@ class BEV2PRNet(nn.Module):
                  refinement_strides: Sequence[int] | None = None) -> None:
         super().__init__()
         if (structural or share_bottom) and stage1 is None:
-            raise ValueError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
-                             "plain single-stream network use structural=False, share_bottom=False")
+            raise Bev2prError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
+                              "plain single-stream network use structural=False, share_bottom=False")
         if bev_tap not in REFINEMENT_STRIDES:
-            raise ValueError(f"bev_tap must be one of {', '.join(REFINEMENT_STRIDES)}, got {bev_tap!r}")
+            raise Bev2prError(f"bev_tap must be one of {', '.join(REFINEMENT_STRIDES)}, got {bev_tap!r}")
         if structural and not 0 < structural_dim < descriptor_dim:
-            raise ValueError(f"structural_dim must lie in (0, descriptor_dim={descriptor_dim}), got {structural_dim}")
+            raise Bev2prError(f"structural_dim must lie in (0, descriptor_dim={descriptor_dim}), got {structural_dim}")
         self.structural, self.share_bottom, self.bev_tap = structural, share_bottom, bev_tap
         self.normalize_fused, self.normalize_bev = normalize_fused, normalize_bev
         self.stage1 = _freeze(stage1) if stage1 is not None else None
@@ -137,20 +138,23 @@ class BEV2PRNet(nn.Module):
             strides = REFINEMENT_STRIDES[bev_tap] if refinement_strides is None else refinement_strides
             if (not isinstance(strides, Sequence) or isinstance(strides, str) or len(strides) != 4
                     or any(s not in (1, 2) for s in strides)):
-                raise ValueError(f"refinement_strides are the strides of the refinement's first four stages, each "
-                                 f"1 or 2, e.g. {list(REFINEMENT_STRIDES[bev_tap])}; got {refinement_strides!r}")
+                raise Bev2prError(f"refinement_strides are the strides of the refinement's first four stages, each "
+                                  f"1 or 2, e.g. {list(REFINEMENT_STRIDES[bev_tap])}; got {refinement_strides!r}")
             stages = [(t, c, n, int(s)) for (t, c, n, _), s in zip(MOBILESAL_STAGES[:4], strides)]
             self.refinement = FeatureRefinement(tap_channels, structural_dim, last_stride=1, stages=stages)
             if isinstance(structural_head, bool) or not isinstance(structural_head, int) or structural_head < 0:
-                raise ValueError(f"structural_head must be an integer ≥ 0 (channels; 0: none), got {structural_head!r}")
+                raise Bev2prError(f"structural_head must be an integer ≥ 0 (channels; 0: none), "
+                                  f"got {structural_head!r}")
             self.structural_head = nn.Sequential(
                 nn.Conv2d(structural_dim, structural_head, 1, bias=False), nn.BatchNorm2d(structural_head),
                 nn.SiLU(inplace=True)) if structural_head else None
             try:
                 self.structural_pool = create_aggregator(structural_aggregator, structural_head or structural_dim,
                                                          out_dim=structural_dim, **(structural_aggregator_kwargs or {}))
-            except (KeyError, TypeError, ValueError) as err:  # say which of the two aggregators is wrong
-                raise type(err)(f"structural_aggregator: {err}") from None
+            except Bev2prError as err:  # say which of the two aggregators is wrong
+                raise err.within("structural_aggregator") from None
+            except TypeError as err:
+                raise TypeError(f"structural_aggregator: {err}") from None
             self.w_v = nn.Parameter(torch.ones(()))
             self.w_s = nn.Parameter(torch.tensor(float(w_s_init)))
         self.descriptor_dim, self.visual_dim = descriptor_dim, visual_dim
@@ -189,8 +193,8 @@ class BEV2PRNet(nn.Module):
                 out["block11"] = self._visual_bottom(image)
             if bev:
                 if any(c is None for c in (intrinsics, post_rot, post_tran, bev_from_camera)):
-                    raise ValueError("the structural stream needs the cameras: intrinsics, post_rot, post_tran, "
-                                     "bev_from_camera")
+                    raise Bev2prError("the structural stream needs the cameras: intrinsics, post_rot, post_tran, "
+                                      "bev_from_camera")
                 trunk = self.stage1.trunk
                 f11 = out["block11"] if self.share_bottom else trunk.bottom(trunk.normalize(image))
                 out["bev"] = self.stage1.bev_features(f11, intrinsics, post_rot, post_tran, bev_from_camera,

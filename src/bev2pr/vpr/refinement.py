@@ -13,6 +13,8 @@ from collections.abc import Sequence
 
 from torch import Tensor, nn
 
+from bev2pr.errors import Bev2prError
+
 #: (expansion, channels, blocks, stride) of the five stages; the last stage's channels and stride are the
 #: BEV modification (MobileSal: 320 channels, stride 2).
 MOBILESAL_STAGES = ((1, 16, 2, 2), (4, 32, 2, 2), (4, 64, 2, 2), (4, 96, 2, 2), (4, 320, 2, 2))
@@ -50,7 +52,7 @@ class FeatureRefinement(nn.Module):
                  stages: Sequence[tuple[int, int, int, int]] = MOBILESAL_STAGES[:4]) -> None:
         super().__init__()
         if len(stages) != 4:
-            raise ValueError(f"FeatureRefinement has five stages: give the first four, got {len(stages)}")
+            raise Bev2prError(f"FeatureRefinement has five stages: give the first four, got {len(stages)}")
         t_last, _, n_last, _ = MOBILESAL_STAGES[4]
         blocks: list[nn.Module] = []
         cin = in_channels

@@ -39,7 +39,12 @@ class MACWhiten(nn.Module):
     Attributes:
         in_channels: ``C``.
         out_dim: ``D``, the length of the descriptor ``forward`` returns (the registry checks it).
+        title: how ``bev2pr report`` names it in tables (optional; default: the entry point's name).
+        paper_640: the options for the paper's 640-d setting (optional; ``bev2pr.aggregators.paper_640_options``).
     """
+
+    title = "MAC-W"
+    paper_640: dict = {}
 
     def __init__(self, in_channels: int, out_dim: int | None = None, whiten: bool = True) -> None:
         super().__init__()

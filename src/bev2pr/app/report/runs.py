@@ -1,0 +1,283 @@
+"""Run loading of ``bev2pr report``: Stage II runs with their test-split recall, and Stage I examples.
+
+:func:`load_run` reads a Stage II run folder (its ``config.yaml``, the VPR-NuScenes index it names and the
+test-split descriptors of ``bev2pr vpr predict``) and computes recall@1..25 with :class:`bev2pr.eval.RecallAtK`;
+:func:`load_bev_examples` reads the predicted maps of a Stage I run with their ground truth. Run folders are
+found and read with :mod:`bev2pr.runs.layout` and :mod:`bev2pr.runs.predictions`.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from bev2pr.aggregators.registry import aggregator_title
+from bev2pr.errors import Bev2prError
+from bev2pr.geometry import CLASSES
+from bev2pr.protocol import DIFFICULTIES
+from bev2pr.runs.layout import (
+    PREDICTIONS_DIR,
+    RunFolderError,
+    config_section,
+    find_run,
+    find_stage1_run,
+    predict_command,
+    read_config,
+    resolve_path,
+)
+from bev2pr.runs.predictions import DESCRIPTORS_FILE, TOKENS_FILE, read_bev_map, read_descriptors, read_tokens
+
+if TYPE_CHECKING:
+    from bev2pr.data.index import VPRIndex
+    from bev2pr.eval.recall import Rankings
+
+#: The ranks N of the recall curves (``recall@N`` for N = 1..25).
+RECALL_N: tuple[int, ...] = tuple(range(1, 26))
+#: Query subsets of the curves: all test queries, then each difficulty.
+SUBSETS: tuple[str, ...] = ("whole", *DIFFICULTIES)
+
+
+class ReportError(Bev2prError):
+    """A run folder, config or prediction file that the report cannot use; the message says what would do."""
+
+
+@dataclass
+class RunResult:
+    """One Stage II run, its test-split descriptors and their recall.
+
+    Attributes:
+        path: the run folder (``runs/<name>/version_<n>``), as given.
+        name: the row name in tables and legends.
+        aggregator: ``model.aggregator`` of the config (registry name).
+        structural: ``model.structural`` (the BEV stream, "w/ BEV").
+        config: the whole ``config.yaml``.
+        dataroot: ``data.dataroot``, resolved (images are read from it).
+        index: the VPR-NuScenes index of the run (``data.index_dir``).
+        rows: ``(N,)`` int64 index rows of the test split, ascending, each once.
+        descriptors: ``(N, D)`` float32; row ``i`` describes index row ``rows[i]``.
+        recall: :meth:`RecallAtK.compute` with k = 1..25, as floats (percent): ``recall@k``,
+            ``<subset>/recall@k`` for ``easy``, ``semi_hard``, ``hard`` (NaN without queries), ``queries``
+            and ``<subset>/queries``.
+        rankings: :meth:`RecallAtK.rankings` behind ``recall``: each query's first 25 test samples.
+    """
+
+    path: Path
+    name: str
+    aggregator: str
+    structural: bool
+    config: dict
+    dataroot: Path
+    index: VPRIndex
+    rows: np.ndarray
+    descriptors: np.ndarray
+    recall: dict[str, float] = field(default_factory=dict)
+    rankings: Rankings | None = None
+
+    def recall_at(self, subset: str, k: int) -> float:
+        """Recall@k in percent of ``subset`` (``whole``, ``easy``, ``semi_hard``, ``hard``); NaN without queries."""
+        key = f"recall@{k}" if subset == "whole" else f"{subset}/recall@{k}"
+        if key not in self.recall:
+            raise KeyError(f"no {key} in the recall of {self.path}: subsets {', '.join(SUBSETS)}, k 1..{RECALL_N[-1]}")
+        return self.recall[key]
+
+    def queries(self, subset: str = "whole") -> int:
+        """Number of test queries of ``subset``."""
+        return int(self.recall["queries" if subset == "whole" else f"{subset}/queries"])
+
+
+# --- runs -----------------------------------------------------------------------------------------------------
+
+def default_name(aggregator: str, structural: bool) -> str:
+    """``"Conv-AP w/ BEV"``: the paper's aggregator name and the structural stream."""
+    return f"{aggregator_title(aggregator)} {'w/' if structural else 'w/o'} BEV"
+
+
+def _load_index(run: Path, cfg: dict) -> VPRIndex:
+    from bev2pr.data.errors import DatasetError
+    from bev2pr.data.index import IndexConfig, VPRIndex, build_index
+    from bev2pr.data.reading import read_front_camera
+
+    data = config_section(cfg, "data")
+    where = f"{Path(run) / 'config.yaml'}"
+    raw = data.get("index") or {}
+    try:
+        expect = IndexConfig(**raw) if isinstance(raw, dict) else None
+        if expect is not None:
+            expect.validate()
+    except (TypeError, ValueError) as err:
+        raise ReportError(f"{where}: data.index is not an index configuration ({err})") from None
+    try:
+        if data.get("index_dir"):
+            return VPRIndex.load(resolve_path(str(data["index_dir"]), run, cfg), expect=expect)
+        if not data.get("dataroot"):
+            raise ReportError(f"{where} names neither data.index_dir nor data.dataroot: the report needs the index "
+                              f"of the run's data")
+        root = resolve_path(str(data["dataroot"]), run, cfg)
+        return build_index(read_front_camera(root, str(data.get("version") or "v1.0-trainval")),
+                           expect or IndexConfig())
+    except DatasetError as err:
+        raise err.within(f"run {run} (the index of {where})") from None
+
+
+def load_run(path: str | Path, name: str | None = None) -> RunResult:
+    """Load one Stage II run and compute its test-split recall (k = 1..25), as ``bev2pr vpr test`` does.
+
+    Args:
+        path: ``runs/<name>/version_<n>/`` or ``runs/<name>/`` (see :func:`find_run`).
+        name: row name (default :func:`default_name` of the config's aggregator and structural stream).
+
+    Raises:
+        ReportError: not a run folder, a config without ``model.aggregator`` (e.g. a Stage I run), missing or
+            malformed predictions (the message gives the ``bev2pr vpr predict`` command), predictions of another
+            index, of another split or of part of the test split, NaN descriptors.
+    """
+    import torch
+
+    from bev2pr.eval.recall import RecallAtK, RetrievalGroundTruth
+
+    run = find_run(path)
+    cfg = read_config(run)
+    model, data = config_section(cfg, "model"), config_section(cfg, "data")
+    where = run / "config.yaml"
+    if "aggregator" not in model:
+        stage1 = " — it looks like a Stage I run (`bev2pr bev`): give it as --stage1" if "classes" in model else ""
+        raise ReportError(f"{where} is not the config of a Stage II run (`bev2pr vpr fit`): it lacks "
+                          f"model.aggregator{stage1}")
+    aggregator = str(model["aggregator"])
+    structural = model.get("structural", True)  # BEV2PRModule's default
+    if not isinstance(structural, bool):
+        raise ReportError(f"{where}: model.structural must be true or false, got {structural!r}")
+    pred = run / PREDICTIONS_DIR
+    desc_path, tok_path = pred / DESCRIPTORS_FILE, pred / TOKENS_FILE
+    fix = f"write them with: {predict_command(run)}"
+    desc, tokens = read_descriptors(pred, fix)
+    index = _load_index(run, cfg)
+    dataroot = resolve_path(str(data.get("dataroot") or index.meta.get("dataroot") or "."), run, cfg)
+    row_of = {t: i for i, t in enumerate(index.tokens)}
+    unknown = [t for t in tokens if t not in row_of]
+    if unknown:
+        raise ReportError(f"{tok_path} names sample {unknown[0]} (and {len(unknown) - 1} more) that the run's index "
+                          f"lacks: the descriptors were predicted on other data than data.index_dir of {where}; {fix}")
+    rows = np.array([row_of[t] for t in tokens], dtype=np.int64)
+    rows, first = np.unique(rows, return_index=True)
+    desc = np.asarray(desc[first], dtype=np.float32)
+    test = np.asarray(index["split"])[rows] == "test"
+    if not test.any():
+        splits = ", ".join(sorted(set(np.asarray(index["split"])[rows].tolist())))
+        raise ReportError(f"{desc_path} holds descriptors of the {splits} split, none of the test split; {fix}")
+    rows, desc = rows[test], desc[test]
+    all_test = index.rows("test")
+    if len(rows) != len(all_test):
+        missing = np.setdiff1d(all_test, rows)
+        raise ReportError(f"{desc_path} holds descriptors of {len(rows)} of the {len(all_test)} test samples "
+                          f"(the first missing: {index.tokens[missing[0]]}); recall needs the whole test split: "
+                          f"predict it without --trainer.limit_predict_batches: {predict_command(run)}")
+    metric = RecallAtK(RetrievalGroundTruth.from_index(index), k=RECALL_N)
+    try:
+        metric.update(torch.from_numpy(desc), torch.from_numpy(rows))
+        recall = {k: float(v) for k, v in metric.compute().items()}
+        rankings = metric.rankings()
+    except ValueError as err:
+        raise ReportError(f"{desc_path}: {err}") from None
+    return RunResult(run, name or default_name(aggregator, structural), aggregator, structural, cfg, dataroot, index,
+                     rows, desc, recall, rankings)
+
+
+def load_runs(paths: Sequence[str | Path], names: Sequence[str] | None = None) -> list[RunResult]:
+    """:func:`load_run` of each path; ``names`` gives the row names (one per path). Default names that
+    repeat get their run folder appended (``Conv-AP w/ BEV (vpr_convap_bev/version_1)``)."""
+    paths = list(paths)
+    if not paths:
+        raise ReportError("give at least one Stage II run folder")
+    if names is not None and len(names) != len(paths):
+        raise ReportError(f"--names gives {len(names)} name(s) for {len(paths)} run(s); give one name per RUN, in "
+                          f"the same order")
+    runs = [load_run(p, None if names is None else names[i]) for i, p in enumerate(paths)]
+    if names is None:
+        seen = [r.name for r in runs]
+        for r in runs:
+            if seen.count(r.name) > 1:
+                r.name = f"{r.name} ({r.path.parent.name}/{r.path.name})"
+    return runs
+
+
+# --- numbers --------------------------------------------------------------------------------------------------
+
+def recall_curves(run: RunResult, n: Sequence[int] = RECALL_N) -> dict[str, np.ndarray]:
+    """Recall@N in percent for every ``N`` in ``n`` (default 1..25): ``{subset: (len(n),) float64}`` for
+    ``whole``, ``easy``, ``semi_hard``, ``hard`` (NaN where a subset has no queries)."""
+    return {s: np.array([run.recall_at(s, k) for k in n], dtype=np.float64) for s in SUBSETS}
+
+
+# --- Stage I --------------------------------------------------------------------------------------------------
+
+@dataclass
+class BEVExample:
+    """One Stage I test sample: ``gt`` ``(C, H, W)`` uint8 in {0, 1} and ``pred`` ``(C, H, W)`` float32
+    probabilities, channels ``classes`` (the Stage I model's classes)."""
+
+    token: str
+    gt: np.ndarray
+    pred: np.ndarray
+    classes: tuple[str, ...]
+
+
+def load_bev_examples(stage1: str | Path, n: int = 4) -> list[BEVExample]:
+    """The first ``n`` predictions of a Stage I run (``predictions/<token>.png`` of ``bev2pr bev predict``, in
+    ``tokens.csv`` order) with their ground truth, drawn from the map through the run's
+    :class:`~bev2pr.data.BEVPretrainDataModule` (its ``data:`` section of ``config.yaml``)."""
+    from bev2pr.data.datamodules import BEVPretrainDataModule
+    from bev2pr.data.errors import DatasetError
+
+    try:
+        run = find_stage1_run(stage1)
+    except RunFolderError as err:
+        raise err.within("--stage1") from None
+    cfg = read_config(run)
+    model, data = config_section(cfg, "model"), config_section(cfg, "data")
+    where = run / "config.yaml"
+    if "aggregator" in model or ("classes" not in model and "dataroot" not in data):
+        raise ReportError(f"--stage1 {run}: {where} is not the config of a Stage I run (`bev2pr bev fit`)")
+    classes = tuple(model.get("classes") or CLASSES)
+    bad = [c for c in classes if c not in CLASSES]
+    if bad:
+        raise ReportError(f"{where}: model.classes names {bad[0]!r}; valid: {', '.join(CLASSES)}")
+    fix = f"write them with: {predict_command(run, 'bev')}"
+    pred_dir = run / PREDICTIONS_DIR
+    tokens = read_tokens(pred_dir, fix)[:n]
+    kwargs = {k: data[k] for k in ("version", "index", "transform", "raster") if data.get(k) is not None}
+    for k in ("index_dir", "cache_dir"):
+        if data.get(k):
+            kwargs[k] = str(resolve_path(str(data[k]), run, cfg))
+    if not data.get("dataroot"):
+        raise ReportError(f"{where} lacks data.dataroot (the dataroot whose map gives the ground truth)")
+    try:
+        dm = BEVPretrainDataModule(str(resolve_path(str(data["dataroot"]), run, cfg)), num_workers=0, pin_memory=False,
+                                   **kwargs)
+        dm.setup("predict")
+    except DatasetError as err:
+        raise err.within(f"Stage I run {run}") from None
+    except TypeError as err:
+        raise ReportError(f"Stage I run {run}: {err}") from None
+    row_of = {t: i for i, t in enumerate(dm.samples.token)}
+    channels = [CLASSES.index(c) for c in classes]
+    out = []
+    for t in tokens:
+        pred = read_bev_map(pred_dir, t, fix)
+        if t not in row_of:
+            raise ReportError(f"{pred_dir / TOKENS_FILE} names sample {t} that the index of {where} lacks; {fix}")
+        i = row_of[t]
+        s = dm.samples
+        gt = dm.val_set.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i])
+        if pred.shape[1:] != gt.shape[1:]:
+            raise ReportError(f"{pred_dir / t}.png is {pred.shape[2]}×{pred.shape[1]} but the ground truth grid of "
+                              f"{where} is {gt.shape[2]}×{gt.shape[1]}; {fix}")
+        out.append(BEVExample(t, gt[channels], pred[channels], classes))
+    return out
+
+
+__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "ReportError", "RunResult", "default_name", "load_bev_examples",
+           "load_run", "load_runs", "recall_curves"]

@@ -1,0 +1,169 @@
+"""Run folders: where ``bev2pr bev|vpr`` write, and how every other command finds what they wrote.
+
+A run is ``<save_dir>/<name>/version_<n>/``, the folder of its TensorBoard logger (default ``runs/<config file
+name>/``): ``config.yaml`` (the LightningCLI's whole config), ``hparams.yaml``, the event log, ``checkpoints/``
+(the best by the monitored metric and ``last.ckpt``), ``pictures/`` and, after ``predict``, ``predictions/``
+(:mod:`bev2pr.runs.predictions`). A command given ``runs/<name>/`` takes its newest ``version_<n>/``, preferring
+one that holds what the command reads. Paths inside ``config.yaml`` are resolved from the current folder, else
+from the folder the run was launched from (:func:`resolve_path`).
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import yaml
+
+from bev2pr.errors import Bev2prError
+from bev2pr.runs.predictions import DESCRIPTORS_FILE, TOKENS_FILE
+
+#: The LightningCLI's config of the run.
+CONFIG_FILE = "config.yaml"
+#: Checkpoints of the run (``last.ckpt`` and the best).
+CHECKPOINTS_DIR = "checkpoints"
+#: What ``predict`` writes by default.
+PREDICTIONS_DIR = "predictions"
+#: Pictures drawn during validation and test.
+PICTURES_DIR = "pictures"
+
+
+class RunFolderError(Bev2prError):
+    """A path that is not the run folder asked for, or a run's ``config.yaml`` that cannot be read."""
+
+
+def version_dirs(folder: Path) -> list[Path]:
+    """The ``version_<n>/`` folders of ``runs/<name>/``, oldest first."""
+    found = []
+    for d in folder.iterdir():
+        m = re.fullmatch(r"version_(\d+)", d.name)
+        if m and d.is_dir():
+            found.append((int(m.group(1)), d))
+    return [d for _, d in sorted(found)]
+
+
+def _newest(folder: Path, holding: str) -> Path | None:
+    """The newest ``version_<n>/`` of ``folder`` with a ``config.yaml``, preferring one that holds ``holding``."""
+    versions = [d for d in version_dirs(folder) if (d / CONFIG_FILE).is_file()]
+    preferred = [d for d in versions if (d / holding).is_file()]
+    return (preferred or versions or [None])[-1]
+
+
+def find_run(path: str | Path) -> Path:
+    """The Stage II run folder of ``path``: ``runs/<name>/version_<n>/`` itself, or for ``runs/<name>/`` its newest
+    ``version_<n>/`` holding ``predictions/descriptors.npy`` (else its newest ``version_<n>/``).
+
+    Raises:
+        RunFolderError: ``path`` is missing, or is no run folder (no ``config.yaml``, no ``version_<n>/``).
+    """
+    p = Path(path)
+    want = "give runs/<name>/version_<n>/ as `bev2pr vpr fit` writes it, or runs/<name>/ for its newest version"
+    if not p.is_dir():
+        raise RunFolderError(f"run folder {p} does not exist{' (it is a file)' if p.exists() else ''}; {want}")
+    if (p / CONFIG_FILE).is_file():
+        return p
+    run = _newest(p, f"{PREDICTIONS_DIR}/{DESCRIPTORS_FILE}")
+    if run is None:
+        raise RunFolderError(f"{p} is not a run folder: it holds no config.yaml and no version_<n>/ folder with "
+                             f"one; {want}")
+    return run
+
+
+def find_stage1_run(path: str | Path) -> Path:
+    """A Stage I run folder from ``runs/<name>/version_<n>/``, ``runs/<name>/`` (its newest version with
+    ``predictions/tokens.csv``) or a checkpoint ``<run>/checkpoints/<file>.ckpt`` inside one.
+
+    Raises:
+        RunFolderError: none of these.
+    """
+    p = Path(path)
+    if p.is_file() and p.suffix == ".ckpt":
+        run = p.parent.parent
+        if p.parent.name != CHECKPOINTS_DIR or not (run / CONFIG_FILE).is_file():
+            raise RunFolderError(f"{p} is a checkpoint outside a run folder: give the Stage I run folder "
+                                 f"(runs/<name>/version_<n>/) whose predictions/ `bev2pr bev predict` wrote")
+        return run
+    if p.is_dir() and not (p / CONFIG_FILE).is_file():
+        run = _newest(p, f"{PREDICTIONS_DIR}/{TOKENS_FILE}")
+        if run is not None:
+            return run
+    if not p.is_dir() or not (p / CONFIG_FILE).is_file():
+        raise RunFolderError(f"{p} is not a Stage I run folder (no config.yaml): give runs/<name>/version_<n>/ of "
+                             f"`bev2pr bev fit`, runs/<name>/, or a checkpoint in its checkpoints/")
+    return p
+
+
+def read_config(run: Path) -> dict:
+    """``run/config.yaml`` as a dict (one :class:`RunFolderError` if it is unreadable or not a mapping)."""
+    path = Path(run) / CONFIG_FILE
+    try:
+        cfg = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise RunFolderError(f"{path} is not valid YAML ({str(err).splitlines()[0]}); it is written by the "
+                             f"LightningCLI (`bev2pr vpr fit`): was it edited by hand or cut short?") from None
+    except OSError as err:
+        raise RunFolderError(f"cannot read {path}: {err.strerror}") from None
+    if not isinstance(cfg, dict):
+        raise RunFolderError(f"{path} must be a YAML mapping (the LightningCLI's config with model: and data:), "
+                             f"got {type(cfg).__name__}")
+    return cfg
+
+
+def config_section(cfg: dict, name: str) -> dict:
+    """``cfg[name]`` as a mapping of its options (the ``init_args`` of a ``class_path`` form); ``{}`` if absent."""
+    sec = cfg.get(name)
+    if isinstance(sec, dict) and isinstance(sec.get("init_args"), dict):
+        sec = sec["init_args"]
+    return sec if isinstance(sec, dict) else {}
+
+
+def launch_dir(run: Path, cfg: dict) -> Path | None:
+    """The folder a run was launched from: its run folder minus ``<save_dir>/<name>/version_<n>`` when the
+    logger's ``save_dir`` was relative (``runs`` → three levels up); ``None`` when unknown."""
+    save_dir = config_section(config_section(cfg, "trainer"), "logger").get("save_dir")
+    if not isinstance(save_dir, str) or not save_dir or Path(save_dir).is_absolute() or ".." in Path(save_dir).parts:
+        return None
+    parts = Path(save_dir).parts
+    save = Path(run).absolute().parent.parent
+    if save.parts[len(save.parts) - len(parts):] != parts:
+        return None
+    return Path(*save.parts[:len(save.parts) - len(parts)])
+
+
+def resolve_path(value: str, run: Path, cfg: dict) -> Path:
+    """A path of ``config.yaml``: absolute as is; relative from the current folder if it exists there, else
+    from the run's launch folder if it exists there, else from the current folder."""
+    p = Path(value).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    launch = launch_dir(run, cfg)
+    if launch is not None and (launch / p).exists():
+        return launch / p
+    return p
+
+
+def checkpoint_of(run: Path) -> Path:
+    """The run's ``checkpoints/last.ckpt``, else its first checkpoint (the path of ``last.ckpt`` when none)."""
+    ckpts = Path(run) / CHECKPOINTS_DIR
+    if (ckpts / "last.ckpt").is_file():
+        return ckpts / "last.ckpt"
+    found = sorted(ckpts.glob("*.ckpt")) if ckpts.is_dir() else []
+    return found[0] if found else ckpts / "last.ckpt"
+
+
+def predictions_dir(output_dir: str | Path | None, log_dir: str | Path | None) -> Path:
+    """Where ``predict`` writes: ``output_dir``, else the run folder's ``predictions/`` (``log_dir`` is the
+    Trainer's; the current folder without a logger)."""
+    return Path(output_dir) if output_dir else Path(log_dir or ".") / PREDICTIONS_DIR
+
+
+def predict_command(run: str | Path, stage: str = "vpr") -> str:
+    """The command that writes ``run/predictions/``: the test split's descriptors (``vpr``) or BEV maps (``bev``)."""
+    run = Path(run)
+    split = " --data.predict_split test" if stage == "vpr" else ""
+    return (f"bev2pr {stage} predict --config {run / CONFIG_FILE} --ckpt_path {checkpoint_of(run)}{split} "
+            f"--prediction_writer.output_dir {run / PREDICTIONS_DIR}")
+
+
+__all__ = ["CHECKPOINTS_DIR", "CONFIG_FILE", "PICTURES_DIR", "PREDICTIONS_DIR", "RunFolderError", "checkpoint_of",
+           "config_section", "find_run", "find_stage1_run", "launch_dir", "predict_command", "predictions_dir",
+           "read_config", "resolve_path", "version_dirs"]

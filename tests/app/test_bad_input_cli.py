@@ -1,0 +1,60 @@
+"""Bad command-line flags (bev2pr.app): each is refused with the flag's name, and nothing is written.
+
+Bad input, the contract (tests/conftest.py): every class of it gets one clear error and leaves the user's
+files as they were. Each case goes through the real CLI or the public API and asserts on the message and on
+what is left on disk. Every new command adds its cases to the test_bad_input_*.py of its area.
+"""
+import pytest
+
+from helpers import listing, run_cli
+
+SYNTH_FLAGS = [
+    (["--scenes", "0"], "argument --scenes: must lie in [1, 10000], got 0"),
+    (["--scenes", "99999999999999999999"], "argument --scenes: must lie in [1, 10000], got 99999999999999999999"),
+    (["--scenes", "10000", "--frames", "2000"], "10000 scenes × 2000 frames = 20,000,000 images is more than "
+                                                "500,000"),
+    (["--scenes", "many"], "argument --scenes: must be an integer, got 'many'"),
+    (["--seed", "-1"], "argument --seed: must be ≥ 0, got -1"),
+    (["--frames", "1"], "argument --frames: must lie in [2, 2000], got 1"),
+    (["--workers", "0"], "argument --workers: must lie in [1, 256], got 0"),
+    (["--workers", "100000"], "argument --workers: must lie in [1, 256], got 100000"),
+    (["--image-size", "0x270"], "argument --image-size: must be WIDTHxHEIGHT with positive sides"),
+    (["--image-size", "big"], "argument --image-size: must be WIDTHxHEIGHT in pixels"),
+    (["--image-size", "20000x9000"], "image size 20000x9000 is out of range; use 64x36 up to 4096x4096"),
+    (["--preview-width", "10"], "argument --preview-width: must lie in [64, 2048], got 10"),
+    (["--location", "paris"], "unknown location 'paris'; nuScenes maps are: singapore-onenorth"),
+    (["--version", "../v1.0-trainval"], "version '../v1.0-trainval' is not a table folder name"),
+    (["--version", "maps"], "version 'maps' is not a table folder name"),
+    (["--version", "/tmp/elsewhere"], "version '/tmp/elsewhere' is not a table folder name"),
+    (["--version", ""], "version '' is not a table folder name"),
+]
+
+
+INDEX_FLAGS = [
+    (["--dist", "-1"], "argument --dist: must be > 0, got -1"),
+    (["--dist", "inf"], "argument --dist: must be a finite number, got 'inf'"),
+    (["--dist", "nan"], "argument --dist: must be a finite number, got 'nan'"),
+    (["--angle", "0"], "argument --angle: must lie in (0, 180], got 0"),
+    (["--angle", "400"], "argument --angle: must lie in (0, 180], got 400"),
+    (["--ahead", "-5"], "argument --ahead: must be ≥ 0, got -5"),
+    (["--test-fraction", "1.5"], "argument --test-fraction: must lie in (0, 1), got 1.5"),
+    (["--test-fraction", "1"], "argument --test-fraction: must lie in (0, 1), got 1"),
+    (["--seed", "-1"], "argument --seed: must be ≥ 0, got -1"),
+    (["--angle", "180.0001"], "argument --angle: must lie in (0, 180], got 180.0001"),
+    (["--version", ""], "version '' is not a table folder name"),
+    (["--version", "../tiny/v1.0-trainval"], "version '../tiny/v1.0-trainval' is not a table folder name"),
+]
+
+
+@pytest.mark.parametrize("flags,message", SYNTH_FLAGS, ids=[" ".join(f) for f, _ in SYNTH_FLAGS])
+def test_synth_flags(flags, message, tmp_path, capsys):
+    msg = run_cli(["synth", "--out", str(tmp_path / "w"), "--no-progress", *flags], capsys)
+    assert message in msg
+    assert listing(tmp_path) == []
+
+
+@pytest.mark.parametrize("flags,message", INDEX_FLAGS, ids=[" ".join(f) for f, _ in INDEX_FLAGS])
+def test_index_flags(flags, message, tiny_root, tmp_path, capsys):
+    msg = run_cli(["index", "--dataroot", str(tiny_root), "--out", str(tmp_path / "idx"), *flags], capsys)
+    assert message in msg
+    assert listing(tmp_path) == []

@@ -1,0 +1,281 @@
+"""``bev2pr report``: the table's numbers against a brute-force recall, the Δ row, the pictures, bad input."""
+import csv
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from bev2pr.app.cli import main as cli_main
+from bev2pr.data import BEVGroundTruth, IndexConfig, RasterConfig, VPRIndex
+from bev2pr.report import (
+    RECALL_N,
+    example_queries,
+    find_run,
+    find_stage1_run,
+    load_bev_examples,
+    load_run,
+    load_runs,
+    plot_bev,
+    recall_curves,
+    results_csv,
+    results_table,
+    retrievals,
+)
+from bev2pr.runs import RunFolderError
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _config(dm, index_dir, aggregator: str, structural: bool, name: str) -> dict:
+    return {"seed_everything": 0,
+            "trainer": {"logger": {"class_path": "lightning.pytorch.loggers.TensorBoardLogger",
+                                   "init_args": {"save_dir": "runs", "name": name, "version": None}}},
+            "model": {"stage1_checkpoint": None, "aggregator": aggregator, "structural": structural},
+            "data": {"dataroot": dm.dataroot, "version": "v1.0-trainval", "index_dir": str(index_dir),
+                     "index": dataclasses.asdict(IndexConfig()), "predict_split": "test"}}
+
+
+def _make_run(folder: Path, cfg: dict, tokens=None, desc=None) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "config.yaml").write_text("# lightning.pytorch==2.6.6\n" + yaml.safe_dump(cfg, sort_keys=False))
+    if desc is not None:
+        (folder / "predictions").mkdir()
+        np.save(folder / "predictions" / "descriptors.npy", np.asarray(desc, np.float32))
+        (folder / "predictions" / "tokens.csv").write_text("token\n" + "\n".join(tokens) + "\n")
+    return folder
+
+
+def _position_descriptors(index, rows, rng, noise):
+    """Descriptors that follow the image position and heading (positives are near), plus noise."""
+    h = np.deg2rad(index["heading_deg"][rows])
+    d = np.stack([index["x"][rows] / 10, index["y"][rows] / 10, 2 * np.cos(h), 2 * np.sin(h)], axis=1)
+    return d + noise * rng.standard_normal(d.shape)
+
+
+@pytest.fixture(scope="module")
+def index_dir(vpr_data, tmp_path_factory) -> Path:
+    """The tiny world's index with train and test merged into one test split: its test split alone holds no hard
+    query, the merged one holds hard and semi-hard ones (positives stay within one split, so they all hold)."""
+    tiny = vpr_data.index
+    split = np.where(tiny["split"] == "train", "test", tiny["split"])
+    meta = {**tiny.meta, "config": dataclasses.asdict(tiny.config)}  # as meta.json holds it
+    merged = VPRIndex(tiny.config, {**tiny.columns, "split": split}, tiny.positives, meta)
+    return merged.save(tmp_path_factory.mktemp("report-index") / "index")
+
+
+@pytest.fixture(scope="module")
+def index(index_dir) -> VPRIndex:
+    return VPRIndex.load(index_dir)
+
+
+@pytest.fixture(scope="module")
+def runs(vpr_data, index, index_dir, tmp_path_factory):
+    """runs/vpr_convap/version_0 (random descriptors of the test split, index order) and runs/vpr_convap_bev with
+    version_0 (random), version_1 (position descriptors of *every* split, shuffled: the newest with predictions)
+    and version_2 (no predictions yet)."""
+    root = tmp_path_factory.mktemp("report") / "runs"
+    rng = np.random.default_rng(0)
+    test = index.rows("test")
+    a = _make_run(root / "vpr_convap" / "version_0", _config(vpr_data, index_dir, "convap", False, "vpr_convap"),
+                  index.tokens[test], rng.standard_normal((len(test), 16)))
+    bev = _config(vpr_data, index_dir, "convap", True, "vpr_convap_bev")
+    _make_run(root / "vpr_convap_bev" / "version_0", bev, index.tokens[test], rng.standard_normal((len(test), 16)))
+    every = rng.permutation(len(index))
+    b = _make_run(root / "vpr_convap_bev" / "version_1", bev, index.tokens[every],
+                  _position_descriptors(index, every, rng, 1.5))
+    _make_run(root / "vpr_convap_bev" / "version_2", bev)
+    return {"root": root, "without": a, "with": b, "with_name": root / "vpr_convap_bev"}
+
+
+def _descriptors_of(run_dir: Path, index) -> dict[int, np.ndarray]:
+    desc = np.load(run_dir / "predictions" / "descriptors.npy")
+    tokens = (run_dir / "predictions" / "tokens.csv").read_text().split()[1:]
+    row_of = {t: i for i, t in enumerate(index.tokens)}
+    return {row_of[t]: d for t, d in zip(tokens, desc)}
+
+
+def brute_force(run_dir: Path, index) -> dict[tuple[str, int], float]:
+    """Recall@k in percent by hand: every test query with a test positive ranks all other test samples of other
+    scenes by L2 distance; a success at k when one of the first k is a positive."""
+    desc = _descriptors_of(run_dir, index)
+    test = [int(r) for r in index.rows("test")]
+    pos = {(int(q), int(p)) for q, p in index.positives}
+    scene, diff = index["scene_name"], index["difficulty"]
+    first_hit: list[tuple[str, float]] = []
+    for q in test:
+        if not any((q, c) in pos for c in test):
+            continue
+        cand = sorted((c for c in test if scene[c] != scene[q]), key=lambda c: float(np.sum((desc[c] - desc[q]) ** 2)))
+        first = next((i for i, c in enumerate(cand) if (q, c) in pos), np.inf)
+        first_hit.append((str(diff[q]), first))
+    out = {}
+    for k in RECALL_N:
+        for subset in ("whole", "easy", "semi_hard", "hard"):
+            hits = [f < k for d, f in first_hit if subset in ("whole", d)]
+            out[subset, k] = 100.0 * float(np.mean(hits)) if hits else float("nan")
+    return out
+
+
+def test_recall_matches_brute_force(runs, index):
+    loaded = load_runs([runs["without"], runs["with_name"]])
+    assert loaded[1].path == runs["with"]  # the newest version holding descriptors
+    assert [r.name for r in loaded] == ["Conv-AP w/o BEV", "Conv-AP w/ BEV"]
+    assert loaded[0].queries() > 0 and loaded[0].queries("hard") > 0
+    for run, folder in zip(loaded, (runs["without"], runs["with"])):
+        ref = brute_force(folder, index)
+        curves = recall_curves(run)
+        for subset, curve in curves.items():
+            assert curve.shape == (len(RECALL_N),)
+            np.testing.assert_allclose(curve, [ref[subset, k] for k in RECALL_N], atol=1e-9, equal_nan=True)
+        np.testing.assert_array_equal(run.rows, index.rows("test"))  # other splits dropped, each row once
+    assert loaded[1].recall_at("whole", 1) > loaded[0].recall_at("whole", 1)  # position descriptors beat noise
+
+
+def test_table_and_delta(runs, index):
+    a, b = load_runs([runs["without"], runs["with"]])
+    ref_a, ref_b = brute_force(runs["without"], index), brute_force(runs["with"], index)
+    rows = list(csv.DictReader(results_csv([a, b]).splitlines()))
+    assert [r["method"] for r in rows] == ["Conv-AP w/o BEV", "Conv-AP w/ BEV", "Δ Conv-AP (w/ − w/o BEV)"]
+    for subset in ("whole", "easy", "hard", "semi_hard"):
+        for k in (1, 5, 10):
+            col = f"{subset}_R@{k}"
+            for row, want in ((rows[0], ref_a[subset, k]), (rows[1], ref_b[subset, k]),
+                              (rows[2], ref_b[subset, k] - ref_a[subset, k])):
+                assert float(row[col]) == pytest.approx(want, abs=1e-4, nan_ok=True)
+    assert rows[0]["structural"] == "false" and rows[1]["structural"] == "true" and rows[2]["run"] == ""
+    table = results_table([a, b])
+    header = table.splitlines()[0]
+    assert header.index("Whole R@1") < header.index("E R@1") < header.index("H R@1") < header.index("SH R@1")
+    line = next(t for t in table.splitlines() if t.startswith("| Conv-AP w/ BEV |"))
+    assert line.split("|")[2].strip() == f"{ref_b['whole', 1]:.1f}"
+    delta = next(t for t in table.splitlines() if t.startswith("| Δ"))
+    assert delta.split("|")[2].strip() == f"{ref_b['whole', 1] - ref_a['whole', 1]:+.1f}"
+    # No pair of one aggregator: no Δ row.
+    assert "Δ" not in results_table([b])
+    assert "Δ" not in results_table([a, load_run(runs["without"], name="again")])
+
+
+def test_retrievals_brute_force(runs, index):
+    run = load_run(runs["with"])
+    qs = example_queries(run, 4)
+    diff = list(index["difficulty"][qs])
+    order = {"hard": 0, "semi_hard": 1, "easy": 2}
+    assert [order[d] for d in diff] == sorted(order[d] for d in diff)  # hard ones first
+    hard = [int(r) for r in index.rows("test") if index["difficulty"][r] == "hard"]
+    assert [int(q) for q in qs[:len(hard)]] == hard[:4]
+    top, is_pos = retrievals(run, qs, 5)
+    desc = _descriptors_of(runs["with"], index)
+    pos = {(int(q), int(p)) for q, p in index.positives}
+    for q, got, got_pos in zip(qs, top, is_pos):
+        cand = [int(c) for c in index.rows("test") if index["scene_name"][c] != index["scene_name"][q]]
+        cand.sort(key=lambda c: float(np.sum((desc[c] - desc[q]) ** 2)))
+        assert got.tolist()[:len(cand[:5])] == cand[:5]
+        assert got_pos.tolist()[:len(cand[:5])] == [(int(q), c) in pos for c in cand[:5]]
+
+
+def _png(path: Path) -> np.ndarray:
+    assert path.read_bytes()[:8] == PNG_MAGIC
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None and img.ndim == 3 and min(img.shape[:2]) > 50
+    return img
+
+
+def test_cli_writes_the_report(runs, tmp_path, capsys):
+    cli_main(["report", str(runs["without"]), str(runs["with_name"])])  # default --out: runs/report
+    out = runs["root"] / "report"
+    printed = capsys.readouterr().out
+    assert "| Conv-AP w/o BEV |" in printed and "| Δ Conv-AP" in printed and "skipped" in printed
+    md = (out / "results.md").read_text()
+    assert "| Conv-AP w/ BEV |" in md and "skipped" in md and "recall_at_n.png" in md
+    assert (out / "results.csv").read_text().startswith("method,run,aggregator,structural,whole_R@1")
+    curves, examples = _png(out / "recall_at_n.png"), _png(out / "retrieval_examples.png")
+    assert curves.shape[1] > curves.shape[0] and examples.shape[0] > 300
+    assert not (out / "bev_examples.png").exists()
+    msg = _fail(["report", str(runs["without"])], capsys)  # an existing report without --overwrite
+    assert "--overwrite" in msg
+    cli_main(["report", str(runs["without"]), str(runs["with"]), "--out", str(tmp_path / "r"),
+              "--names", "baseline", "ours", "--queries", "1"])
+    rows = list(csv.DictReader((tmp_path / "r" / "results.csv").read_text().splitlines()))
+    assert [r["method"] for r in rows][:2] == ["baseline", "ours"]
+
+
+def _fail(args, capsys) -> str:
+    with pytest.raises(SystemExit) as err:
+        cli_main(args)
+    msg = err.value.code if isinstance(err.value.code, str) else capsys.readouterr().err
+    assert msg.startswith("bev2pr report: ") and "\n" not in msg and "Traceback" not in msg
+    return msg
+
+
+def test_bad_input(runs, vpr_data, index, index_dir, tmp_path, capsys):
+    out = ["--out", str(tmp_path / "out")]
+    bare = _make_run(tmp_path / "runs" / "x" / "version_0", _config(vpr_data, index_dir, "gem", False, "x"))
+    msg = _fail(["report", str(bare), *out], capsys)
+    assert f"{bare / 'predictions' / 'descriptors.npy'} is missing" in msg
+    assert (f"bev2pr vpr predict --config {bare / 'config.yaml'} --ckpt_path "
+            f"{bare / 'checkpoints' / 'last.ckpt'} --data.predict_split test") in msg
+    assert "is not a run folder" in _fail(["report", str(tmp_path), *out], capsys)
+    assert "does not exist" in _fail(["report", str(tmp_path / "nope"), *out], capsys)
+    assert "--names gives 1 name(s) for 2 run(s)" in _fail(["report", str(runs["without"]), str(runs["with"]),
+                                                             "--names", "one", *out], capsys)
+    test = index.rows("test")
+    part = _make_run(tmp_path / "runs" / "part" / "version_0", _config(vpr_data, index_dir, "gem", False, "part"),
+                     index.tokens[test[:-2]], np.ones((len(test) - 2, 4)))
+    assert f"of {len(test) - 2} of the {len(test)} test samples" in _fail(["report", str(part), *out], capsys)
+    other = index.rows("bev_only")
+    wrong = _make_run(tmp_path / "runs" / "other" / "version_0", _config(vpr_data, index_dir, "gem", False, "o"),
+                      index.tokens[other], np.ones((len(other), 4)))
+    assert "descriptors of the bev_only split, none of the test split" in _fail(["report", str(wrong), *out], capsys)
+    nan = _make_run(tmp_path / "runs" / "nan" / "version_0", _config(vpr_data, index_dir, "gem", False, "nan"),
+                    index.tokens[test], np.full((len(test), 4), np.nan))
+    assert "NaN" in _fail(["report", str(nan), *out], capsys)
+    stage1 = _make_run(tmp_path / "runs" / "bev" / "version_0", {"model": {"classes": ["ped_crossing"]},
+                                                                  "data": {"dataroot": vpr_data.dataroot}})
+    assert "Stage I run" in _fail(["report", str(stage1), *out], capsys)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(RunFolderError, match="is not a run folder"):
+        find_run(tmp_path)
+
+
+def test_stage1_examples(runs, vpr_data, tmp_path, capsys):
+    """A Stage I run's predictions beside ground truth drawn independently from the map."""
+    index = vpr_data.index
+    cfg = {"model": {"classes": ["lane_divider", "lane_boundary"]},
+           "data": {"dataroot": vpr_data.dataroot, "index_dir": vpr_data.index_dir,
+                    "index": dataclasses.asdict(IndexConfig())}}
+    run = _make_run(tmp_path / "runs" / "bev" / "version_0", cfg)
+    gt_of = BEVGroundTruth(vpr_data.dataroot, None, RasterConfig().grid(index.config.ahead_m))
+    samples = index.samples(vpr_data.dataroot)
+    rows = index.rows("test")[:2]
+    (run / "predictions").mkdir()
+    truth = {}
+    for i in rows:
+        gt = gt_of(samples.token[i], samples.location[i], samples.rotation[i], samples.translation[i])
+        truth[samples.token[i]] = gt
+        rgb = (gt * 255).astype(np.uint8).copy()
+        rgb[1] = 0  # ped_crossing is not one of the model's classes
+        cv2.imwrite(str(run / "predictions" / f"{samples.token[i]}.png"),
+                    np.ascontiguousarray(rgb.transpose(1, 2, 0)[..., ::-1]))
+    (run / "predictions" / "tokens.csv").write_text("token\n" + "\n".join(samples.token[rows]) + "\n")
+    examples = load_bev_examples(run, n=4)
+    assert [e.token for e in examples] == list(samples.token[rows])
+    for e in examples:
+        assert e.classes == ("lane_divider", "lane_boundary")
+        np.testing.assert_array_equal(e.gt, truth[e.token][[0, 2]])
+        np.testing.assert_allclose(e.pred, truth[e.token][[0, 2]], atol=1e-6)
+    pic = plot_bev(examples, tmp_path / "bev.png")
+    assert pic.dtype == np.uint8 and _png(tmp_path / "bev.png").shape == pic.shape
+    cli_main(["report", str(runs["with"]), "--stage1", str(run.parent), "--out", str(tmp_path / "r")])
+    assert _png(tmp_path / "r" / "bev_examples.png").shape == pic.shape
+    assert "bev_examples.png" in (tmp_path / "r" / "results.md").read_text()
+    capsys.readouterr()
+    bare = _make_run(tmp_path / "runs" / "bev" / "version_1", cfg)  # now the newest, but without predictions
+    assert find_stage1_run(run.parent) == run  # the newest version with predictions
+    msg = _fail(["report", str(runs["with"]), "--stage1", str(bare), "--out", str(tmp_path / "r2")], capsys)
+    assert f"bev2pr bev predict --config {bare / 'config.yaml'}" in msg
+    assert "is not a Stage I run folder" in _fail(["report", str(runs["with"]), "--stage1", str(tmp_path / "r"),
+                                                   "--out", str(tmp_path / "r2")], capsys)
+    assert not (tmp_path / "r2").exists()
