@@ -140,4 +140,4 @@ def same_place(xy_a: Sequence[float], xy_b: Sequence[float], heading_a: float | 
     close = float(np.hypot(*(np.asarray(xy_a, np.float64) - np.asarray(xy_b, np.float64)))) < dist_m
     if heading_a is None or heading_b is None or not (np.isfinite(heading_a) and np.isfinite(heading_b)):
         return close
-    return close and float(angle_between(heading_a, heading_b)) < np.deg2rad(angle_deg)
+    return close and bool(float(angle_between(heading_a, heading_b)) < np.deg2rad(angle_deg))

@@ -74,6 +74,19 @@ def test_angle_threshold_strict():
     assert len(pairs) == 1
 
 
+def test_same_place_is_the_pair_rule_one_pair_at_a_time():
+    from bev2pr.protocol import same_place
+
+    rng = np.random.default_rng(3)
+    xy, heading = rng.uniform(0, 25, (40, 2)), rng.uniform(-np.pi, np.pi, 40)
+    pairs = {tuple(p) for p in positive_pairs(xy, heading, np.arange(40).astype(str), np.array(["x"] * 40))}
+    for i in range(40):
+        for j in range(i + 1, 40):
+            same = same_place(xy[i], xy[j], heading[i], heading[j])
+            assert type(same) is bool  # JSON-writable (bev2pr query --json)
+            assert same == ((i, j) in pairs), (i, j)
+
+
 def test_rules_use_image_positions():
     # Cameras 50 m apart facing each other see the same place 25 m ahead, but views differ by 180°.
     assert raw_pairs([("a", "day", (0, 0), 0.0), ("b", "day", (0, 0), 180.0)]) == set()

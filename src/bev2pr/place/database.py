@@ -397,14 +397,14 @@ class PlaceDatabase:
                     warn(f"training the {kind} index on {size} descriptors; faiss advises at least {advised} (39 per "
                          f"centroid), so its lists or codebooks may be poor: for a database this small use flat, or "
                          f"ivf<nlist>,flat with nlist ≤ {max(1, size // 39)}", RuntimeWarning)
-            self._index.train(gather_rows(self._parts, sample))
+            self._index.train(gather_rows(self._parts, sample, self.dim))
             meta["trained_on"] = int(size)
         bar = tqdm(total=n - self._index_rows, desc=f"bev2pr place: indexing ({kind})", unit="desc",
                    disable=not progress, unit_scale=True)
         chunk = 10_000 if kind.kind == "hnsw" else ADD_CHUNK
         while self._index_rows < n:
             stop = min(n, self._index_rows + chunk)
-            self._index.add(block_rows(self._parts, self._index_rows, stop))
+            self._index.add(block_rows(self._parts, self._index_rows, stop, self.dim))
             bar.update(stop - self._index_rows)
             self._index_rows = stop
         bar.close()
@@ -479,7 +479,7 @@ class PlaceDatabase:
                        disable=not progress)
             for start in range(0, n, ADD_CHUNK):
                 stop = min(n, start + ADD_CHUNK)
-                out[start:stop] = block_rows(self._parts, start, stop)
+                out[start:stop] = block_rows(self._parts, start, stop, self.dim)
                 bar.update(stop - start)
             bar.close()
             out.flush()
