@@ -90,6 +90,24 @@ def write_tiny_stage2(path, stage1_path, structural: bool = True, input_size=SIZ
     return module
 
 
+def warm_hub_cache(hf_home: Path, seed: int = 7) -> torch.nn.Module:
+    """Make ``hf_home`` a huggingface_hub cache (``HF_HOME``) holding timm's ``efficientnet_b0.ra_in1k`` in
+    timm's layout, with the weights of a random ``efficientnet_b0`` (returned): what ``weights: imagenet``
+    finds offline (``HF_HUB_OFFLINE=1``) after one download."""
+    import safetensors.torch
+    import timm
+
+    torch.manual_seed(seed)
+    model = timm.create_model("efficientnet_b0", pretrained=False)
+    repo = Path(hf_home) / "hub" / "models--timm--efficientnet_b0.ra_in1k"
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    (repo / "snapshots" / commit).mkdir(parents=True, exist_ok=True)
+    safetensors.torch.save_file(model.state_dict(), repo / "snapshots" / commit / "model.safetensors")
+    (repo / "refs").mkdir(exist_ok=True)
+    (repo / "refs" / "main").write_text(commit)
+    return model
+
+
 # --- bad input (the contract: tests/conftest.py) ----------------------------------------------------------
 
 def run_cli(args, capsys) -> str:

@@ -34,6 +34,9 @@ def test_wheel_holds_every_config_and_the_licence(dist):
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
     meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     assert "License-Expression: Apache-2.0" in meta
+    assert "bev2pr/py.typed" in names and "Requires-Python: <3.13,>=3.10" in meta
+    # [dev] is [export] and the tools, not a second copy of [export]'s list.
+    assert "Requires-Dist: bev2pr[export]; extra == \"dev\"" in meta
     assert "Apache License" in (ROOT / "LICENSE").read_text()[:200] and "Version 2.0" in (ROOT / "LICENSE").read_text()
 
 
@@ -57,11 +60,10 @@ def test_installed_wheel_lists_and_copies_configs_without_a_clone(dist, tmp_path
                          timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.splitlines()[0].startswith(str(site))  # the wheel's copy, not the source tree
-    copied = sorted(p.name for p in (tmp_path / "out").iterdir())
-    assert copied == ["_data.yaml", "_trainer.yaml", "table3_gem.yaml", "vpr_convap_bev.yaml"]
+    copied = sorted(p.relative_to(tmp_path / "out").as_posix() for p in (tmp_path / "out").rglob("*.yaml"))
+    assert copied == ["synthetic/vpr_convap_bev.yaml", "vpr/_data.yaml", "vpr/_trainer.yaml", "vpr/table3_gem.yaml"]
     for name in copied:
-        group = "synthetic" if name.startswith("vpr_") else "vpr"
-        assert (tmp_path / "out" / name).read_text() == (ROOT / "configs" / group / name).read_text()
+        assert (tmp_path / "out" / name).read_text() == (ROOT / "configs" / name).read_text()
 
 
 def test_configs_list_names_every_config(capsys):
@@ -74,13 +76,14 @@ def test_configs_list_names_every_config(capsys):
 
 
 def test_configs_copy_refuses_to_replace_user_files(tmp_path, capsys):
-    (tmp_path / "table3_spoc.yaml").write_text("mine\n")
+    (tmp_path / "vpr").mkdir()
+    (tmp_path / "vpr" / "table3_spoc.yaml").write_text("mine\n")
     with pytest.raises(SystemExit, match=r"table3_spoc.yaml.*already exist.*--overwrite"):
         cli_main(["configs", "copy", "vpr/table3_spoc", str(tmp_path)])
-    assert (tmp_path / "table3_spoc.yaml").read_text() == "mine\n"
-    assert not (tmp_path / "_trainer.yaml").exists()  # nothing written
+    assert (tmp_path / "vpr" / "table3_spoc.yaml").read_text() == "mine\n"
+    assert not (tmp_path / "vpr" / "_trainer.yaml").exists()  # nothing written
     assert cli_main(["configs", "copy", "vpr/table3_spoc", str(tmp_path), "--overwrite"]) == 0
-    assert (tmp_path / "table3_spoc.yaml").read_text() == (ROOT / "configs/vpr/table3_spoc.yaml").read_text()
+    assert (tmp_path / "vpr" / "table3_spoc.yaml").read_text() == (ROOT / "configs/vpr/table3_spoc.yaml").read_text()
 
 
 def test_configs_copy_unknown_name_lists_the_valid_ones(tmp_path):
@@ -91,8 +94,9 @@ def test_configs_copy_unknown_name_lists_the_valid_ones(tmp_path):
 
 def test_configs_copy_a_folder(tmp_path):
     assert cli_main(["configs", "copy", "synthetic", str(tmp_path)]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+    assert sorted(p.name for p in (tmp_path / "synthetic").iterdir()) == sorted(
         p.name for p in (ROOT / "configs/synthetic").glob("*.yaml"))
+    assert [p.name for p in tmp_path.iterdir()] == ["synthetic"]
 
 
 def test_help_does_not_import_the_heavy_modules():

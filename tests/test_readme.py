@@ -198,3 +198,38 @@ def test_demo_layers_parse_over_their_configs(stage, base, capsys):
     config = yaml.safe_load(capsys.readouterr().out)
     want = yaml.safe_load((ROOT / f"configs/synthetic/{layer}.yaml").read_text())
     assert config["trainer"]["max_epochs"] == want["trainer"]["max_epochs"]
+
+
+def test_real_nuscenes_section_runs_as_written(tmp_path):
+    """The README's "Real nuScenes" lines, one after another, on a world in ``v1.0-trainval`` form at
+    ``data/nuscenes`` (the default town's 24 scenes, 8 frames each: enough validation scenes for a recall), with
+    the shipped configs (``configs copy`` writes the paths the next lines use) and ``weights: imagenet`` from a
+    warm huggingface_hub cache. Only image size, epoch length, workers and the device's precision (the configs'
+    16-mixed is a GPU's; a CPU would run it as slow, emulated bf16) are changed. Each line runs in its own
+    process, as a user's shell would."""
+    from bev2pr.synth import WorldConfig, generate_world
+    from helpers import warm_hub_cache
+
+    section = README.split("## Real nuScenes", 1)[1].split("\n## ", 1)[0]
+    lines = [line.split(" #")[0].strip() for lang, b in re.findall(r"```(\w+)\n(.*?)```", section, re.S)
+             if lang == "bash" for line in b.splitlines() if line.strip()]
+    assert [c.split()[:3] for c in lines] == [["bev2pr", "index", "--dataroot"], ["bev2pr", "configs", "copy"],
+                                              ["bev2pr", "bev", "fit"], ["bev2pr", "vpr", "fit"]]
+    generate_world(tmp_path / "data" / "nuscenes", WorldConfig(frames_per_scene=8, image_size=(96, 54)),
+                   progress=False)
+    warm_hub_cache(tmp_path / "hf")
+    small = ["--data.transform.size=[176, 64]", "--data.num_workers=0", "--trainer.max_epochs=1",
+             "--trainer.limit_train_batches=2", "--trainer.precision=32-true"]
+    env = {**__import__("os").environ, "HF_HOME": str(tmp_path / "hf"), "HF_HUB_OFFLINE": "1"}
+    bev2pr = str(Path(sys.executable).parent / "bev2pr")
+    for line in lines:
+        argv = shlex.split(line)[1:]
+        run = subprocess.run([bev2pr, *argv, *(small if argv[0] in ("bev", "vpr") else [])], cwd=tmp_path,
+                             env=env, capture_output=True, text=True, timeout=900)
+        assert run.returncode == 0, f"{line}\n{run.stdout[-2000:]}\n{run.stderr[-4000:]}"
+        if argv[:2] == ["bev", "fit"]:
+            best = re.search(r"best checkpoint \(val/miou\): (\S+)", run.stdout).group(1)
+            assert Path(tmp_path, best).is_file() and "--model.stage1_checkpoint=" in run.stdout
+    stage2 = torch.load(next((tmp_path / "runs" / "table3_convap_bev" / "version_0" / "checkpoints").glob("last.ckpt")),
+                        weights_only=True)
+    assert Path(tmp_path, stage2["hyper_parameters"]["stage1_checkpoint"]) == Path(tmp_path, best)  # the file meant

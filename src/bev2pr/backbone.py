@@ -12,14 +12,13 @@ part            timm modules                     output at a 256 × 704 input
 
 Stage II shares ``bottom`` between its two streams and copies ``top`` (and optionally ``head``) into
 the visual stream. Weights: ``"none"`` (random init), a local file of timm ``efficientnet_b0``
-ImageNet weights (``.pth``, ``.bin`` or ``.safetensors``), or ``"imagenet"`` (downloaded through timm;
-refused at once, in one line, when the hub cannot be reached). Images come in as ``uint8`` (or float
+ImageNet weights (``.pth``, ``.bin`` or ``.safetensors``), or ``"imagenet"`` (timm's own download and
+cache; one line naming ``--model.weights=/path/to/file`` when they cannot be had). Images come in as ``uint8`` (or float
 in ``[0, 255]``) and are normalised with the mean and std of the model's own pretrained config.
 """
 from __future__ import annotations
 
 import os
-import socket
 from pathlib import Path
 
 import torch
@@ -31,28 +30,38 @@ MODEL_NAME = "efficientnet_b0"
 SPLIT_STAGE = 5  # blocks[0:5] = blocks 1–11 | blocks[5:] = blocks 12–16
 BOTTOM_CHANNELS, TOP_CHANNELS, HEAD_CHANNELS = 112, 320, 1280
 BOTTOM_STRIDE, TOP_STRIDE = 16, 32
-HUB = ("huggingface.co", 443)
+HUB_REPO = f"timm/{MODEL_NAME}.ra_in1k"  # the weights timm's efficientnet_b0 loads
 
 
 class WeightsError(Bev2prError):
     """Backbone weights that cannot be had: the message says what was asked and what would work."""
 
 
-def _hub_reachable(timeout: float = 3.0) -> bool:
-    if os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on"):
-        return False
+#: Seconds huggingface_hub may wait for the hub before it gives up, where the user has not set their own.
+HUB_TIMEOUTS = {"HF_HUB_ETAG_TIMEOUT": "10", "HF_HUB_DOWNLOAD_TIMEOUT": "20"}
+
+
+def _imagenet_model(timm) -> nn.Module:
+    """timm's own pretrained ``efficientnet_b0``: its hub handling (the huggingface_hub cache, ``HF_ENDPOINT``,
+    proxies, ``HF_HUB_OFFLINE`` with a warm cache), with bounded waits; one :class:`WeightsError` otherwise."""
+    for key, value in HUB_TIMEOUTS.items():
+        os.environ.setdefault(key, value)
     try:
-        socket.create_connection(HUB, timeout=timeout).close()
-    except OSError:
-        return False
-    return True
+        return timm.create_model(MODEL_NAME, pretrained=True)
+    except Exception as err:  # noqa: BLE001 - offline, DNS, HTTP, proxy and cache errors all mean "not had"
+        why = next((line.strip() for line in str(err).splitlines() if line.strip()), type(err).__name__)
+        raise WeightsError(f"weights='imagenet': timm could not get {HUB_REPO} ({type(err).__name__}: {why[:200]}); "
+                           f"download it once where there is a network (it stays in the huggingface_hub cache, "
+                           f"which HF_HUB_OFFLINE=1 then reads), or give the file: --model.weights=/path/to/"
+                           f"{MODEL_NAME}.safetensors (or weights='none')") from None
 
 
 def create_timm_model(weights: str = "none") -> nn.Module:
     """timm ``efficientnet_b0`` with ``weights`` = ``"none"``, ``"imagenet"`` or a path to a weights file.
 
     Raises:
-        WeightsError: an unknown name, a missing or unreadable file, or ``"imagenet"`` without a hub.
+        WeightsError: an unknown name, a missing or unreadable file, or ``"imagenet"`` neither in the
+            huggingface_hub cache nor downloadable.
     """
     import timm
 
@@ -62,11 +71,7 @@ def create_timm_model(weights: str = "none") -> nn.Module:
     if text == "none":
         return timm.create_model(MODEL_NAME, pretrained=False)
     if text == "imagenet":
-        if not _hub_reachable():
-            raise WeightsError(f"weights='imagenet' needs {HUB[0]}, which cannot be reached from here (offline, or "
-                               f"HF_HUB_OFFLINE is set); download timm/{MODEL_NAME}.ra_in1k once where there is a "
-                               f"network and pass weights=PATH to the file, or use weights='none'")
-        return timm.create_model(MODEL_NAME, pretrained=True)
+        return _imagenet_model(timm)
     path = Path(text).expanduser()
     if not path.is_file():
         raise WeightsError(f"weights {text!r} is neither 'none', 'imagenet' nor an existing file"

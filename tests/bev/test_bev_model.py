@@ -1,5 +1,9 @@
 """Stage I: the splat against a per-point reference, lifting geometry, training, checkpoints, CLI."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -13,7 +17,7 @@ from bev2pr.bev.model import BEVHead
 from bev2pr.data import BEVPretrainDataModule, IndexConfig, ResizeCrop
 from bev2pr.geometry import BEVGrid, apply_post, bev_from_camera, camera_from_bev
 from bev2pr.synth.nuscenes_format import camera_mount_rotation, scaled_intrinsics
-from helpers import ROOT, TINY_MODEL, _timm_name
+from helpers import ROOT, TINY_MODEL, _timm_name, warm_hub_cache
 
 SMALL_GRID = BEVGrid(x_max=4.0, x_min=-2.0, y_half=2.0, resolution=0.5)  # 12 × 8 cells
 
@@ -278,9 +282,6 @@ def test_weights_errors(tmp_path, monkeypatch):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(WeightsError, match=r"could not load efficientnet_b0 weights from .*bad\.pth"):
         EfficientNetTrunk(weights=str(bad))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    with pytest.raises(WeightsError, match="weights='imagenet' needs huggingface.co, which cannot be reached"):
-        EfficientNetTrunk(weights="imagenet")
     import timm
 
     good = tmp_path / "b0.pth"
@@ -290,6 +291,31 @@ def test_weights_errors(tmp_path, monkeypatch):
     loaded = EfficientNetTrunk(weights=str(good))
     assert torch.equal(loaded.bottom[0].weight, ref.conv_stem.weight)
     assert not torch.equal(src.bottom[0].weight, ref.conv_stem.weight)
+
+
+def _trunk_in_a_fresh_process(hf_home, out):
+    """``EfficientNetTrunk(weights="imagenet")`` offline (``HF_HUB_OFFLINE=1``) with ``HF_HOME=hf_home``: the
+    huggingface_hub reads its cache location when it is imported, so only a new process can be pointed at one."""
+    code = ("import sys, torch\nfrom bev2pr.backbone import EfficientNetTrunk\n"
+            "torch.save(EfficientNetTrunk(weights='imagenet').bottom[0].weight, sys.argv[1])\n")
+    env = {**os.environ, "HF_HOME": str(hf_home), "HF_HUB_OFFLINE": "1"}
+    env.pop("HF_HUB_CACHE", None)
+    return subprocess.run([sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_imagenet_weights_come_through_timm_and_its_hub_cache(tmp_path):
+    """``weights: imagenet`` is timm's own download: offline, a warm huggingface_hub cache (timm's layout, here
+    holding a random state dict) is read; a cold one gives one line naming the file option."""
+    ref = warm_hub_cache(tmp_path / "warm")
+    run = _trunk_in_a_fresh_process(tmp_path / "warm", tmp_path / "stem.pt")
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert torch.equal(torch.load(tmp_path / "stem.pt", weights_only=True), ref.conv_stem.weight)
+    cold = _trunk_in_a_fresh_process(tmp_path / "cold", tmp_path / "none.pt")
+    assert cold.returncode != 0
+    last = cold.stderr.strip().splitlines()[-1]
+    assert "WeightsError: weights='imagenet': timm could not get timm/efficientnet_b0.ra_in1k" in last
+    assert "--model.weights=/path/to/efficientnet_b0.safetensors" in last
 
 
 def test_forward_shapes_and_bev_features(bev_dm):

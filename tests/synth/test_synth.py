@@ -302,3 +302,17 @@ def test_zbuffer_occlusion():
     assert np.array_equal(behind, empty)
     changed = np.abs(front - empty).sum(axis=-1) > 30
     assert changed[:, 150:170].mean() > 0.05 and changed[:, :100].sum() == 0
+
+
+def test_every_scene_names_its_condition(tiny_root):
+    """The town's own descriptions say day too, so reading it raises no ConditionWarning (a warning every user
+    saw on the project's own data would teach them to ignore warnings)."""
+    import warnings
+
+    from bev2pr.data import read_front_camera
+    from bev2pr.data.reading import ConditionWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConditionWarning)
+        samples = read_front_camera(str(tiny_root), "v1.0-trainval", strict_conditions=True)
+    assert len(samples)

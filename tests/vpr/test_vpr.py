@@ -1,4 +1,5 @@
 """Stage II: split faithfulness, frozen parts, the loss by hand, the miner's rules, the cache, CLI, DDP."""
+import re
 import subprocess
 import sys
 
@@ -515,3 +516,24 @@ def test_two_process_ddp_validation_equals_one_process(tiny_root, vpr_data, stag
     assert results[0].keys() == results[1].keys()
     for k in results[0]:
         assert results[1][k] == pytest.approx(results[0][k], abs=1e-4), k
+
+
+def test_two_process_ddp_fit_with_the_feature_cache_logs_what_one_process_validates(tiny_root, vpr_data, stage1_ckpt,
+                                                                                     tmp_path):
+    """The README's multi-GPU command on two CPU processes (gloo): ``vpr fit`` with the feature cache completes,
+    and the validation recall it logged for its checkpoint is what ``vpr validate`` of that checkpoint gives in
+    one process."""
+    args = [*_cli_args(tiny_root, vpr_data, stage1_ckpt, cache=tmp_path / "cache"), "--trainer.max_epochs=1"]
+    fit = subprocess.run([sys.executable, "-m", "bev2pr", "vpr", "fit", *args, "--trainer.accelerator=cpu",
+                          "--trainer.devices=2", "--trainer.strategy=ddp"], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=600)
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    last = tmp_path / "runs" / "vpr_convap_bev" / "version_0" / "checkpoints" / "last.ckpt"
+    ckpt = torch.load(last, weights_only=True)
+    logged = next(float(v["best_model_score"]) for k, v in ckpt["callbacks"].items() if "val/balanced/recall@1" in k)
+    one = subprocess.run([sys.executable, "-m", "bev2pr", "vpr", "validate", *args, f"--ckpt_path={last}",
+                          "--trainer.logger=false"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert one.returncode == 0, one.stderr[-3000:]
+    value = re.search(r"val/balanced/recall@1\s*│?\s*([0-9.]+)", one.stdout)
+    assert value is not None, one.stdout[-2000:]
+    assert float(value.group(1)) == pytest.approx(logged, abs=1e-4)

@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
+import sys
 
 from bev2pr.errors import Bev2prError
 
@@ -58,14 +60,24 @@ def float_in(low: float, high: float | None = None, low_open: bool = False, high
     return parse
 
 
+#: Set (to anything but ``0`` or empty) to see the full traceback of an error instead of its one line.
+TRACEBACK_ENV = "BEV2PR_TRACEBACK"
+
+
 @contextlib.contextmanager
-def one_line_errors(command: str):
-    """Turn a :class:`~bev2pr.errors.Bev2prError` or ``OSError`` inside into one line, ``bev2pr COMMAND: what is
-    wrong`` (exit status 1)."""
+def one_line_errors(command: str, code: int = 1):
+    """Turn a :class:`~bev2pr.errors.Bev2prError` or ``OSError`` inside into one line on stderr, ``bev2pr COMMAND:
+    what is wrong``, and exit status ``code`` (1 for the argparse commands, 2 for the Lightning ones);
+    ``BEV2PR_TRACEBACK=1`` lets the error through with its traceback."""
     try:
         yield
     except (Bev2prError, OSError) as err:
-        raise SystemExit(f"bev2pr {command}: {oserror_line(err)}") from None
+        if os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
+            raise
+        if code == 1:
+            raise SystemExit(f"bev2pr {command}: {oserror_line(err)}") from None
+        print(f"bev2pr {command}: {oserror_line(err)}", file=sys.stderr)
+        raise SystemExit(code) from None
 
 
 def oserror_line(err: Exception) -> str:

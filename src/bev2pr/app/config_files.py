@@ -70,7 +70,9 @@ def find_config(name: str) -> ConfigFile:
 
 def copy_configs(names: list[str], out: str | Path, overwrite: bool = False) -> list[Path]:
     """Copy the named configs (or whole folders: ``vpr``, ``synthetic``) with the bases they compose into
-    ``out`` (created if needed); returns the written paths. An existing file is only replaced with
+    ``out`` (created if needed) in the package's layout (``out/vpr/table3_gem.yaml``, ``out/vpr/_data.yaml``,
+    ``out/bev/pretrain.yaml``: ``bev2pr configs copy vpr bev configs`` gives the paths the README uses);
+    returns the written paths. An existing file is only replaced with
     ``overwrite``: the error names it, and nothing is written."""
     from bev2pr.utils.io import write_text_atomic
 
@@ -87,18 +89,12 @@ def copy_configs(names: list[str], out: str | Path, overwrite: bool = False) -> 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise Bev2prError(f"{out} is a file; give a folder to copy the configs into")
-    targets = {p: out / p.name for p in chosen}
-    names_seen: dict[str, Path] = {}
-    for src in chosen:  # vpr/_data.yaml and another folder's _data.yaml would land on one file
-        if src.name in names_seen and names_seen[src.name] != src:
-            raise Bev2prError(f"{src.relative_to(root)} and {names_seen[src.name].relative_to(root)} share the file "
-                              f"name {src.name}: copy them into separate folders")
-        names_seen[src.name] = src
+    targets = {p: out / p.relative_to(root) for p in chosen}  # the package's layout: DIR/vpr/…, DIR/bev/…
     existing = [t for t in targets.values() if t.exists()]
     if existing and not overwrite:
         raise FileExistsError(f"{', '.join(str(t) for t in existing)} already exist(s); bev2pr does not replace "
                               "files it did not write: give another folder, or --overwrite to replace them")
-    out.mkdir(parents=True, exist_ok=True)
     for src, dst in targets.items():
+        dst.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(dst, src.read_text())
     return list(targets.values())

@@ -10,6 +10,7 @@ name>/``, or ``runs/bev/`` / ``runs/vpr/`` without a config):
 """
 from __future__ import annotations
 
+import io
 import re
 import warnings
 from collections.abc import Sequence
@@ -19,10 +20,14 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 
+from bev2pr.app.arguments import one_line_errors
 from bev2pr.runs.layout import predictions_dir
 from bev2pr.runs.predictions import write_bev_map, write_descriptors, write_tokens
-from bev2pr.utils.config import init_args
+from bev2pr.utils.config import init_args, plain
+from bev2pr.utils.io import write_bytes_atomic
+from bev2pr.vpr.checkpoint import CheckpointError, read_checkpoint
 
 
 class BEVPredictionWriter(BasePredictionWriter):
@@ -70,6 +75,20 @@ class DescriptorWriter(BasePredictionWriter):
                           [t for b in batches for t in b["token"]])
 
 
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Checkpoints written to a temporary sibling and renamed into place (:func:`bev2pr.utils.io.write_bytes_atomic`):
+    a full disk or a kill mid-save leaves the previous file, never a partial one. (Lightning's own save goes
+    through fsspec, whose transaction writes in the system's temporary folder and moves the file across, which
+    copies when that is another disk.) Remote paths (``s3://…``) keep Lightning's way."""
+
+    def save_checkpoint(self, checkpoint: dict, path, storage_options=None) -> None:
+        if "://" in str(path):
+            return super().save_checkpoint(checkpoint, path, storage_options)
+        buffer = io.BytesIO()
+        torch.save(checkpoint, buffer)
+        write_bytes_atomic(Path(path), buffer.getvalue(), strict=True)
+
+
 class BEV2PRCLI(LightningCLI):
     """LightningCLI with bev2pr's defaults: the model's BEV grid comes from the DataModule, checkpoints
     keep the best by :attr:`monitor` and the last, and a resumed fit continues in its checkpoint's folder."""
@@ -98,19 +117,42 @@ class BEV2PRCLI(LightningCLI):
 
     linked = ("grid",)  # model arguments that come from the DataModule
 
+    def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
+        self._argv = list(args) if args is not None else None
+        super().parse_arguments(parser, args)
+
+    def _given(self, group: str) -> set[str]:
+        """The ``--<group>.<key>`` options written on the command line (``key`` of ``--model.key.sub=…`` too)."""
+        keys = set()
+        for a in self._argv or ():
+            if a.startswith(f"--{group}."):
+                keys.add(a[len(group) + 3:].split("=", 1)[0].split(".", 1)[0])
+        return keys
+
     def _parse_ckpt_path(self) -> None:
-        # LightningCLI reads the model's hyper-parameters from --ckpt_path into the config; the linked ones
-        # are no options and would not parse, so they are left out (the link sets them again).
+        # LightningCLI reads the model's hyper-parameters from --ckpt_path over the config. Here an option
+        # given on the command line wins (--model.k, --model.feature_cache_dir), except one that would change
+        # the network the checkpoint's weights fit (the model's ``fixed_by_checkpoint``): that is refused. The
+        # linked ones are no options and would not parse, so they are left out (the link sets them again).
         sub = self.config.get("subcommand")
         ckpt = self.config[sub].get("ckpt_path") if sub else None
         if ckpt and not Path(ckpt).is_file() and ckpt not in ("best", "last", "hpc") and "registry" not in ckpt:
             # Said here, before the model is built from the config instead (whose error would mislead).
-            raise FileNotFoundError(f"--ckpt_path {ckpt} is not a file: give a checkpoint of `{self.parser.prog} "
-                                    f"fit` (runs/<name>/version_<n>/checkpoints/*.ckpt)")
+            raise CheckpointError(f"--ckpt_path {ckpt} is not a file: give a checkpoint of `{self.parser.prog} "
+                                  f"fit` (runs/<name>/version_<n>/checkpoints/*.ckpt)")
         if not ckpt or not Path(ckpt).is_file():
             return
-        hparams = torch.load(ckpt, weights_only=True, map_location="cpu", mmap=True).get("hyper_parameters", {})
-        hparams = {k: v for k, v in hparams.items() if k not in self.linked and not k.startswith("_")}
+        hparams = read_checkpoint(ckpt).get("hyper_parameters", {})
+        given = self._given("model")
+        fixed = getattr(self.model_class, "fixed_by_checkpoint", ())
+        for key in sorted(given & set(fixed) & set(hparams)):
+            value = self.config[sub]["model"].get(key)
+            if plain(value) != plain(hparams[key]):
+                raise CheckpointError(f"--model.{key}={plain(value)!r} differs from the checkpoint's {key}="
+                                      f"{plain(hparams[key])!r} ({ckpt}): the weights fit that network; drop "
+                                      f"--model.{key} or give a checkpoint trained with it")
+        hparams = {k: v for k, v in hparams.items()
+                   if k not in self.linked and not k.startswith("_") and k not in given}
         if hparams:
             self.config = self.parser.parse_object({sub: {"model": hparams}}, self.config)
 
@@ -139,10 +181,32 @@ class BEV2PRCLI(LightningCLI):
             args.version = run.name
 
 
+    def instantiate_trainer(self, **kwargs):
+        trainer = super().instantiate_trainer(**kwargs)
+        if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:  # a user's own plugin stays
+            trainer.strategy.checkpoint_io = AtomicCheckpointIO()
+        return trainer
+
+    def after_fit(self) -> None:
+        """Say which checkpoint is the best, and what to do with it (:meth:`next_step`)."""
+        best = getattr(self.trainer.checkpoint_callback, "best_model_path", "")
+        if best and self.trainer.is_global_zero:
+            print(f"\nbest checkpoint ({self.monitor}): {best}{self.next_step(Path(best))}", flush=True)
+
+    def next_step(self, best: Path) -> str:
+        """What to do with the best checkpoint, said after ``fit``."""
+        return ""
+
+
 class BEVCLI(BEV2PRCLI):
     """Stage I (``bev2pr bev``): checkpoints by ``val/miou``; ``predict`` writes PNGs (:class:`BEVPredictionWriter`)."""
 
     prediction_writer = BEVPredictionWriter
+
+    def next_step(self, best: Path) -> str:
+        run = best.parent.parent.parent  # <save_dir>/<name>/version_<n>/checkpoints/<file>
+        return (f"\nStage II reads it as --model.stage1_checkpoint={best} (or the run folder {run}, which the "
+                f"configs/vpr rows name as runs/bev_pretrain)")
 
 
 class VPRCLI(BEV2PRCLI):
@@ -179,6 +243,18 @@ def _names_data_class(argv: Sequence[str], configs: Sequence[str]) -> bool:
     return False
 
 
+def config_files(argv: Sequence[str]) -> list[str]:
+    """The config files of a command line, in order: ``-c FILE``, ``-c=FILE``, ``--config FILE``, ``--config=FILE``
+    (the LightningCLI's two spellings of one option)."""
+    out = []
+    for i, a in enumerate(argv):
+        if a in ("-c", "--config") and i + 1 < len(argv):
+            out.append(argv[i + 1])
+        elif a.startswith(("-c=", "--config=")):
+            out.append(a.split("=", 1)[1])
+    return out
+
+
 def run(stage: str, argv: Sequence[str]) -> None:
     """``bev2pr bev …`` (Stage I) or ``bev2pr vpr …`` (Stage II) through the LightningCLI.
 
@@ -196,8 +272,7 @@ def run(stage: str, argv: Sequence[str]) -> None:
 
         cli = VPRCLI
     argv = list(argv)
-    configs = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--config"]
-    configs += [a.split("=", 1)[1] for a in argv if a.startswith("--config=")]
+    configs = config_files(argv)
     name = Path(configs[-1]).stem if configs else stage  # runs/<config name>/ unless the config names one
     mode = {}
     if stage == "vpr" and _names_data_class(argv, configs):
@@ -206,7 +281,10 @@ def run(stage: str, argv: Sequence[str]) -> None:
         data, mode = L.LightningDataModule, {"subclass_mode_data": True}
     logger = {"class_path": "lightning.pytorch.loggers.TensorBoardLogger", "init_args": {"save_dir": "runs",
                                                                                       "name": name}}
-    with warnings.catch_warnings():
+    sub = next((a for a in argv if not a.startswith("-")), "")
+    with one_line_errors(f"{stage} {sub}".strip(), code=2), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")  # we pass ours on purpose
+        # auto_configure_optimizers=False: the modules build their own optimiser (the lr / new_lr groups) and
+        # take --model.lr_schedule, so LightningCLI's --optimizer / --lr_scheduler would only be dead options.
         cli(model, data, args=argv, trainer_defaults={"logger": logger}, save_config_kwargs={"overwrite": True},
-            parser_kwargs={"prog": f"bev2pr {stage}"}, **mode)
+            parser_kwargs={"prog": f"bev2pr {stage}"}, auto_configure_optimizers=False, **mode)

@@ -16,7 +16,6 @@ classes, ``token``) and never a devkit object.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 
 import cv2
 import lightning as L
@@ -33,6 +32,8 @@ from bev2pr.errors import Bev2prError
 from bev2pr.geometry import CAMERA_KEYS, CLASSES, BEVGrid
 from bev2pr.utils.config import as_config, init_args, plain
 from bev2pr.utils.io import write_image_atomic
+from bev2pr.utils.schedule import LRSchedule, lr_scheduler_config
+from bev2pr.utils.trainer import run_folder
 
 
 class BEVPretrainModule(L.LightningModule):
@@ -58,7 +59,13 @@ class BEVPretrainModule(L.LightningModule):
         pictures: validation samples drawn per validation run (0: none).
         channels_last: keep the convolutions' tensors channels-last (NHWC): about 25% faster training on
             CPUs together with coarser depth bins; the results are the same up to float rounding.
+        lr_schedule: learning-rate schedule, e.g. ``{name: cosine, warmup_epochs: 1}``
+            (:class:`~bev2pr.utils.schedule.LRSchedule`; ``None``: constant ``lr``).
     """
+
+    #: What a checkpoint's weights fix: ``--ckpt_path`` with another value of these is refused.
+    fixed_by_checkpoint = ("classes", "depth", "context_channels", "splat_factor", "encoder_channels", "z_range",
+                           "frustum_upsample")
 
     def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
                  depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
@@ -66,9 +73,10 @@ class BEVPretrainModule(L.LightningModule):
                  ground_prior: bool = True, frustum_upsample: int = 2, head_prior: float | None = 0.02,
                  pos_weight: float = 2.13, lr: float = 1e-3,
                  weight_decay: float = 1e-7, grad_clip_norm: float | None = 5.0, iou_threshold: float = 0.5,
-                 pictures: int = 4, channels_last: bool = False) -> None:
+                 pictures: int = 4, channels_last: bool = False, lr_schedule: dict | None = None) -> None:
         super().__init__()
         grid, depth = as_config(BEVGrid, grid, "grid"), as_config(DepthBins, depth, "depth")
+        LRSchedule.from_options(lr_schedule)  # a bad schedule is said now, not after the first epoch
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
         self.model = CameraToBEV(grid, classes, weights, depth, context_channels, splat_factor,
@@ -146,7 +154,9 @@ class BEVPretrainModule(L.LightningModule):
         return {"token": list(batch["token"]), "probabilities": self(batch).float().sigmoid()}
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        optimizer = torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        scheduler = lr_scheduler_config(optimizer, self.hparams.get("lr_schedule"), self.trainer)
+        return optimizer if scheduler is None else {"optimizer": optimizer, "lr_scheduler": scheduler}
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
         if gradient_clip_val is None and self.hparams.grad_clip_norm is not None:
@@ -181,6 +191,6 @@ class BEVPretrainModule(L.LightningModule):
         for k, pic in enumerate(pics):
             if hasattr(experiment, "add_image"):
                 experiment.add_image(f"val/picture_{k}", pic, self.global_step, dataformats="HWC")
-            if self.logger is not None:  # no logger, no run folder: nothing written into the working directory
-                folder = Path(self.trainer.log_dir) / "pictures"
+            if run_folder(self.trainer) is not None:  # no run folder (no logger, fast_dev_run): no files
+                folder = run_folder(self.trainer) / "pictures"
                 write_image_atomic(folder / f"epoch{self.current_epoch:03d}_sample{k}.png", pic[..., ::-1].copy())

@@ -150,6 +150,29 @@ def checkpoint_of(run: Path) -> Path:
     return found[0] if found else ckpts / "last.ckpt"
 
 
+def best_checkpoint(path: str | Path) -> Path:
+    """The checkpoint a path names: a file as is; ``runs/<name>/version_<n>/`` → its best checkpoint (the one
+    ``ModelCheckpoint`` keeps by the monitored metric, the newest if several; ``last.ckpt`` if there is none);
+    ``runs/<name>/`` → that of its newest ``version_<n>/`` holding a checkpoint. This is how a Stage II config
+    names its Stage I: ``stage1_checkpoint: runs/bev_pretrain``, the run folder of ``bev2pr bev fit --config
+    configs/bev/pretrain.yaml``.
+
+    Raises:
+        RunFolderError: a folder that is no run folder or holds no checkpoint.
+    """
+    p = Path(path)
+    if not p.is_dir():
+        return p
+    runs = [p] if (p / CHECKPOINTS_DIR).is_dir() else list(reversed(version_dirs(p)))
+    for run in runs:
+        found = sorted((run / CHECKPOINTS_DIR).glob("*.ckpt"), key=lambda f: (f.stat().st_mtime, f.name))
+        best = [f for f in found if f.name != "last.ckpt"]
+        if best or found:
+            return (best or found)[-1]
+    raise RunFolderError(f"{p} holds no checkpoint: give a checkpoint file, or a run folder of `bev2pr bev fit` "
+                         f"(runs/<name>/ or runs/<name>/version_<n>/) with checkpoints/*.ckpt")
+
+
 def predictions_dir(output_dir: str | Path | None, log_dir: str | Path | None) -> Path:
     """Where ``predict`` writes: ``output_dir``, else the run folder's ``predictions/`` (``log_dir`` is the
     Trainer's; the current folder without a logger)."""
@@ -164,6 +187,7 @@ def predict_command(run: str | Path, stage: str = "vpr") -> str:
             f"--prediction_writer.output_dir {run / PREDICTIONS_DIR}")
 
 
-__all__ = ["CHECKPOINTS_DIR", "CONFIG_FILE", "PICTURES_DIR", "PREDICTIONS_DIR", "RunFolderError", "checkpoint_of",
+__all__ = ["CHECKPOINTS_DIR", "CONFIG_FILE", "PICTURES_DIR", "PREDICTIONS_DIR", "RunFolderError", "best_checkpoint",
+           "checkpoint_of",
            "config_section", "find_run", "find_stage1_run", "launch_dir", "predict_command", "predictions_dir",
            "read_config", "resolve_path", "version_dirs"]

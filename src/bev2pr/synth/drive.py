@@ -160,7 +160,8 @@ def plan_scenes(town: Town, n_scenes: int, seed: int, drive_left: bool = False,
         wobble = 0.6 * np.sin(2 * np.pi * t / rng.uniform(8, 16) + rng.uniform(0, 6.3))
         s = s0 + speed * t + np.cumsum(wobble) * 0.5 * KEYFRAME_DT_US / 1e6
         pos, head = loop.at(s)
-        words = {"day": "", "night": "Night, ", "day_rain": "Rain, ", "night_rain": "Night, rain, "}[cond]
+        # Every description names its condition (also day, which nuScenes leaves unsaid): no ConditionWarning.
+        words = {"day": "Day, ", "night": "Night, ", "day_rain": "Rain, ", "night_rain": "Night, rain, "}[cond]
         base = DESCRIPTIONS[int(rng.integers(len(DESCRIPTIONS)))]
         desc = words + (base[0].lower() + base[1:] if words else base)
         plans.append(ScenePlan(idx, cond, loop, s0, speed, desc, pos, head))

@@ -260,6 +260,21 @@ def atomic_output_dir(out: str | os.PathLike, command: str, overwrite: bool = Fa
             raise
 
 
+@contextmanager
+def exclusive_lock(path: str | os.PathLike) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on the file ``path`` (created if needed, left in place: removing a lock file
+    races with the next process to open it); a second process entering waits until the first leaves."""
+    import fcntl
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
+
+
 def _version() -> str:
     from bev2pr import __version__
 

@@ -28,6 +28,7 @@ from torch import nn
 
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.errors import Bev2prError, first_line
+from bev2pr.runs.layout import RunFolderError, best_checkpoint
 from bev2pr.utils.config import init_args
 from bev2pr.utils.io import file_sha256
 from bev2pr.vpr.cache import state_dict_sha256
@@ -186,6 +187,17 @@ def _torch_load(p: Path, fix: str) -> dict:
     return ckpt
 
 
+def read_checkpoint(path: str | os.PathLike, fix: str = "give a checkpoint of `bev2pr bev|vpr fit` "
+                    "(runs/<name>/version_<n>/checkpoints/*.ckpt)") -> dict:
+    """The Lightning checkpoint dict of any bev2pr checkpoint (``weights_only``, on the CPU).
+
+    Raises:
+        CheckpointError: a missing, truncated or unreadable file, a folder, or no ``state_dict``; the message
+            names the file and ends with ``fix``.
+    """
+    return _torch_load(Path(path), fix)
+
+
 # --- Stage I --------------------------------------------------------------------------------------------------
 
 @dataclass
@@ -226,16 +238,21 @@ def recorded_carve(ckpt: dict) -> dict | None:
 
 
 def read_stage1_checkpoint(path: str | os.PathLike) -> Stage1Checkpoint:
-    """Read a Stage I checkpoint of ``bev2pr bev fit`` (``torch.load(..., weights_only=True)``, on the CPU).
+    """Read a Stage I checkpoint of ``bev2pr bev fit`` (``torch.load(..., weights_only=True)``, on the CPU):
+    a file, or a run folder for its best checkpoint (:func:`bev2pr.runs.layout.best_checkpoint`; the
+    returned :attr:`Stage1Checkpoint.path` is the file).
 
     Raises:
         CheckpointError: a missing file, a folder, an unreadable file, a file that is not a Lightning checkpoint,
             a Stage II checkpoint or one of something else; the message names the file and what would do.
     """
-    p = Path(path)
+    try:
+        p = best_checkpoint(path)
+    except RunFolderError as err:
+        raise CheckpointError(f"stage1_checkpoint: {err}") from None
     if not p.exists():
-        raise CheckpointError(f"Stage I checkpoint {p} does not exist; train one with `bev2pr bev fit` (its "
-                              f"checkpoints are in runs/<name>/version_<n>/checkpoints/)")
+        raise CheckpointError(f"Stage I checkpoint {p} does not exist; train one with `bev2pr bev fit` (give its "
+                              f"run folder runs/<name>/ or a file of runs/<name>/version_<n>/checkpoints/)")
     ckpt = _torch_load(p, STAGE1_FIX)
     keys = list(ckpt["state_dict"])
     if not any(k.startswith("model.trunk.") for k in keys):

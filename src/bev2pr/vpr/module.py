@@ -25,6 +25,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.utilities import rank_zero_warn
 from pytorch_metric_learning import miners as pml_miners
 from torch import Tensor
 
@@ -35,7 +36,9 @@ from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.recall import group_table
 from bev2pr.geometry import CAMERA_KEYS
 from bev2pr.utils.config import init_args, plain
-from bev2pr.utils.io import write_image_atomic, write_text_atomic
+from bev2pr.utils.io import exclusive_lock, write_image_atomic, write_text_atomic
+from bev2pr.utils.schedule import LRSchedule, lr_scheduler_config
+from bev2pr.utils.trainer import run_folder
 from bev2pr.vpr.augment import BEVAugment
 from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
 from bev2pr.vpr.checkpoint import CheckpointError, Stage2Checkpoint, load_weights, read_stage1_checkpoint, rebuilding
@@ -48,8 +51,9 @@ class BEV2PRModule(L.LightningModule):
     """Stage II (module doc).
 
     Args:
-        stage1_checkpoint: a checkpoint of ``bev2pr bev fit`` (needed for the structural stream and the
-            shared bottom; ``None`` only for a plain single-stream network).
+        stage1_checkpoint: a checkpoint of ``bev2pr bev fit``, or its run folder (``runs/bev_pretrain``: the
+            best checkpoint of its newest version, recorded as that file); needed for the structural stream and
+            the shared bottom, ``None`` only for a plain single-stream network.
         aggregator: the visual stream's aggregator, by registry name (plugins included).
         aggregator_kwargs: its options, e.g. ``{s1: 2, s2: 2}`` for Conv-AP.
         descriptor_dim: length of the fused descriptor (paper: 640).
@@ -103,7 +107,15 @@ class BEV2PRModule(L.LightningModule):
             that validation never measures maps of scenes Stage I trained on.
         pictures: hard validation queries drawn with their top 5 after every validation (TensorBoard and the
             run's ``pictures/``; ``0``: none).
+        lr_schedule: learning-rate schedule of both groups, e.g. ``{name: cosine, warmup_epochs: 1}``
+            (:class:`~bev2pr.utils.schedule.LRSchedule`; ``None``: constant ``lr`` / ``new_lr``).
     """
+
+    #: What a checkpoint's weights fix: ``--ckpt_path`` with another value of these is refused.
+    fixed_by_checkpoint = ("aggregator", "aggregator_kwargs", "descriptor_dim",
+                           "structural_dim", "structural", "share_bottom", "visual_head", "bev_tap",
+                           "structural_aggregator", "structural_aggregator_kwargs", "structural_head",
+                           "refinement_strides", "stage1_hparams")
 
     def __init__(self, stage1_checkpoint: str | None = None, aggregator: str = "convap",
                  aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
@@ -119,8 +131,9 @@ class BEV2PRModule(L.LightningModule):
                  weight_decay: float = 1e-3, k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
                  feature_cache_dtype: str = "float16", netvlad_init_samples: int = 500,
                  stage1_hparams: dict | None = None, stage1_carve: dict | None = None,
-                 pictures: int = 4) -> None:
+                 pictures: int = 4, lr_schedule: dict | None = None) -> None:
         super().__init__()
+        LRSchedule.from_options(lr_schedule)  # a bad schedule is said now, not after the first epoch
         # The frozen parts stay in eval mode by design (batch-norm statistics never move).
         warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode at the start of training")
         if feature_cache_dtype not in ("float16", "float32"):
@@ -135,6 +148,8 @@ class BEV2PRModule(L.LightningModule):
             else:
                 ck = read_stage1_checkpoint(stage1_checkpoint)
                 stage1, stage1_hparams = ck.network(), ck.hparams
+                if Path(stage1_checkpoint).is_dir():  # a run folder: record the file it meant today
+                    stage1_checkpoint = str(ck.path)
                 if stage1_carve is None:
                     stage1_carve = ck.carve
         self.negative_mining = mining_options(negative_mining)
@@ -304,24 +319,32 @@ class BEV2PRModule(L.LightningModule):
                          "share": self.net.share_bottom, "bev": bev,
                          "dtype": self.hparams.feature_cache_dtype, "version": CACHE_VERSION})
         folder = Path(self.hparams.feature_cache_dir) / f"frozen-{key}"
-        if self.trainer.is_global_zero and not FrozenFeatureCache.exists(folder):
-            n_rows = len(self.test_recall.gt)  # the DataModule's rows (its index, or its own ground truth)
-            loader = dm.image_loader(np.arange(n_rows))  # every row: predict may ask for any split
-            was_training = self.net.training
-            self.net.eval()
-
-            def compute(batch: dict) -> dict[str, Tensor]:
-                batch = self.transfer_batch_to_device(batch, self.device, 0)
-                return self.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS), bev=bev)
-
-            # Its own generator state: a fit that builds the cache must train what one that finds it does.
-            with torch.random.fork_rng(devices=[]):
-                FrozenFeatureCache.build(folder, compute, loader, n_rows, dtype=self.hparams.feature_cache_dtype,
-                                         total=len(loader),
-                                         progress=self.trainer.progress_bar_callback is not None)
-            self.net.train(was_training)
+        if self.trainer.is_global_zero:
+            # Two fits on one cache folder: the first builds, the second waits for it and reuses it.
+            with exclusive_lock(folder.with_name(f".{folder.name}.lock")):
+                self._build_cache(folder, dm, bev)
         self.trainer.strategy.barrier("bev2pr-feature-cache")
         self.cache = FrozenFeatureCache(folder)
+
+    def _build_cache(self, folder: Path, dm, bev: bool) -> None:
+        """Fill the frozen-feature cache ``folder`` (every row of the DataModule) unless it exists."""
+        if FrozenFeatureCache.exists(folder):
+            return
+        n_rows = len(self.test_recall.gt)  # the DataModule's rows (its index, or its own ground truth)
+        loader = dm.image_loader(np.arange(n_rows))  # every row: predict may ask for any split
+        was_training = self.net.training
+        self.net.eval()
+
+        def compute(batch: dict) -> dict[str, Tensor]:
+            batch = self.transfer_batch_to_device(batch, self.device, 0)
+            return self.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS), bev=bev)
+
+        # Its own generator state: a fit that builds the cache must train what one that finds it does.
+        with torch.random.fork_rng(devices=[]):
+            FrozenFeatureCache.build(folder, compute, loader, n_rows, dtype=self.hparams.feature_cache_dtype,
+                                     total=len(loader),
+                                     progress=self.trainer.progress_bar_callback is not None)
+        self.net.train(was_training)
 
     @torch.no_grad()
     def _init_clusters(self) -> None:
@@ -407,7 +430,11 @@ class BEV2PRModule(L.LightningModule):
             res = metric.compute()
         except ValueError as err:
             limit = getattr(self.trainer, f"limit_{prefix}_batches", 1.0)
-            if limit == 1.0:
+            if self.trainer.fast_dev_run:  # Lightning's smoke test: one batch, no recall to be had
+                rank_zero_warn(f"{prefix} recall skipped under fast_dev_run: {err}")
+                metric.reset()
+                return {}
+            if isinstance(limit, float) and limit == 1.0:
                 raise
             raise Bev2prError(f"{err}; {prefix} ran on part of its split (limit_{prefix}_batches={limit}): "
                               f"let it see the whole split") from None
@@ -420,7 +447,7 @@ class BEV2PRModule(L.LightningModule):
         if self.trainer.sanity_checking:  # a few batches hold too few places for a recall; the steps ran
             self.val_recall.reset()
             return
-        if self.hparams.get("pictures", 0) and self.trainer.is_global_zero:
+        if self.hparams.get("pictures", 0) and self.trainer.is_global_zero and not self.trainer.fast_dev_run:
             self.log_retrievals(self.val_recall.rankings(5))
         self._log_recall(self.val_recall, "val")
 
@@ -452,18 +479,18 @@ class BEV2PRModule(L.LightningModule):
         experiment = getattr(self.logger, "experiment", None) if self.logger is not None else None
         if hasattr(experiment, "add_image"):
             experiment.add_image("val/retrievals", pic, self.global_step, dataformats="HWC")
-        if self.logger is not None:  # no logger, no run folder: nothing written into the working directory
-            folder = Path(self.trainer.log_dir) / "pictures"
+        if run_folder(self.trainer) is not None:  # no run folder (no logger, fast_dev_run): no files
+            folder = run_folder(self.trainer) / "pictures"
             write_image_atomic(folder / f"epoch{self.current_epoch:03d}_retrievals.png", pic[..., ::-1].copy())
 
     def on_test_epoch_end(self) -> None:
         groups = self.test_recall.groups
         res = self._log_recall(self.test_recall, "test")
-        if groups and self.trainer.is_global_zero:  # per-group recall (KITTI sequences): the paper's Table 6
+        if groups and res and self.trainer.is_global_zero:  # per-group recall (KITTI sequences): the paper's Table 6
             table = group_table(res, groups, self.test_recall.k)
             print(f"\nrecall@k per group, test ({type(self.trainer.datamodule).__name__}):\n{table}\n", flush=True)
-            if self.logger is not None and self.trainer.log_dir:
-                write_text_atomic(Path(self.trainer.log_dir) / "test_recall.md", table + "\n")
+            if run_folder(self.trainer) is not None:
+                write_text_atomic(run_folder(self.trainer) / "test_recall.md", table + "\n")
 
     def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
         """``{"token": [str], "id": (B,), "descriptor": (B, descriptor_dim)}``."""
@@ -480,4 +507,6 @@ class BEV2PRModule(L.LightningModule):
         params = [p for p in self.parameters() if p.requires_grad]
         groups = [{"params": [p for p in params if id(p) not in new], "lr": lr},
                   {"params": [p for p in params if id(p) in new], "lr": lr if new_lr is None else new_lr}]
-        return torch.optim.Adam([g for g in groups if g["params"]], lr=lr, weight_decay=self.hparams.weight_decay)
+        optimizer = torch.optim.Adam([g for g in groups if g["params"]], lr=lr, weight_decay=self.hparams.weight_decay)
+        scheduler = lr_scheduler_config(optimizer, self.hparams.get("lr_schedule"), self.trainer)
+        return optimizer if scheduler is None else {"optimizer": optimizer, "lr_scheduler": scheduler}

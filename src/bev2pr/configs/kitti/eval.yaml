@@ -13,7 +13,7 @@ trainer:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args: {save_dir: runs, name: kitti_eval}
 model:
-  stage1_checkpoint: checkpoints/stage1.ckpt   # only without --ckpt_path
+  stage1_checkpoint: runs/bev_pretrain          # only without --ckpt_path
   aggregator: mixvpr
   aggregator_kwargs: {in_h: 8, in_w: 22, out_rows: 4}   # 512-d visual + 128-d structural = 640
   structural: true

@@ -2,7 +2,7 @@
 trainer: _trainer.yaml
 data: _data.yaml
 model:
-  stage1_checkpoint: checkpoints/stage1.ckpt   # best checkpoint of `bev2pr bev fit --config configs/bev/pretrain.yaml`
+  stage1_checkpoint: runs/bev_pretrain   # the run of `bev2pr bev fit --config configs/bev/pretrain.yaml`: its best checkpoint
   aggregator: eigenplaces
   aggregator_kwargs: {}   # 512-d visual + 128-d structural = 640
   structural: true

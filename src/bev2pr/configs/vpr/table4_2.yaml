@@ -2,7 +2,7 @@
 trainer: _trainer.yaml
 data: _data.yaml
 model:
-  stage1_checkpoint: checkpoints/stage1.ckpt
+  stage1_checkpoint: runs/bev_pretrain   # the run of `bev2pr bev fit --config configs/bev/pretrain.yaml`: its best checkpoint
   aggregator: convap
   aggregator_kwargs: {s1: 2, s2: 2}   # 640-d
   structural: false

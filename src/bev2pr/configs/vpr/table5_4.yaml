@@ -3,7 +3,7 @@
 trainer: _trainer.yaml
 data: _data.yaml
 model:
-  stage1_checkpoint: checkpoints/stage1_bound.ckpt   # best checkpoint of `bev2pr bev fit --config configs/bev/pretrain.yaml`
+  stage1_checkpoint: runs/bev_pretrain_bound   # its Stage I run (configs/README.md: class subsets)
   aggregator: convap
   aggregator_kwargs: {s1: 2, s2: 2}   # 512-d visual + 128-d structural = 640
   structural: true
