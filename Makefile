@@ -8,7 +8,7 @@ DEV_STAMP := $(VENV)/.bev2pr-dev-installed
 export HF_HUB_OFFLINE := 1
 export MPLBACKEND := Agg
 
-.PHONY: install test lint bench clean demo
+.PHONY: install test test-floors lint bench clean demo
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,19 @@ lint: install
 
 test: lint
 	$(VENV)/bin/pytest -q
+
+# The lower bounds of the requirements (constraints-floors.txt) on the tests that exercise those libraries:
+# Lightning and jsonargparse (the CLIs), timm (the trunk), torchmetrics (recall), faiss (the place database).
+FLOORS_VENV := .venv-floors
+FLOOR_TESTS := tests/app/test_lightning_cli.py tests/aggregators tests/eval tests/place/test_place.py \
+	tests/vpr/test_vpr.py::test_cli_fit_step tests/bev/test_bev_model.py::test_cli_fit_validate_predict
+$(FLOORS_VENV)/.installed: pyproject.toml constraints.txt constraints-floors.txt
+	$(PYTHON) -m venv $(FLOORS_VENV)
+	$(FLOORS_VENV)/bin/python -m pip install -q -e '.[dev]' -c constraints.txt -c constraints-floors.txt
+	touch $@
+
+test-floors: $(FLOORS_VENV)/.installed
+	$(FLOORS_VENV)/bin/pytest -q -p no:cacheprovider $(FLOOR_TESTS)
 
 # --- make demo: the synthetic town end to end, with the same `bev2pr` commands and configs a user runs ---------
 # Town and index go to data/ (the configs' paths), runs to runs/demo/. Every step leaves a stamp when it
@@ -95,4 +108,4 @@ bench: install
 	$(PY) benchmarks/aggregators.py
 
 clean:
-	rm -rf $(VENV) build dist src/*.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(FLOORS_VENV) build dist src/*.egg-info .pytest_cache .ruff_cache

@@ -155,8 +155,10 @@ class BEVPretrainModule(L.LightningModule):
 
     def configure_optimizers(self):
         optimizer = torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
-        scheduler = lr_scheduler_config(optimizer, self.hparams.get("lr_schedule"), self.trainer)
-        return optimizer if scheduler is None else {"optimizer": optimizer, "lr_scheduler": scheduler}
+        if self.hparams.get("lr_schedule") is None:  # (no Trainer needed: tests and users call this bare)
+            return optimizer
+        return {"optimizer": optimizer,
+                "lr_scheduler": lr_scheduler_config(optimizer, self.hparams.lr_schedule, self.trainer)}
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
         if gradient_clip_val is None and self.hparams.grad_clip_norm is not None:

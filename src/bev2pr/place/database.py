@@ -177,7 +177,8 @@ class PlaceDatabase:
                                      f"{desc.dtype} {desc.shape}, {PLACES} {places.shape}; {rebuild}")
         index = None
         if kind.kind != "flat":
-            flag = (faiss.IO_FLAG_MMAP if kind.is_ivf else faiss.IO_FLAG_MMAP_IFC) if mmap else 0
+            # IO_FLAG_MMAP_IFC came after faiss 1.7.4 (the floor): there an HNSW index is read into memory.
+            flag = (faiss.IO_FLAG_MMAP if kind.is_ivf else getattr(faiss, "IO_FLAG_MMAP_IFC", 0)) if mmap else 0
             index_path = folder / INDEX
             if not index_path.is_file():
                 raise PlaceDatabaseError(f"{folder} lacks {INDEX} (its {kind} index); {rebuild}")

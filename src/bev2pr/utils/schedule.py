@@ -79,7 +79,7 @@ class ScheduleFactor:
 
 def lr_scheduler_config(optimizer, options: dict | None, trainer) -> dict | None:
     """Lightning's ``lr_scheduler`` entry of ``configure_optimizers`` for the ``lr_schedule`` option, stepped
-    every optimiser step, or ``None`` without a schedule."""
+    every optimiser step, or ``None`` without a schedule (``trainer``: the module's, for the fit's length)."""
     import torch
 
     schedule = LRSchedule.from_options(options)

@@ -508,5 +508,7 @@ class BEV2PRModule(L.LightningModule):
         groups = [{"params": [p for p in params if id(p) not in new], "lr": lr},
                   {"params": [p for p in params if id(p) in new], "lr": lr if new_lr is None else new_lr}]
         optimizer = torch.optim.Adam([g for g in groups if g["params"]], lr=lr, weight_decay=self.hparams.weight_decay)
-        scheduler = lr_scheduler_config(optimizer, self.hparams.get("lr_schedule"), self.trainer)
-        return optimizer if scheduler is None else {"optimizer": optimizer, "lr_scheduler": scheduler}
+        if self.hparams.get("lr_schedule") is None:  # (no Trainer needed: tests and users call this bare)
+            return optimizer
+        return {"optimizer": optimizer,
+                "lr_scheduler": lr_scheduler_config(optimizer, self.hparams.lr_schedule, self.trainer)}
