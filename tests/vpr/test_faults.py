@@ -92,7 +92,7 @@ def test_a_full_disk_during_the_cache_build_is_one_line_and_leaves_nothing(tiny_
     err = capsys.readouterr().err.strip().splitlines()
     assert stop.value.code == 2 and err[-1].startswith("bev2pr vpr fit: No space left on device: ")
     features = tmp_path / "cache" / "features"
-    left = [p.name for p in features.iterdir() if not p.name.endswith(".lock")] if features.exists() else []
+    left = [p.name for p in features.iterdir()] if features.exists() else []
     assert not left, f"a partial cache was left for a later run to trust: {left}"
     monkeypatch.setattr(np, "save", real)
 

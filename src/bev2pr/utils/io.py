@@ -262,8 +262,9 @@ def atomic_output_dir(out: str | os.PathLike, command: str, overwrite: bool = Fa
 
 @contextmanager
 def exclusive_lock(path: str | os.PathLike) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on the file ``path`` (created if needed, left in place: removing a lock file
-    races with the next process to open it); a second process entering waits until the first leaves."""
+    """Hold an exclusive ``flock`` on the file ``path`` (created if needed); a second process entering waits
+    until the first leaves. The file is removed while still held, so nothing is left behind: a process that
+    then makes a new one comes after the guarded work is done (a waiter on the old one is let in as well)."""
     import fcntl
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -272,6 +273,8 @@ def exclusive_lock(path: str | os.PathLike) -> Iterator[None]:
         fcntl.flock(fd, fcntl.LOCK_EX)
         yield
     finally:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
         os.close(fd)  # closing releases the lock
 
 
