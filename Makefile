@@ -33,10 +33,13 @@ test: lint
 	$(VENV)/bin/pytest -q
 
 # The lower bounds of the requirements (constraints-floors.txt) on the tests that exercise those libraries:
-# Lightning and jsonargparse (the CLIs), timm (the trunk), torchmetrics (recall), faiss (the place database).
+# Lightning and jsonargparse (the CLIs), timm (the trunk), torchmetrics (recall), faiss (the place database, recall
+# by radius), utm (bev2pr eval's lat/lon).
 FLOORS_VENV := .venv-floors
 FLOOR_TESTS := tests/app/test_lightning_cli.py tests/aggregators tests/eval tests/place/test_place.py \
-	tests/vpr/test_vpr.py::test_cli_fit_step tests/bev/test_bev_model.py::test_cli_fit_validate_predict
+	tests/vpr/test_vpr.py::test_cli_fit_step tests/bev/test_bev_model.py::test_cli_fit_validate_predict \
+	tests/app/test_eval.py::test_recall_by_radius_is_the_brute_force \
+	tests/app/test_eval.py::test_latitude_longitude_go_to_one_utm_zone_as_pyproj_puts_them
 $(FLOORS_VENV)/.installed: pyproject.toml constraints.txt constraints-floors.txt
 	$(PYTHON) -m venv $(FLOORS_VENV)
 	$(FLOORS_VENV)/bin/python -m pip install -q -e '.[dev]' -c constraints.txt -c constraints-floors.txt

@@ -30,7 +30,7 @@ PYTHON = [b for lang, b in BLOCKS if lang == "python"]
 BASH = [line.split(" #")[0].strip() for lang, b in BLOCKS if lang == "bash" for line in b.splitlines()]
 BASH = [c for line in BASH for c in line.split(" && ") if c]
 # Commands run elsewhere: the Makefile targets themselves, installing, building, viewing logs, benchmarks.
-ELSEWHERE = ("make ", "pip ", "python -m build", "tensorboard ", "python benchmarks/")
+ELSEWHERE = ("make ", "pip ", "python -m build", "tensorboard ", "python benchmarks/", "python examples/")
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +60,16 @@ def workdir(default_poses_root, tmp_path_factory):
         "transform": {"size": [176, 64], "crop_bottom": 0}, "val_fraction": 0.15}
     torch.save(saved, stage2)
     export_descriptor_model(stage2, work / "exports" / "convap_bev", "both", progress=False)
+    # The folder pair "Your own images" describes, where its Python block reads it.
+    _example(["examples/town_folders.py", "--dataroot", "data/synth", "--index-dir", "data/synth-index", "--out",
+              "data/town-folders"], work)
     return work
+
+
+def _example(argv: list[str], cwd: Path) -> None:
+    run = subprocess.run([sys.executable, str(ROOT / argv[0]), *argv[1:]], cwd=cwd, capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, f"{' '.join(argv)}:\n{run.stderr[-3000:]}"
 
 
 PRELUDE = """
@@ -128,6 +137,16 @@ def test_bash_command_runs(workdir, command, tmp_path, capsys):
         assert cli_main(argv) == 0, command
     finally:
         os.chdir(ROOT)
+
+
+@pytest.mark.parametrize("command", [c for c in BASH if c.startswith("python examples/")])
+def test_example_command_runs(workdir, command, tmp_path):
+    """An example script the README runs, as written but for its --out (a new folder here: the workdir has the
+    README's own already)."""
+    argv = shlex.split(command)[1:]
+    if "--out" in argv:
+        argv[argv.index("--out") + 1] = str(tmp_path / "out")
+    _example(argv, workdir)
 
 
 def test_every_bash_line_is_covered():

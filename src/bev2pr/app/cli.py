@@ -8,6 +8,7 @@ from collections.abc import Sequence
 
 from bev2pr import __version__
 from bev2pr.app.arguments import float_in, image_size, int_in, one_line_errors
+from bev2pr.app.eval_cli import add_eval
 from bev2pr.app.place_cli import add_place, add_query
 
 
@@ -290,6 +291,7 @@ def _run(argv: list[str]) -> int:
     _add_report(sub)
     add_place(sub)
     add_query(sub)
+    add_eval(sub)
     _add_export(sub)
     for name, text in LIGHTNING_COMMANDS.items():
         sub.add_parser(name, help=text, add_help=False)  # handled above; listed for --help

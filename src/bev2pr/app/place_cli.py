@@ -22,10 +22,11 @@ def _add_place_source(p) -> None:
     g.add_argument("--predictions", metavar="DIR", help="instead, the predictions/ folder of `bev2pr vpr predict` "
                                                         "(descriptors.npy + tokens.csv of that index)")
     g.add_argument("--images", metavar="DIR", help="instead, a folder of images with poses.csv: header "
-                                                   "image,x,y,heading_deg (optional token, scene, location, "
-                                                   "timestamp); image paths relative to DIR")
+                                                   "image,x,y in metres (optional heading_deg, token, scene, "
+                                                   "location, timestamp, camera); image paths relative to DIR")
     g.add_argument("--camera", metavar="JSON", help="camera.json of the --images (needed by a model with the "
-                                                    "structural stream): {\"width\", \"height\", "
+                                                    "structural stream; default: DIR/camera.json, or a camera "
+                                                    "column of poses.csv): {\"width\", \"height\", "
                                                     "\"camera_intrinsic\" 3x3, \"rotation\" [w,x,y,z] camera → "
                                                     "vehicle, \"translation\" [x,y,z] m, z = 0 on the ground}")
     p.add_argument("--batch-size", type=int_in(1, 4096), default=16, help="images per batch (default 16)")

@@ -12,17 +12,17 @@ Where places come from (:class:`PlaceSource`):
 * ``predictions`` — the ``descriptors.npy`` + ``tokens.csv`` of ``bev2pr vpr predict`` (rows named by sample
   tokens of that index); the first sample is embedded again and must match, so that the recorded model is the one
   that made them;
-* ``images`` — a folder of images with ``poses.csv``: header ``image,x,y,heading_deg`` (image paths relative to
-  the folder; heading may be empty), optional columns ``token`` (default: the image path), ``scene``,
-  ``location``, ``timestamp``. A structural (BEV) model needs the camera: ``--camera camera.json``
-  (:class:`VehicleCamera`), one rig for the whole folder.
+* ``images`` — a folder of images with ``poses.csv`` (:mod:`bev2pr.app.poses`): ``image,x,y`` in metres, optional
+  ``heading_deg`` (may be empty), ``token`` (default: the image path), ``scene``, ``location``, ``timestamp``. A
+  structural (BEV) model needs the cameras: ``--camera camera.json`` (:class:`VehicleCamera`) for the whole
+  folder, else the folder's own ``camera.json``, else a ``camera`` column naming one per image.
 
 A query image needs its camera too when the model has the structural stream: an image of the database's
 dataroot (a path under it, or a sample token) takes it from the index; an image of an ``images`` source from that
 source's camera; any other image from ``--camera-from TOKEN`` (a sample of the database's index shot by the same
 rig at the same image size) or ``--camera camera.json``.
 """
-from bev2pr.app.place.cameras import CAMERA_JSON, VehicleCamera, plain_item, read_rgb
+from bev2pr.app.images import CAMERA_JSON, VehicleCamera, plain_item, read_rgb
 from bev2pr.app.place.errors import PlaceBuildError
 from bev2pr.app.place.model import default_device, embed, load_model, model_record, read_stage2, transform_of
 from bev2pr.app.place.queries import (
@@ -43,11 +43,10 @@ from bev2pr.app.place.sources import (
     check_index_type,
     check_split,
     database_checkpoint,
-    read_pose_csv,
 )
 
 __all__ = ["CAMERA_JSON", "PLACE_SPLITS", "PlaceBuildError", "PlaceSource", "QueryImage", "QueryResult",
            "VehicleCamera", "add_source", "add_to_database", "build_database", "check_index_type",
            "check_split", "database_checkpoint", "default_device", "embed", "format_results", "load_model",
-           "model_record", "plain_item", "query_database", "query_picture", "read_pose_csv", "read_rgb",
+           "model_record", "plain_item", "query_database", "query_picture", "read_rgb",
            "read_stage2", "resolve_queries", "results_json", "transform_of"]

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sized
+from itertools import islice
 
 import numpy as np
 import torch
@@ -55,18 +56,24 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def embed(model: BEV2PRModule, items: Sequence[dict], batch_size: int = 16, progress: bool = False,
-          desc: str = "bev2pr: describing images") -> np.ndarray:
-    """``(N, D)`` float32 fused descriptors of items holding ``image`` ``(3, H, W)`` uint8 and the cameras."""
+def embed(model: BEV2PRModule, items: Iterable[dict], batch_size: int = 16, progress: bool = False,
+          desc: str = "bev2pr: describing images", total: int | None = None) -> np.ndarray:
+    """``(N, D)`` float32 fused descriptors of items holding ``image`` ``(3, H, W)`` uint8 and the cameras.
+
+    ``items`` may be a generator: it is read ``batch_size`` at a time, so a folder of any size needs the memory of
+    one batch. ``total``: the number of items, for the bar (default ``len(items)`` where it has one)."""
     device = next(model.parameters()).device
+    total = total if total is not None else len(items) if isinstance(items, Sized) else None
+    bar = tqdm(total=total, desc=desc, unit="image", disable=not progress)
     out = []
-    with torch.no_grad():
-        for start in tqdm(range(0, len(items), batch_size), desc=desc, unit="batch", disable=not progress):
-            chunk = items[start:start + batch_size]
-            batch = {k: torch.stack([it[k] for it in chunk]).to(device) for k in ("image", *CAMERA_KEYS)
+    it = iter(items)
+    with torch.no_grad(), bar:
+        while chunk := list(islice(it, batch_size)):
+            batch = {k: torch.stack([c[k] for c in chunk]).to(device) for k in ("image", *CAMERA_KEYS)
                      if k in chunk[0]}
             cams = [batch[k] for k in CAMERA_KEYS] if model.net.structural else []
             out.append(model.net(batch["image"], *cams).fused.float().cpu().numpy())
+            bar.update(len(chunk))
     return np.concatenate(out) if out else np.zeros((0, model.hparams.descriptor_dim), np.float32)
 
 

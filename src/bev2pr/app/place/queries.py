@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from bev2pr.app.place.cameras import VehicleCamera, plain_item, read_rgb
+from bev2pr.app.images import VehicleCamera, plain_item, read_rgb
 from bev2pr.app.place.errors import PlaceBuildError
 from bev2pr.app.place.model import default_device, embed, load_model, transform_of
 from bev2pr.app.place.sources import database_checkpoint

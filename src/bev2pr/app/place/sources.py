@@ -2,15 +2,13 @@
 images with ``poses.csv`` — and ``place build`` / ``place add`` (see :mod:`bev2pr.app.place`)."""
 from __future__ import annotations
 
-import csv
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from bev2pr.app.place.cameras import CAMERA_JSON, VehicleCamera, plain_item, read_rgb
+from bev2pr.app.images import CAMERA_JSON, folder_cameras, model_items
 from bev2pr.app.place.errors import PlaceBuildError
 from bev2pr.app.place.model import (
     default_device,
@@ -21,6 +19,7 @@ from bev2pr.app.place.model import (
     read_stage2,
     transform_of,
 )
+from bev2pr.app.poses import METRES, read_poses
 from bev2pr.data.datamodules import VPRDataModule
 from bev2pr.data.errors import DatasetError
 from bev2pr.data.index import VPRIndex, carve_validation
@@ -149,85 +148,46 @@ def _from_predictions(model: BEV2PRModule, ck: Stage2Checkpoint, source: PlaceSo
         _index_record(d, "predictions", kind="predictions", predictions=str(folder.absolute()))
 
 
-def read_pose_csv(folder: str | os.PathLike) -> dict[str, list]:
-    """The ``poses.csv`` of an image folder (module doc) as columns: ``image``, ``x``, ``y``, ``heading_deg``
-    (NaN when empty), ``token``, ``scene``, ``location``, ``timestamp`` (-1 when absent).
-
-    Raises:
-        PlaceBuildError: a missing file or column, a bad number, a missing image, a repeated token — with the line.
-    """
-    folder = Path(folder)
-    path = folder / "poses.csv"
-    fmt = "header image,x,y,heading_deg (optional: token, scene, location, timestamp), one image a line"
-    if not path.is_file():
-        raise PlaceBuildError(f"{folder} holds no poses.csv; an image folder needs one: {fmt}")
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-        header = list(reader.fieldnames or [])
-    missing = [c for c in ("image", "x", "y", "heading_deg") if c not in header]
-    if missing:
-        raise PlaceBuildError(f"{path} lacks the column(s) {', '.join(missing)}; {fmt}")
-    if not rows:
-        raise PlaceBuildError(f"{path} lists no image; {fmt}")
-    out: dict[str, list] = {k: [] for k in ("image", "x", "y", "heading_deg", "token", "scene", "location",
-                                            "timestamp")}
-    for line, rec in enumerate(rows, start=2):
-        image = (rec.get("image") or "").strip()
-        if not image or not (folder / image).is_file():
-            raise PlaceBuildError(f"{path}: line {line}: image {image!r} is not a file under {folder}")
-        for name in ("x", "y", "heading_deg"):
-            text = (rec.get(name) or "").strip()
-            try:
-                v = float(text) if text or name != "heading_deg" else math.nan
-            except ValueError:
-                v = None
-            if v is None or (name != "heading_deg" and not math.isfinite(v)):
-                raise PlaceBuildError(f"{path}: line {line}: {name} is {text!r}, expected a finite number (metres"
-                                      f"{'' if name != 'heading_deg' else '; degrees, or empty'})")
-            out[name].append(v)
-        ts = (rec.get("timestamp") or "").strip()
-        try:
-            out["timestamp"].append(int(ts) if ts else -1)
-        except ValueError:
-            raise PlaceBuildError(f"{path}: line {line}: timestamp is {ts!r}, expected an integer") from None
-        out["image"].append(image)
-        out["token"].append((rec.get("token") or "").strip() or image)
-        out["scene"].append((rec.get("scene") or "").strip())
-        out["location"].append((rec.get("location") or "").strip())
-    seen: dict[str, int] = {}
-    for line, t in enumerate(out["token"], start=2):
-        if t in seen:
-            raise PlaceBuildError(f"{path}: line {line} repeats the token {t!r} of line {seen[t]}; tokens name places")
-        seen[t] = line
-    return out
-
-
 def _from_images(model: BEV2PRModule, ck: Stage2Checkpoint, source: PlaceSource, batch_size: int,
                  progress: bool, skip: set[str]) -> tuple[np.ndarray, dict, dict]:
-    folder = Path(source.images)
-    if not folder.is_dir():
-        raise PlaceBuildError(f"--images {folder} is not a folder (a folder of images with poses.csv)")
-    cols = read_pose_csv(folder)
-    camera = VehicleCamera.from_json(source.camera) if source.camera else None
-    if ck.structural and camera is None:
+    table = read_poses(source.images, "--images")
+    if table.units != METRES:
+        raise PlaceBuildError(f"{table.path} gives lat,lon: a place database keeps x,y in metres of one frame, so "
+                              f"that every folder added to it agrees; project them first (e.g. to UTM), or evaluate "
+                              f"the folder with `bev2pr eval`, which does")
+    cameras = folder_cameras(table, source.camera) if ck.structural else None
+    if ck.structural and cameras is None:
         raise PlaceBuildError(f"{ck.path} has the structural (BEV) stream, which needs each image's camera: give "
-                              f"--camera camera.json, one camera for the whole folder ({CAMERA_JSON})")
-    keep = [i for i, t in enumerate(cols["token"]) if t not in skip]
-    transform = transform_of(ck)
-    items = []
-    for i in keep:
-        rgb = read_rgb(folder / cols["image"][i], what=f"image of {folder / 'poses.csv'}")
-        what = f"{folder / cols['image'][i]}"
-        items.append(camera.item(rgb, transform, what) if ck.structural else plain_item(rgb, transform))
-    desc = embed(model, items, batch_size, progress, desc="bev2pr place: describing images")
+                              f"--camera camera.json, one camera for the whole folder ({CAMERA_JSON}), or put it in "
+                              f"{table.folder / 'camera.json'}")
+    cols = table.columns
+    tokens = [t or image for t, image in zip(cols.get("token", table.image), table.image)]
+    seen: dict[str, int] = {}
+    for line, t in enumerate(tokens, start=2):
+        if t in seen:
+            raise PlaceBuildError(f"{table.path}: line {line} repeats the token {t!r} of line {seen[t]}; tokens name "
+                                  f"places")
+        seen[t] = line
+    timestamps = []
+    for line, ts in enumerate(cols.get("timestamp", [""] * len(table)), start=2):
+        try:
+            timestamps.append(int(ts) if ts else -1)
+        except ValueError:
+            raise PlaceBuildError(f"{table.path}: line {line}: timestamp is {ts!r}, expected an integer") from None
+    keep = [i for i, t in enumerate(tokens) if t not in skip]
+    names = [str(table.folder / table.image[i]) for i in keep]
+    items = model_items(names, None if cameras is None else [cameras[i] for i in keep], transform_of(ck), names)
+    desc = embed(model, items, batch_size, progress, desc="bev2pr place: describing images", total=len(keep))
     sel = np.asarray(keep, dtype=np.int64)
-    kw = {"tokens": [cols["token"][i] for i in keep],
-          "poses": np.stack([np.asarray(cols[c], np.float64)[sel] for c in ("x", "y", "heading_deg")], axis=1),
-          "scene": [cols["scene"][i] for i in keep], "location": [cols["location"][i] for i in keep],
-          "timestamp": np.asarray(cols["timestamp"], np.int64)[sel], "image": [cols["image"][i] for i in keep]}
-    record = {"kind": "images", "root": str(folder.absolute()),
-              "camera": camera.to_json() if camera is not None else None}
+    blank = [""] * len(table)
+    kw = {"tokens": [tokens[i] for i in keep],
+          "poses": np.concatenate([table.position, table.heading_deg[:, None]], axis=1)[sel],
+          "scene": [cols.get("scene", blank)[i] for i in keep],
+          "location": [cols.get("location", blank)[i] for i in keep],
+          "timestamp": np.asarray(timestamps, np.int64)[sel], "image": [table.image[i] for i in keep]}
+    distinct = {id(c): c for c in cameras or []}
+    record = {"kind": "images", "root": str(table.folder.absolute()),
+              "camera": next(iter(distinct.values())).to_json() if len(distinct) == 1 else None}
     return desc, kw, record
 
 

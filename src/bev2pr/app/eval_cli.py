@@ -1,0 +1,68 @@
+"""``bev2pr eval``: its arguments and what it runs (the work is in :mod:`bev2pr.app.evaluate`, imported when the
+command runs: ``bev2pr --help`` loads no torch)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from bev2pr.app.arguments import float_in, int_in, one_line_errors
+
+
+def add_eval(sub) -> None:
+    """Add ``bev2pr eval`` to the subcommands ``sub``."""
+    p = sub.add_parser(
+        "eval",
+        help="recall@k of a Stage II model on your own database and query image folders",
+        description="Describe every image of --database and --queries (folders of images with poses.csv: "
+                    "image,x,y in metres or image,lat,lon in degrees, projected to one UTM zone; optional "
+                    "heading_deg and any other column) and rank the database for each query by L2. A positive is a "
+                    "database image within --radius metres (and --max-heading-deg). Prints recall@k over the "
+                    "queries with a positive and counts those without (left out, as the KITTI protocol does); "
+                    "writes results.json with the protocol, the counts, each query's outcome and the checkpoint's "
+                    "sha256. A query never retrieves its own image file.",
+    )
+    p.add_argument("--ckpt", required=True, help="Stage II checkpoint of `bev2pr vpr fit`")
+    p.add_argument("--database", required=True, metavar="DIR", help="database images with poses.csv")
+    p.add_argument("--queries", required=True, metavar="DIR", help="query images with poses.csv")
+    p.add_argument("--radius", type=float_in(0, low_open=True), default=25.0,
+                   help="largest distance of a positive, metres (default 25)")
+    p.add_argument("--max-heading-deg", type=float_in(0, 180), default=None,
+                   help="largest angle between query and positive views, degrees (default: any); needs heading_deg")
+    p.add_argument("--exclude-same-sequence", metavar="COLUMN", default=None,
+                   help="a poses.csv column (e.g. sequence, scene): a query never ranks database images with its "
+                        "value (VPR-NuScenes' consecutive-frame exclusion)")
+    p.add_argument("--subsets", metavar="COLUMN", default=None,
+                   help="a column of the queries' poses.csv (e.g. condition): recall by each of its values too")
+    p.add_argument("-k", type=int_in(1, 1000), nargs="+", default=[1, 5, 10, 25], metavar="K",
+                   help="recall@K to report (default 1 5 10 25)")
+    p.add_argument("--camera", metavar="JSON", help="camera.json of both folders (needed by a model with the "
+                                                    "structural stream; default: each folder's camera.json, or a "
+                                                    "camera column in its poses.csv)")
+    p.add_argument("--out", default="results.json", help="results file to write (default results.json)")
+    p.add_argument("--picture", metavar="PNG", help="also draw eight queries beside their top five matches")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out (and --picture)")
+    p.add_argument("--batch-size", type=int_in(1, 4096), default=16, help="images per batch (default 16)")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    with one_line_errors("eval"):
+        for flag, path in (("--out", args.out), ("--picture", args.picture)):
+            if path and Path(path).exists() and not args.overwrite:
+                raise FileExistsError(f"{flag} {path} exists; pass --overwrite to replace it")
+            if path and Path(path).is_dir():
+                raise FileExistsError(f"{flag} {path} is a folder; give a file name")
+        from bev2pr.app.evaluate import evaluate_folders, write_results
+        from bev2pr.eval.radius import RadiusProtocol
+
+        protocol = RadiusProtocol(args.radius, args.max_heading_deg, tuple(args.k))
+        ev = evaluate_folders(args.ckpt, args.database, args.queries, protocol, args.exclude_same_sequence,
+                              args.subsets, args.camera, args.batch_size, args.device, progress=not args.no_progress)
+        print(ev.summary(), end="")
+        print(f"wrote {write_results(ev, args.out)}")
+        if args.picture:
+            ev.picture(args.picture)
+            print(f"wrote {args.picture}")
+    return 0
