@@ -106,6 +106,8 @@ def test_describe_refuses(bev_ckpt):
         model.describe([image[::2, ::2]], camera)
     with pytest.raises(ImageInputError, match=r"camera lacks 'rotation'"):
         model.describe([image], {k: v for k, v in camera.items() if k != "rotation"})
+    with pytest.raises(ImageInputError, match=r"image 0 is a uint8 array of shape \(54, 96\); give RGB"):
+        model.describe(image[..., 0], camera)  # grey
     with pytest.raises(ImageInputError, match=r"image 0 is a list; give an RGB"):
         model.describe([[1, 2, 3]], camera)
     assert model.describe(image, camera).shape == (1, 48)

@@ -88,7 +88,7 @@ class ImageDescriber:
             ImageInputError: an image that is not RGB uint8, a missing or mismatched camera, a wrong count of cameras.
         """
         single = isinstance(images, (str, os.PathLike)) or hasattr(images, "convert") or (
-            isinstance(images, np.ndarray) and images.ndim == 3)
+            isinstance(images, np.ndarray) and images.ndim in (2, 3))
         seq = [images] if single else images if isinstance(images, np.ndarray) else list(images)
         n = len(seq)
         cams = None

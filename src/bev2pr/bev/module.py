@@ -190,9 +190,10 @@ class BEVPretrainModule(L.LightningModule):
             return
         pics = self.pictures(batch, probs)
         experiment = getattr(self.logger, "experiment", None) if self.logger is not None else None
+        run = run_folder(self.trainer)
         for k, pic in enumerate(pics):
             if hasattr(experiment, "add_image"):
                 experiment.add_image(f"val/picture_{k}", pic, self.global_step, dataformats="HWC")
-            if run_folder(self.trainer) is not None:  # no run folder (no logger, fast_dev_run): no files
-                folder = run_folder(self.trainer) / "pictures"
-                write_image_atomic(folder / f"epoch{self.current_epoch:03d}_sample{k}.png", pic[..., ::-1].copy())
+            if run is not None:  # no run folder (no logger, fast_dev_run): no files
+                write_image_atomic(run / "pictures" / f"epoch{self.current_epoch:03d}_sample{k}.png",
+                                   pic[..., ::-1].copy())

@@ -479,9 +479,10 @@ class BEV2PRModule(L.LightningModule):
         experiment = getattr(self.logger, "experiment", None) if self.logger is not None else None
         if hasattr(experiment, "add_image"):
             experiment.add_image("val/retrievals", pic, self.global_step, dataformats="HWC")
-        if run_folder(self.trainer) is not None:  # no run folder (no logger, fast_dev_run): no files
-            folder = run_folder(self.trainer) / "pictures"
-            write_image_atomic(folder / f"epoch{self.current_epoch:03d}_retrievals.png", pic[..., ::-1].copy())
+        run = run_folder(self.trainer)
+        if run is not None:  # no run folder (no logger, fast_dev_run): no files
+            write_image_atomic(run / "pictures" / f"epoch{self.current_epoch:03d}_retrievals.png",
+                               pic[..., ::-1].copy())
 
     def on_test_epoch_end(self) -> None:
         groups = self.test_recall.groups
@@ -489,8 +490,9 @@ class BEV2PRModule(L.LightningModule):
         if groups and res and self.trainer.is_global_zero:  # per-group recall (KITTI sequences): the paper's Table 6
             table = group_table(res, groups, self.test_recall.k)
             print(f"\nrecall@k per group, test ({type(self.trainer.datamodule).__name__}):\n{table}\n", flush=True)
-            if run_folder(self.trainer) is not None:
-                write_text_atomic(run_folder(self.trainer) / "test_recall.md", table + "\n")
+            run = run_folder(self.trainer)
+            if run is not None:
+                write_text_atomic(run / "test_recall.md", table + "\n")
 
     def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
         """``{"token": [str], "id": (B,), "descriptor": (B, descriptor_dim)}``."""
