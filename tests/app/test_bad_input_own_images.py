@@ -65,6 +65,9 @@ CASES = {
     "a camera missing for a BEV model": ({}, {}, [], r"bev.ckpt has the structural \(BEV\) stream, which needs each "
                                                      r"image's camera, and --database .*db has none: give --camera "
                                                      r"camera.json"),
+    "no query with a positive": (dict(rows=["0.png,500,0,90", "1.png,502,0,90", "2.png,504,0,90"]), {}, [],
+                                 r"no query has a database image within 25 m: recall is undefined; check that both "
+                                 r"folders' poses are in one frame and units"),
     "a bad radius": ({}, {}, ["--radius", "-5"], r"argument --radius: must be > 0, got -5"),
 }
 

@@ -21,7 +21,14 @@ from bev2pr.app.images import CAMERA_JSON, folder_cameras, model_items, read_rgb
 from bev2pr.app.place.model import embed, model_record
 from bev2pr.app.poses import PosesError, PoseTable, read_poses, to_metres
 from bev2pr.eval.pictures import draw_retrievals, stack_rows
-from bev2pr.eval.radius import RadiusProtocol, RadiusResults, evaluate_by_radius, recall_table
+from bev2pr.eval.radius import (
+    RadiusProtocol,
+    RadiusResults,
+    evaluate_by_radius,
+    no_positive_error,
+    radius_positives,
+    recall_table,
+)
 from bev2pr.utils.io import write_image_atomic, write_text_atomic
 
 RESULTS_FILE = "results.json"
@@ -156,6 +163,8 @@ def evaluate_folders(checkpoint: str | os.PathLike, database: str | os.PathLike,
         if empty:
             raise PosesError(f"{q.path}: line {empty[0] + 2}: {subsets} is empty; --subsets {subsets} needs every "
                              f"query's {subsets}")
+    if not len(radius_positives(db_xy, q_xy, protocol, db.heading_deg, q.heading_deg, seq_db, seq_q)):
+        raise no_positive_error(protocol, exclude_same_sequence is not None)  # before minutes of describing
     describer = ImageDescriber(checkpoint, device, batch_size, reader="eval")
     cams = {}
     if describer.structural:

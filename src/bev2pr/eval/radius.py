@@ -94,6 +94,15 @@ def radius_positives(db_xy: np.ndarray, q_xy: np.ndarray, protocol: RadiusProtoc
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
+def no_positive_error(protocol: RadiusProtocol, sequences: bool) -> Bev2prError:
+    """The error of a query set none of whose queries has a positive (recall undefined)."""
+    return Bev2prError(f"no query has a database image within {protocol.radius_m:g} m"
+                       + (f" and {protocol.max_heading_deg:g}°" if protocol.max_heading_deg is not None else "")
+                       + (" outside its own sequence" if sequences else "")
+                       + ": recall is undefined; check that both folders' poses are in one frame and units, "
+                         "or widen --radius")
+
+
 @dataclass
 class RadiusResults:
     """What :func:`evaluate_by_radius` found.
@@ -167,11 +176,7 @@ def evaluate_by_radius(db_descriptors: np.ndarray, q_descriptors: np.ndarray, db
     pairs = radius_positives(db_xy, q_xy, protocol, db_heading_deg, q_heading_deg, seq_db, seq_q)
     positives = np.bincount(pairs[:, 0], minlength=nq) if len(pairs) else np.zeros(nq, np.int64)
     if not len(pairs):
-        raise Bev2prError(f"no query has a database image within {protocol.radius_m:g} m"
-                          + (f" and {protocol.max_heading_deg:g}°" if protocol.max_heading_deg is not None else "")
-                          + (" outside its own sequence" if db_sequence is not None else "")
-                          + ": recall is undefined; check that both folders' poses are in one frame and units, "
-                            "or widen --radius")
+        raise no_positive_error(protocol, db_sequence is not None)
     database = np.zeros(n + nq, bool)
     database[:n] = True
     gt = RetrievalGroundTruth(scene=scene.astype(np.int64), split=np.zeros(n + nq, np.int64),
