@@ -27,7 +27,7 @@ from bev2pr.app.images import (
     as_camera,
     model_items,
 )
-from bev2pr.app.place.model import default_device, embed, load_model, transform_of
+from bev2pr.app.place.model import default_device, embed, load_model, model_record, transform_of
 from bev2pr.vpr.checkpoint import read_stage2_checkpoint
 
 
@@ -39,6 +39,8 @@ class ImageDescriber:
         descriptor_dim: ``D``, the fused descriptor's size. structural: whether the model has the BEV stream (then
             :meth:`describe` needs cameras). transform: the checkpoint's image transform. device: where it runs.
         module: the :class:`~bev2pr.vpr.BEV2PRModule` (eval mode), for anything more.
+        record: what a results file records of the model: ``sha256`` (weights), ``checkpoint``, ``aggregator``,
+            ``structural``, ``descriptor_dim``, ``transform``, ``file_sha256`` (the file's).
 
     Args:
         checkpoint, device, batch_size: as :func:`load`. reader: who asks, named when the file is no Stage II
@@ -57,7 +59,7 @@ class ImageDescriber:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ImageInputError(f"batch_size must be a positive integer, got {batch_size!r}")
         self.batch_size = batch_size
-        self._checkpoint = ck
+        self.record = {**model_record(ck), "file_sha256": ck.file_sha256}
 
     @property
     def device(self) -> str:
@@ -107,7 +109,7 @@ class ImageDescriber:
         return embed(self.module, model_items(seq, cams, self.transform), bs, progress, total=n)
 
     def __repr__(self) -> str:
-        return (f"ImageDescriber({str(self.checkpoint)!r}, aggregator={self._checkpoint.hparams.get('aggregator')!r}, "
+        return (f"ImageDescriber({str(self.checkpoint)!r}, aggregator={self.record['aggregator']!r}, "
                 f"D={self.descriptor_dim}, structural={self.structural}, input={self.transform.size}, "
                 f"device={self.device!r})")
 

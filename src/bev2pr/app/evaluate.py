@@ -18,7 +18,7 @@ import numpy as np
 from bev2pr import __version__
 from bev2pr.app.describe import ImageDescriber
 from bev2pr.app.images import CAMERA_JSON, folder_cameras, model_items, read_rgb
-from bev2pr.app.place.model import embed, model_record
+from bev2pr.app.place.model import embed
 from bev2pr.app.poses import PosesError, PoseTable, read_poses, to_metres
 from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.radius import (
@@ -66,7 +66,7 @@ class FolderEvaluation:
     def to_json(self) -> dict:
         """``results.json``: the protocol, the counts, recall, the subsets, each query's outcome and the
         checkpoint (path, file sha256, weights sha256)."""
-        r, ck = self.results, self.describer._checkpoint
+        r = self.results
         top = min(5, r.ranked.shape[1])
         per_query = []
         for i, image in enumerate(self.queries.image):
@@ -76,7 +76,7 @@ class FolderEvaluation:
                               "top": [self.database.image[j] for j in r.ranked[i, :top] if j >= 0]})
         return {
             "bev2pr": __version__, "command": "bev2pr eval",
-            "checkpoint": {**model_record(ck), "file_sha256": ck.file_sha256},
+            "checkpoint": self.describer.record,
             "protocol": {**self.protocol.record(), "frame": self.frame,
                          "exclude_same_sequence": self.exclude_same_sequence,
                          "excluded": f"the database images of the query's own {self.exclude_same_sequence!r}"
