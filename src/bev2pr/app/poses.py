@@ -204,10 +204,9 @@ def to_metres(tables: list[PoseTable]) -> tuple[list[np.ndarray], dict]:
     lon = np.concatenate([t.position[:, 1] for t in tables])
     zone = utm_zone(lat, lon)
     central = utm.zone_number_to_central_longitude(zone)
-    off = np.abs((lon - central + 180.0) % 360.0 - 180.0)
-    if off.max() > MAX_ZONE_SPREAD_DEG:
-        far = next(t for t in tables if (np.abs((t.position[:, 1] - central + 180.0) % 360.0 - 180.0)
-                                         > MAX_ZONE_SPREAD_DEG).any())
+    spread = [np.abs((t.position[:, 1] - central + 180.0) % 360.0 - 180.0).max() for t in tables]
+    if max(spread) > MAX_ZONE_SPREAD_DEG:
+        far = tables[int(np.argmax(spread))]
         raise PosesError(f"the images span more than {MAX_ZONE_SPREAD_DEG:g}° of longitude from UTM zone {zone}'s "
                          f"central meridian ({central}°; e.g. in {far.path}): one planar frame would distort "
                          f"distances; evaluate each region apart, or give x,y in metres")
