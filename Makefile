@@ -40,13 +40,17 @@ FLOOR_TESTS := tests/app/test_lightning_cli.py tests/aggregators tests/eval test
 	tests/vpr/test_vpr.py::test_cli_fit_step tests/bev/test_bev_model.py::test_cli_fit_validate_predict \
 	tests/app/test_eval.py::test_recall_by_radius_is_the_brute_force \
 	tests/app/test_eval.py::test_latitude_longitude_go_to_one_utm_zone_as_pyproj_puts_them
-$(FLOORS_VENV)/.installed: pyproject.toml constraints.txt constraints-floors.txt
+# The floors venv sees .venv's packages after its own (a .pth line), so pip installs there only what the floors
+# change: torch and torchvision (5.5 GB) are not installed twice, on a CI disk that may be short.
+SITE := import sysconfig; print(sysconfig.get_path('purelib'))
+$(FLOORS_VENV)/.installed: pyproject.toml constraints.txt constraints-floors.txt $(DEV_STAMP)
 	$(PYTHON) -m venv $(FLOORS_VENV)
+	$(PY) -c "$(SITE)" > "$$($(FLOORS_VENV)/bin/python -c "$(SITE)")/bev2pr-main-venv.pth"
 	$(FLOORS_VENV)/bin/python -m pip install -q -e '.[dev]' -c constraints.txt -c constraints-floors.txt
 	touch $@
 
 test-floors: $(FLOORS_VENV)/.installed
-	$(FLOORS_VENV)/bin/pytest -q -p no:cacheprovider $(FLOOR_TESTS)
+	$(FLOORS_VENV)/bin/python -m pytest -q -p no:cacheprovider $(FLOOR_TESTS)
 
 # --- make demo: the synthetic town end to end, with the same `bev2pr` commands and configs a user runs ---------
 # Town and index go to data/ (the configs' paths), runs to runs/demo/. Every step leaves a stamp when it
