@@ -144,17 +144,19 @@ def test_out_below_a_file(tmp_path, capsys):
 SYNTH_ARGS = ["--scenes", "4", "--frames", "20", "--image-size", "320x180", "--workers", "2", "--no-progress"]
 
 
-def _default_sigint() -> None:
-    # A suite started in the background (`make test &`) hands its children SIGINT ignored, which Python keeps;
-    # the tests send SIGINT as a terminal would, to a command started in the foreground.
+def _default_signals() -> None:
+    # A suite started in the background (`make test &`) hands its children SIGINT ignored, and one under nohup
+    # SIGHUP ignored; the command rightly keeps an ignored signal ignored. The tests send them as a terminal
+    # would, to a command started in the foreground.
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
 
 
 def _start_synth(out: Path, *extra: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen([sys.executable, "-m", "bev2pr", "synth", "--out", str(out), *SYNTH_ARGS, *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True, preexec_fn=_default_sigint)
+                            start_new_session=True, preexec_fn=_default_signals)
 
 
 def _wait_for_images(parent: Path, name: str, proc: subprocess.Popen, timeout: float = 120.0) -> Path:
