@@ -1,8 +1,9 @@
 """Stage II quality on the default synthetic town: the paper's Table 4 rows, against a floor, a ceiling and the
-untrained pooling of Stage I's own maps.
+untrained pooling of Stage I's own maps, over one or several Stage I models.
 
-    python benchmarks/vpr_quality.py --stage1 runs/bev_synthetic/version_0/checkpoints/last.ckpt
-        [--epochs 3] [--seeds 0 1 2] [--variants t4-2 t4-4] [--val-fraction 0.15] [--aggregator convap]
+    python benchmarks/vpr_quality.py --stage1 runs/s1a/version_0/checkpoints/last.ckpt [runs/s1b/…/last.ckpt …]
+        [--epochs 3] [--seeds 0 1 2] [--layout '{"grid": 10, "hidden": 32}'] [--structural-dim 300]
+        [--fusion-weights 0.5 1 2 3 4 6] [--variants t4-2 t4-4] [--val-fraction 0.15] [--aggregator convap]
         [--lr 1e-4] [--new-lr 1e-3] [--no-visual-head] [--mining '{"pool": 1000}']
         [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
         [--structural-head 512] [--refinement-strides 2 2 2 2] [--gamma 1] [--w-s-init 1] [--warmup 0]
@@ -16,10 +17,16 @@ seed. The epoch is chosen on the validation scenes carved from train (the scenes
 ``--monitor`` (default: the mean of the easy, semi-hard and hard R@1). Reports R@1/5/10 on the test split,
 whole / easy / semi-hard / hard, as mean ± std over the seeds and per seed, the per-seed difference of each
 pair (④ − ②: the structural stream's own effect on the same bottom; ④ − ①: Table 3's pair), and for the
-rows with BEV each stream's descriptor alone and the learned fusion weights. References on the test split:
-a floor (the image as a normalised 32×18 grey thumbnail), Stage I's predicted maps pooled to 3×10×10 without
-any training, and a ceiling (the ground-truth raster pooled alike). These are the synthetic town's numbers:
-they say what the structural stream adds where appearance fails, not how bev2pr does on real roads.
+rows with BEV each stream's descriptor alone and the fusion weights. References on the test split: a floor
+(the image as a normalised 32×18 grey thumbnail), each Stage I's predicted maps pooled to 3×10×10 without any
+training, and a ceiling (the ground-truth raster pooled alike).
+
+With several ``--stage1`` checkpoints every (Stage I, Stage II seed) pair is one run: the table gives each Stage
+I's val mIoU (its last epoch, the checkpoint used) and wall minutes (run folder's config.yaml to the checkpoint),
+the mean ± std over all pairs, the std between Stage I models (of their per-Stage-I means) beside the std within
+one (the mean of the per-Stage-I stds over Stage II seeds), each pair's ④ − ② and which runs meet the issue's
+targets. These are the synthetic town's numbers: they say what the structural stream adds where appearance
+fails, not how bev2pr does on real roads.
 """
 from __future__ import annotations
 
@@ -130,24 +137,33 @@ def aggregator_kwargs(args, visual_dim: int) -> dict:
     return kw
 
 
-def train_and_test(args, variant: str, seed: int, workdir: Path,
+def run_name(stage1: str) -> str:
+    """A Stage I checkpoint's short name: its run folder's (``bev_s11-version_0``) or its own stem."""
+    p = Path(stage1)
+    return f"{p.parent.parent.parent.name}-{p.parent.parent.name}" if p.parent.name == "checkpoints" else p.stem
+
+
+def train_and_test(args, stage1: str, variant: str, seed: int, workdir: Path,
                    gt: RetrievalGroundTruth) -> tuple[dict[str, float], int, float]:
     structural, share = VARIANTS[variant]
     L.seed_everything(seed, verbose=False)
     dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), batch_size=args.batch,
                        n_negatives=6, val_fraction=args.val_fraction, load_images=False, num_workers=0,
                        pin_memory=False, cache_dir=args.cache, seed=seed, hard_positive_fraction=args.hard_positives)
-    bev_only = dict(bev_tap=args.bev_tap, structural_aggregator=args.structural_aggregator,
+    bev_only = dict(structural_layout=args.layout, structural_dim=args.structural_dim,
+                    fusion_weights=args.fusion_weights, bev_tap=args.bev_tap,
+                    structural_aggregator=args.structural_aggregator,
                     structural_aggregator_kwargs=args.structural_kwargs, normalize_bev=args.normalize_bev,
                     bev_augment=args.bev_augment, structural_head=args.structural_head, w_s_init=args.w_s_init,
                     structural_warmup_epochs=args.warmup, refinement_strides=args.refinement_strides,
                     gamma=args.gamma) if structural else {"bev_tap": args.bev_tap}
-    module = BEV2PRModule(args.stage1, aggregator=args.aggregator,
-                          aggregator_kwargs=aggregator_kwargs(args, 512 if structural else 640),
+    module = BEV2PRModule(stage1, aggregator=args.aggregator,
+                          aggregator_kwargs=aggregator_kwargs(args, 640 - args.structural_dim if structural else 640),
                           structural=structural, share_bottom=share, visual_head=args.visual_head, lr=args.lr,
                           new_lr=args.new_lr, miner=args.miner, miner_kwargs=args.miner_kwargs,
                           negative_mining=args.mining, feature_cache_dir=f"{args.cache}/vpr", pictures=0, **bev_only)
-    ckpt = ModelCheckpoint(dirpath=workdir / f"{variant}-{seed}", monitor=args.monitor, mode="max", save_top_k=1)
+    run = f"{run_name(stage1)}-{variant}-seed{seed}"
+    ckpt = ModelCheckpoint(dirpath=workdir / run, monitor=args.monitor, mode="max", save_top_k=1)
     history = ValidationHistory()
     trainer = L.Trainer(max_epochs=args.epochs, logger=False, callbacks=[ckpt, history], enable_progress_bar=False,
                         enable_model_summary=False, num_sanity_val_steps=0, log_every_n_steps=10)
@@ -166,7 +182,7 @@ def train_and_test(args, variant: str, seed: int, workdir: Path,
         if args.save_descriptors:  # each stream's test descriptors, for fusion studies after the run
             out_dir = Path(args.save_descriptors)
             out_dir.mkdir(parents=True, exist_ok=True)
-            np.savez(out_dir / f"{variant}-seed{seed}.npz", rows=rows, w_v=res["w_v"], w_s=res["w_s"], **streams)
+            np.savez(out_dir / f"{run}.npz", rows=rows, w_v=res["w_v"], w_s=res["w_s"], **streams)
     return res, trainer.current_epoch, train_s
 
 
@@ -197,7 +213,9 @@ def mean_std_row(name: str, runs: list[dict[str, float]], prefix: str = "") -> s
 
 def main() -> None:
     ap = _common.argument_parser(__doc__)
-    ap.add_argument("--stage1", required=True, help="Stage I checkpoint (bev2pr bev fit on the same town)")
+    ap.add_argument("--stage1", required=True, nargs="+",
+                    help="Stage I checkpoints (bev2pr bev fit on the same town, the same validation carve); several: "
+                         "every Stage II seed runs on each")
     _common.add_common_arguments(ap, "dataroot", "index", "cache", size="352x128")
     ap.add_argument("--epochs", type=int, default=3, help="epochs of each run: the same work on any machine")
     _common.add_common_arguments(ap, "val_fraction")
@@ -236,71 +254,165 @@ def main() -> None:
     ap.add_argument("--miner-kwargs", type=json.loads, default={}, help="its options as JSON")
     ap.add_argument("--mining", type=json.loads, default=None,
                     help='hard negatives, e.g. \'{"pool": 1000, "refresh_every": 1}\' (negative_mining)')
+    ap.add_argument("--layout", type=json.loads, default=None,
+                    help='the layout structural stream, e.g. \'{"grid": 10, "hidden": 32}\' (structural_layout; '
+                         'needs --bev-tap map and --structural-dim classes × cells)')
+    ap.add_argument("--structural-dim", type=int, default=128, help="length of the structural descriptor (of 640)")
+    ap.add_argument("--fusion-weights", type=float, nargs="+", default=None,
+                    help="choose w_s among these on the validation scenes (fusion_weights; default: learned)")
     ap.add_argument("--no-references", action="store_true", help="skip the floor, ceiling and untrained pooling")
     ap.add_argument("--save-descriptors", help="folder for each BEV run's test descriptors (visual, structural)")
     ap.add_argument("--json", help="write every run's numbers here")
     args = _common.apply_common_arguments(ap.parse_args())
-    if not Path(args.stage1).is_file():
-        raise SystemExit(f"--stage1 {args.stage1} does not exist: train Stage I first "
-                         "(bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml)")
+    for path in args.stage1:
+        if not Path(path).is_file():
+            raise SystemExit(f"--stage1 {path} does not exist: train Stage I first "
+                             "(bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml)")
 
     dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), num_workers=0,
                        val_fraction=args.val_fraction, cache_dir=args.cache)
     dm.setup("test")
     rows = dm.rows("test")
     gt = dm.retrieval_ground_truth()
-    refs: dict[str, dict[str, float]] = {}
+    shared: dict[str, dict[str, float]] = {}
+    refs: list[dict[str, dict[str, float]]] = [{} for _ in args.stage1]  # per Stage I
     if not args.no_references:
         bdm = BEVPretrainDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size),
                                     num_workers=0, cache_dir=args.cache, val_fraction=args.val_fraction)
         bdm.setup("test")
-        refs = {"floor: 32×18 grey thumbnail": recall_of(thumbnails(dm, rows), rows, gt),
-                "Stage I's predicted BEV 3×10×10 (untrained)": recall_of(predicted_bev(args.stage1, bdm, rows),
-                                                                           rows, gt),
-                "ceiling: ground-truth BEV 3×10×10": recall_of(bev_rasters(bdm, rows), rows, gt)}
-        for name, res in refs.items():  # now, too: the runs take long
-            print(f"{name}: " + row("", res).strip(), flush=True)
+        shared = {FLOOR: recall_of(thumbnails(dm, rows), rows, gt),
+                  CEILING: recall_of(bev_rasters(bdm, rows), rows, gt)}
+        for j, path in enumerate(args.stage1):
+            refs[j] = {POOLED: recall_of(predicted_bev(path, bdm, rows), rows, gt)}
+        for name, res in [*shared.items(), *((f"{n} (Stage I {j})", r) for j, d in enumerate(refs)
+                                             for n, r in d.items())]:
+            print(f"{name}: " + row("", res).strip(), flush=True)  # now, too: the runs take long
 
-    results: dict[str, list[dict[str, float]]] = {v: [] for v in args.variants}
+    stage1_info = [read_stage1_info(path) for path in args.stage1]
+    # results[variant][j][i]: Stage I j, Stage II seed i
+    results: dict[str, list[list[dict[str, float]]]] = {v: [[] for _ in args.stage1] for v in args.variants}
+    minutes: dict[str, list[float]] = {v: [] for v in args.variants}
     with tempfile.TemporaryDirectory() as tmp:
-        for seed in args.seeds:
-            for variant in args.variants:
-                res, epochs, secs = train_and_test(args, variant, seed, Path(tmp), gt)
-                results[variant].append(res)
-                print(f"[seed {seed}] {variant}: {epochs} epochs in {secs / 60:.1f} min, best epoch "
-                      f"{res['epoch']:.0f}; " + row("", res).strip(), flush=True)
-                if "w_v" in res:
-                    print(f"[seed {seed}]   w_v {res['w_v']:.3f}, w_s {res['w_s']:.3f}; "
-                          + "; ".join(f"{n} alone " + row("", {k: res[f'{n}:{k}'] for k, _ in COLUMNS}).strip()
-                                      for n in ("visual", "structural")), flush=True)
+        for j, path in enumerate(args.stage1):
+            for seed in args.seeds:
+                for variant in args.variants:
+                    res, epochs, secs = train_and_test(args, path, variant, seed, Path(tmp), gt)
+                    results[variant][j].append(res)
+                    minutes[variant].append(secs / 60)
+                    print(f"[Stage I {j}, seed {seed}] {variant}: {epochs} epochs in {secs / 60:.1f} min, best epoch "
+                          f"{res['epoch']:.0f}; " + row("", res).strip(), flush=True)
+                    if "w_v" in res:
+                        print(f"[Stage I {j}, seed {seed}]   w_v {res['w_v']:.3f}, w_s {res['w_s']:.3f}; "
+                              + "; ".join(f"{n} alone " + row("", {k: res[f'{n}:{k}'] for k, _ in COLUMNS}).strip()
+                                          for n in ("visual", "structural")), flush=True)
 
-    measured = [*refs.values(), *(r for runs in results.values() for r in runs)]
+    measured = [*shared.values(), *(r for runs in results.values() for per in runs for r in per)]
     n_q = int(measured[0]["queries"]) if measured else len(rows)  # queries with a positive
-    print(f"\nSynthetic town (default), test split ({n_q} queries); seeds {args.seeds}, {args.epochs} epochs each "
-          f"({args.threads} threads), epoch chosen by {args.monitor} on the validation scenes. The synthetic "
-          f"town's numbers, not the paper's.")
-    print(f"{'descriptor':<40}" + "".join(f"{h:>11}" for _, h in COLUMNS))
-    for name, res in refs.items():
-        print(f"{name:<40}" + "".join(f"{res.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
-    for variant, runs in results.items():
-        print(mean_std_row(f"{NAMES[variant]}, mean±std", runs))
-        for seed, r in zip(args.seeds, runs):
-            print(f"{'  seed ' + str(seed):<40}" + "".join(f"{r.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
+    print(f"\nSynthetic town (default), test split ({n_q} queries); {len(args.stage1)} Stage I × seeds {args.seeds}, "
+          f"{args.epochs} epochs each ({args.threads} threads), epoch chosen by {args.monitor} on the validation "
+          f"scenes. The synthetic town's numbers, not the paper's.")
+    for j, (path, info) in enumerate(zip(args.stage1, stage1_info)):
+        print(f"Stage I {j}: {path}: val mIoU {info['miou']:.3f} (epoch {info['epoch']}), "
+              f"{info['minutes']:.1f} min")
+    for v in args.variants:
+        print(f"{NAMES[v]}: {np.mean(minutes[v]):.1f} min a run (feature cache built in the first)")
+    print(f"{'descriptor':<44}" + "".join(f"{h:>11}" for _, h in COLUMNS))
+    for name, res in shared.items():
+        print(f"{name:<44}" + "".join(f"{res.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
+    for j, d in enumerate(refs):
+        for name, res in d.items():
+            print(f"{name + f', Stage I {j}':<44}" + "".join(f"{res.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
+    for variant, per_stage1 in results.items():
+        print(mean_std_row(f"{NAMES[variant]}, mean±std", sum(per_stage1, [])))
+        for j, runs in enumerate(per_stage1):
+            for seed, r in zip(args.seeds, runs):
+                print(f"{f'  Stage I {j}, seed {seed}':<44}"
+                      + "".join(f"{r.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
+        spread = summarise(per_stage1)
+        print(f"  std between Stage I / within one (whole R@1): {spread['recall@1']['between']:.1f} / "
+              f"{spread['recall@1']['within']:.1f}; (hard R@1): {spread['hard/recall@1']['between']:.1f} / "
+              f"{spread['hard/recall@1']['within']:.1f}")
         for stream in ("visual", "structural"):
-            if f"{stream}:recall@1" in runs[0]:
-                print(mean_std_row(f"  {stream} stream alone", runs, prefix=f"{stream}:"))
-        if "w_v" in runs[0]:
-            print(f"  learned fusion weights, mean: w_v {np.mean([r['w_v'] for r in runs]):.3f}, "
-                  f"w_s {np.mean([r['w_s'] for r in runs]):.3f}")
+            if f"{stream}:recall@1" in per_stage1[0][0]:
+                print(mean_std_row(f"  {stream} stream alone", sum(per_stage1, []), prefix=f"{stream}:"))
+        if "w_v" in per_stage1[0][0]:
+            flat = sum(per_stage1, [])
+            print(f"  fusion weights, mean: w_v {np.mean([r['w_v'] for r in flat]):.3f}, "
+                  f"w_s {np.mean([r['w_s'] for r in flat]):.3f}")
     for without, with_ in (("t4-2", "t4-4"), ("t4-1", "t4-4"), ("t4-1", "t4-3")):
         if without in results and with_ in results:
             for key, label in (("hard/recall@1", "hard R@1"), ("recall@1", "whole R@1")):
-                d = [b[key] - a[key] for a, b in zip(results[without], results[with_])]
-                print(f"{with_} − {without}, {label}: mean {np.mean(d):+.1f} ± {np.std(d):.1f}; per seed "
+                d = pair_deltas(results[without], results[with_], key)
+                print(f"{with_} − {without}, {label}: mean {np.mean(d):+.1f} ± {np.std(d):.1f}; per run "
                       + " ".join(f"{v:+.1f}" for v in d))
+    if "t4-4" in results:
+        for line in target_lines(results, refs, shared):
+            print(line)
     if args.json:
-        Path(args.json).write_text(json.dumps({"args": {k: v for k, v in vars(args).items()}, "references": refs,
+        Path(args.json).write_text(json.dumps({"args": {k: v for k, v in vars(args).items()}, "references": shared,
+                                               "stage1_references": refs, "stage1": stage1_info,
                                                "results": results}, indent=1, default=str))
+
+
+FLOOR, POOLED, CEILING = ("floor: 32×18 grey thumbnail", "Stage I's predicted BEV 3×10×10 (untrained)",
+                          "ceiling: ground-truth BEV 3×10×10")
+
+
+def read_stage1_info(path: str) -> dict:
+    """A Stage I checkpoint's val mIoU (of the epoch it holds), its epoch, and the wall minutes of its run: from
+    the run folder's ``config.yaml`` (written as the fit starts) to the checkpoint file (NaN outside a run folder)."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    miou = float("nan")
+    for state in ck.get("callbacks", {}).values():
+        if isinstance(state, dict) and state.get("monitor") == "val/miou" and state.get("current_score") is not None:
+            miou = float(state["current_score"])
+    config = Path(path).parent.parent / "config.yaml"
+    minutes = (Path(path).stat().st_mtime - config.stat().st_mtime) / 60 if config.is_file() else float("nan")
+    return {"miou": miou, "epoch": int(ck.get("epoch", -1)) + 1, "minutes": minutes}
+
+
+def summarise(per_stage1: list[list[dict[str, float]]],
+              keys: tuple[str, ...] = ("recall@1", "hard/recall@1")) -> dict[str, dict[str, float]]:
+    """Runs grouped by Stage I (``per_stage1[j][i]``: Stage I ``j``, Stage II seed ``i``) → for each key the mean and
+    std over all runs, the std between Stage I models (of their means over seeds) and the std within one (the
+    mean over Stage I models of their std over seeds); population stds (``ddof=0``)."""
+    out = {}
+    for key in keys:
+        v = [np.array([r.get(key, np.nan) for r in runs]) for runs in per_stage1]
+        flat = np.concatenate(v)
+        out[key] = {"mean": float(flat.mean()), "std": float(flat.std()),
+                    "between": float(np.std([x.mean() for x in v])), "within": float(np.mean([x.std() for x in v]))}
+    return out
+
+
+def pair_deltas(without: list[list[dict]], with_: list[list[dict]], key: str) -> list[float]:
+    """``with − without`` of ``key`` for each (Stage I, seed) run, in Stage I then seed order."""
+    return [b.get(key, np.nan) - a.get(key, np.nan) for wo, wi in zip(without, with_) for a, b in zip(wo, wi)]
+
+
+def target_lines(results: dict, refs: list[dict], shared: dict) -> list[str]:
+    """Which runs of ④ meet issue 35's targets: (a) ≥ its Stage I's untrained pooling, whole and hard R@1;
+    (b) ≥ each of its streams alone; (c) ④ − ② hard ≥ +10 on the mean and > 0 in every run, whole ≥ +3 on the
+    mean; (d) easy R@1 within 5 of the thumbnail."""
+    keys = ("recall@1", "hard/recall@1")
+    runs = [(j, r) for j, per in enumerate(results["t4-4"]) for r in per]
+    lines = []
+    if all(POOLED in d for d in refs):
+        ok = [all(r.get(k, np.nan) >= refs[j][POOLED].get(k, np.nan) for k in keys) for j, r in runs]
+        lines.append(f"target a, ④ ≥ its Stage I's untrained pooling (whole and hard R@1): {sum(ok)}/{len(ok)} runs")
+    if "visual:recall@1" in runs[0][1]:
+        ok = [all(r.get(k, np.nan) >= r.get(f"{s}:{k}", np.nan) for k in keys for s in ("visual", "structural"))
+              for _, r in runs]
+        lines.append(f"target b, ④ ≥ each of its streams alone (whole and hard R@1): {sum(ok)}/{len(ok)} runs")
+    if "t4-2" in results:
+        hard, whole = (pair_deltas(results["t4-2"], results["t4-4"], k) for k in ("hard/recall@1", "recall@1"))
+        lines.append(f"target c, ④ − ② hard ≥ +10 mean / > 0 every run / whole ≥ +3 mean: {np.mean(hard):+.1f} / "
+                     f"{sum(d > 0 for d in hard)}/{len(hard)} / {np.mean(whole):+.1f}")
+    if FLOOR in shared:
+        easy = np.mean([r.get("easy/recall@1", np.nan) for _, r in runs])
+        lines.append(f"target d, ④ easy R@1 within 5 of the thumbnail: {easy:.1f} against "
+                     f"{shared[FLOOR].get('easy/recall@1', np.nan):.1f}")
+    return lines
 
 
 if __name__ == "__main__":

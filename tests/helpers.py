@@ -48,6 +48,8 @@ def _cli_args(tiny_root, vpr_data, stage1_ckpt, structural=True, cache=None):
             "--data.num_workers=0", "--data.batch_size=2", "--data.n_negatives=3", *caches,
             "--data.val_fraction=0",
             f"--model.stage1_checkpoint={stage1_ckpt}", "--model.descriptor_dim=48", "--model.structural_dim=16",
+            # the paper's structural stream and learned fusion (the config's layout stream needs 3 × 10² dims)
+            "--model.bev_tap=bottleneck", "--model.structural_layout=null", "--model.fusion_weights=null",
             "--model.aggregator_kwargs={s1: 1, s2: 2}", f"--model.structural={str(structural).lower()}",
             "--trainer.limit_train_batches=2", "--trainer.num_sanity_val_steps=0",
             "--trainer.max_time=null", "--trainer.enable_model_summary=false", "--trainer.enable_progress_bar=false"]
@@ -77,7 +79,7 @@ def write_tiny_stage2(path, stage1_path, structural: bool = True, input_size=SIZ
     from bev2pr.vpr import BEV2PRModule
 
     torch.manual_seed(1)
-    module = BEV2PRModule(str(stage1_path), structural=structural, **TINY_VPR, **options, pictures=0).eval()
+    module = BEV2PRModule(str(stage1_path), structural=structural, **{**TINY_VPR, **options}, pictures=0).eval()
     _calibrate_batch_norm(module.net, example_inputs(structural, 4, input_size or SIZE, seed=99))
     if structural:
         with torch.no_grad():

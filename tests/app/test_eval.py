@@ -74,6 +74,38 @@ def test_describe_matches_vpr_predict(fitted, vpr_data):
         model.describe(images[:3], cameras=[_camera_of(s, r) for r in rows[:2]])
 
 
+def test_image_cache_changes_no_descriptor(fitted, tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):
+    """`vpr predict` through the image cache, cold then warm, and through a float32 feature cache built from it, gives
+    the descriptors of `vpr predict` without caches, and so of `describe` on the same files."""
+    ckpt, pred = fitted
+    stored = np.load(pred / "descriptors.npy")
+    monkeypatch.chdir(tmp_path)
+    base = _cli_args(tiny_root, vpr_data, stage1_ckpt, True)
+    images_only = [*base, f"--data.cache_dir={tmp_path / 'images'}"]  # later flags win: images cached, read
+    feature = [*images_only, f"--model.feature_cache_dir={tmp_path / 'features'}", "--data.load_images=false",
+               "--model.feature_cache_dtype=float32"]
+    for name, args in (("cold", images_only), ("warm", images_only), ("features", feature)):
+        cli_main(["vpr", "predict", *args, "--trainer.logger=false", f"--ckpt_path={ckpt}",
+                  f"--prediction_writer.output_dir={tmp_path / name}"])
+        np.testing.assert_allclose(np.load(tmp_path / name / "descriptors.npy"), stored, atol=1e-5, err_msg=name)
+    assert list((tmp_path / "images").rglob("*.png"))
+
+
+def test_image_cache_trains_what_the_files_train(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):
+    """Two batches of `vpr fit` from the image cache and from the image files end on the same weights."""
+    weights = {}
+    for name, extra in (("files", []), ("cache", [f"--data.cache_dir={tmp_path / 'images'}"])):
+        (tmp_path / name).mkdir()
+        monkeypatch.chdir(tmp_path / name)
+        cli_main(["vpr", "fit", *_cli_args(tiny_root, vpr_data, stage1_ckpt, True), *extra, "--trainer.max_epochs=1",
+                  "--trainer.limit_train_batches=2", "--trainer.limit_val_batches=0"])
+        last = tmp_path / name / "runs" / "vpr_convap_bev" / "version_0" / "checkpoints" / "last.ckpt"
+        weights[name] = torch.load(last, weights_only=True)["state_dict"]
+    assert list((tmp_path / "images").rglob("*.png"))
+    for k, v in weights["files"].items():
+        assert torch.allclose(v.float(), weights["cache"][k].float(), atol=1e-6), k
+
+
 def _brute_force(db_d, q_d, db_xy, q_xy, radius, k, db_h=None, q_h=None, max_deg=None, db_seq=None, q_seq=None):
     """First-positive rank (0: none in the first max(k); -1: no positive) of every query, by full distance matrices."""
     dist = np.sqrt(((q_d[:, None].astype(np.float64) - db_d[None]) ** 2).sum(-1))

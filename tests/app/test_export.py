@@ -150,6 +150,23 @@ def test_map_tap_with_conv_ap_pooling_exports(stage1_file, tmp_path):
     assert (run_export(result.files[fmt], x) - _eager(module, x)).abs().max() <= TOLERANCE
 
 
+def test_layout_stream_exports(stage1_file, tmp_path):
+    """The synthetic configs' structural stream (predicted map → MapLayout: residual, area pooling, blur) exports and
+    matches eager (ONNX, the stricter format)."""
+    pytest.importorskip("onnxruntime")
+    path = tmp_path / "layout.ckpt"
+    module = write_tiny_stage2(path, stage1_file, input_size=SIZE, bev_tap="map", structural_dim=12,
+                               structural_layout={"grid": 2, "hidden": 4})
+    with torch.no_grad():  # a residual that is not zero, so that the export must carry it
+        module.net.layout.residual[-1].weight.normal_(0, 0.1)
+    ckpt = torch.load(path, weights_only=True)
+    torch.save({**ckpt, "state_dict": module.state_dict()}, path)
+    result = export_descriptor_model(path, tmp_path / "out", "onnx", progress=False)
+    assert all(c.passed for c in result.checks)
+    x = example_inputs(True, 3, SIZE, seed=7)
+    assert (run_export(result.files["onnx"], x) - _eager(module, x)).abs().max() <= TOLERANCE
+
+
 def test_export_json(structural_export, stage2):
     out = structural_export.out
     meta = json.loads((out / "export.json").read_text())

@@ -164,7 +164,21 @@ def test_truncated_cache_entry_is_not_served(world_copy, tmp_path):
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])  # disk trouble, a killed copy
     again = images.load(0)[0]
     assert np.array_equal(again, good)  # decoded from the source, not half grey
-    assert path.read_bytes().endswith(b"\xff\xd9")  # and the entry rewritten whole
+    assert path.read_bytes().endswith(b"IEND\xaeB`\x82")  # and the entry rewritten whole
+
+
+def test_a_jpeg_cache_of_version_1_is_never_read(world_copy, tmp_path):
+    """Cache version 1 held JPEGs (changed pixels) in ``…_v1/<token>-<source>.jpg``: the cache rebuilds beside it."""
+    import cv2
+
+    samples = read_front_camera(world_copy, VERSION)
+    images = FrontCameraImages(samples, ResizeCrop((176, 64)), tmp_path / "cache")
+    path = images.cache_path(0)
+    old = path.parent.with_name(path.parent.name.replace(f"_v{datasets_mod.IMAGE_CACHE_VERSION}", "_v1"))
+    old.mkdir(parents=True)
+    cv2.imwrite(str(old / path.with_suffix(".jpg").name), np.zeros((64, 176, 3), np.uint8))
+    fresh = images.transform(cv2.imread(str(samples.image_path(0)))[..., ::-1])[0]
+    assert np.array_equal(images.load(0)[0], fresh) and path.suffix == ".png" and path.is_file()
 
 
 def test_unwritable_cache_warns_once(world_copy, tmp_path):

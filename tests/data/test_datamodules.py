@@ -182,11 +182,12 @@ def test_bev_pretrain_batches(tiny_root, tmp_path):
     s = dm.samples
     ref = BEVGroundTruth(tiny_root)(s.token[i], s.location[i], s.rotation[i], s.translation[i])
     assert np.array_equal(batch["gt"][0].numpy(), ref)
-    cached = list((tmp_path / "cache").rglob("*.jpg"))
+    cached = list((tmp_path / "cache").rglob("*.png"))
     assert len(cached) >= 3
     again = dm.images.load(i)[0]
     fresh = dm.images.transform(cv2.imread(str(s.image_path(i)))[..., ::-1])[0]
-    assert np.abs(again.astype(int) - fresh).mean() < 3.0  # JPEG round trip
+    assert np.array_equal(again, fresh)  # lossless: the cache changes no pixel
+    assert np.array_equal(batch["image"][0].permute(1, 2, 0).numpy(), fresh)  # first epoch, through the loader
 
 
 def test_epochs_draw_new_tuples_through_the_loader(vpr_dm):

@@ -29,19 +29,23 @@ def random_negatives(query: int, candidates: np.ndarray, count: int, rng: np.ran
 
 
 #: Bumped whenever the cached image would differ (resize interpolation, encoding): old entries are not reused.
-IMAGE_CACHE_VERSION = 1
-CACHE_JPEG_QUALITY = 95
+#: Version 1 cached JPEGs (quality 95), which changed pixels; version 2 caches lossless PNGs.
+IMAGE_CACHE_VERSION = 2
+#: zlib level of the cached PNGs: 1 writes fastest, and every level decodes to the same pixels.
+CACHE_PNG_COMPRESSION = 1
+_PNG_END = b"IEND\xaeB`\x82"  # the last chunk of every complete PNG file
 
 
 class FrontCameraImages:
     """Loads, resizes and crops CAM_FRONT images, optionally through an on-disk cache of the result.
 
-    The cache holds the transformed uint8 image as JPEG (quality 95) at
-    ``cache_dir/<tables hash>/images_<W>x<H>_<crop>_v<version>/<token>-<source>.jpg``, written
+    The cache holds the transformed uint8 image as a lossless PNG at
+    ``cache_dir/<tables hash>/images_<W>x<H>_<crop>_v<version>/<token>-<source>.png``, written
     atomically, where ``<source>`` hashes the source file's size and modification time: a cached image
     is reused only for the same tables, transform, cache version and source file. With it an epoch
-    decodes 704×256 JPEGs instead of 1600×900 ones. With a cache every image is returned as decoded
-    from its cached JPEG, first epoch included, so results never depend on a warm cache.
+    decodes 704×256 PNGs instead of 1600×900 JPEGs. A cached image is exactly the pixels the transform
+    gives, so a run with the cache sees what one without it (and ``bev2pr.load(...).describe``) sees.
+    Folders of earlier cache versions (``…_v1``, JPEG) are never read; delete them to free their space.
     """
 
     def __init__(self, samples: FrontCameraSamples, transform: ResizeCrop = ResizeCrop(),
@@ -60,7 +64,7 @@ class FrontCameraImages:
         except OSError:
             return None
         source = hashlib.sha1(f"{st.st_size}:{st.st_mtime_ns}".encode()).hexdigest()[:10]
-        return self.cache_dir / f"{self.samples.token[i]}-{source}.jpg"
+        return self.cache_dir / f"{self.samples.token[i]}-{source}.png"
 
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(H, W, 3)`` uint8 RGB transformed image of sample ``i``, ``post_rot``, ``post_tran``."""
@@ -68,7 +72,7 @@ class FrontCameraImages:
         post_rot, post_tran = self.transform.matrices(int(s.width[i]), int(s.height[i]))
         path = self.cache_path(i)
         if path is not None and path.is_file():
-            img = _read_whole_jpeg(path)
+            img = _read_whole_png(path)
             if img is not None and img.shape[:2] == self.transform.size[::-1]:
                 return img[..., ::-1], post_rot, post_tran
         src = s.image_path(i)
@@ -80,9 +84,10 @@ class FrontCameraImages:
                                f"{s.width[i]}x{s.height[i]}")
         out, post_rot, post_tran = self.transform(img[..., ::-1])
         if path is not None:
-            ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, CACHE_JPEG_QUALITY])
-            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]  # exactly what every later epoch will read
-            write_bytes_atomic(path, buf.tobytes())
+            ok, buf = cv2.imencode(".png", np.ascontiguousarray(out[..., ::-1]),
+                                   [cv2.IMWRITE_PNG_COMPRESSION, CACHE_PNG_COMPRESSION])
+            if ok:
+                write_bytes_atomic(path, buf.tobytes())
         return out, post_rot, post_tran
 
     def tensor(self, i: int) -> torch.Tensor:
@@ -105,14 +110,14 @@ class FrontCameraImages:
         return out | camera_tensors(s.intrinsics[i], s.rotation[i], s.translation[i], post_rot, post_tran)
 
 
-def _read_whole_jpeg(path: Path) -> np.ndarray | None:
-    """A cached JPEG as BGR, or None when it is unreadable or cut short (no end-of-image marker)."""
+def _read_whole_png(path: Path) -> np.ndarray | None:
+    """A cached PNG as BGR, or None when it is unreadable or cut short (no IEND chunk)."""
     try:
         data = path.read_bytes()
     except OSError:
         return None
-    if not data.endswith(b"\xff\xd9"):
-        return None  # libjpeg would decode the missing part as grey, with only a note on stderr
+    if not data.endswith(_PNG_END):
+        return None  # a file cut short: rebuild it rather than trust a partial decode
     return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
 
 

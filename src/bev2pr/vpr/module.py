@@ -31,7 +31,8 @@ from torch import Tensor
 
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.errors import Bev2prError
-from bev2pr.eval import Rankings, RecallAtK, RetrievalGroundTruth
+from bev2pr.eval import FusionWeightSearch, Rankings, RecallAtK, RetrievalGroundTruth
+from bev2pr.eval.fusion import check_weights
 from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.recall import group_table
 from bev2pr.geometry import CAMERA_KEYS
@@ -75,6 +76,14 @@ class BEV2PRModule(L.LightningModule):
         w_s_init: initial fusion weight of the structural descriptor (paper: 1, as ``w_v``).
         refinement_strides: strides of the refinement's first four stages (``None``: the tap's default;
             :class:`~bev2pr.vpr.BEV2PRNet`).
+        structural_layout: the structural stream as :class:`~bev2pr.vpr.layout.MapLayout` with these options
+            (``{grid: 10, hidden: 32}``): Stage I's predicted map on a coarse grid plus a learned, zero-initialised
+            residual, instead of the paper's refinement and GeM (needs ``bev_tap: map`` and ``structural_dim`` =
+            classes × grid cells; ``None``: the paper's stream).
+        fusion_weights: choose the fusion weight on the validation scenes instead of learning it: after every
+            validation ``w_s`` becomes the value of this grid (``w_v`` = 1) whose fused descriptor scores best by
+            the balanced R@1 (:class:`~bev2pr.eval.FusionWeightSearch`), and neither scalar trains; the logged
+            ``val/`` recall is the chosen weight's (``None``: two learned scalars, the paper's).
         structural_warmup_epochs: train the structural stream alone (its loss γ·L_S only) for this many epochs
             before the joint loss (0: joint from the start, the paper's).
         bev_augment: random camera motion of the structural stream's BEV features while training,
@@ -115,7 +124,7 @@ class BEV2PRModule(L.LightningModule):
     fixed_by_checkpoint = ("aggregator", "aggregator_kwargs", "descriptor_dim",
                            "structural_dim", "structural", "share_bottom", "visual_head", "bev_tap",
                            "structural_aggregator", "structural_aggregator_kwargs", "structural_head",
-                           "refinement_strides", "stage1_hparams")
+                           "refinement_strides", "structural_layout", "stage1_hparams")
 
     def __init__(self, stage1_checkpoint: str | None = None, aggregator: str = "convap",
                  aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
@@ -124,6 +133,7 @@ class BEV2PRModule(L.LightningModule):
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
                  structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False,
                  structural_head: int = 0, w_s_init: float = 1.0, refinement_strides: Sequence[int] | None = None,
+                 structural_layout: dict | None = None, fusion_weights: Sequence[float] | None = None,
                  structural_warmup_epochs: int = 0,
                  bev_augment: dict | None = None, margin: float = 0.5, alpha: float = 1.0, beta: float = 1.0,
                  gamma: float = 1.0, reducer: str = "mean", miner: str = "tuple", miner_kwargs: dict | None = None,
@@ -158,7 +168,14 @@ class BEV2PRModule(L.LightningModule):
         self.net = BEV2PRNet(stage1, aggregator, aggregator_kwargs, descriptor_dim, structural_dim, structural,
                              share_bottom, visual_weights, visual_head, train_visual_bottom, bev_tap, normalize_fused,
                              structural_aggregator, structural_aggregator_kwargs, normalize_bev, structural_head,
-                             w_s_init, refinement_strides)
+                             w_s_init, refinement_strides, structural_layout)
+        if fusion_weights is not None:
+            check_weights(fusion_weights)
+            if not structural:
+                raise Bev2prError("fusion_weights weigh the structural descriptor: they need structural: true")
+            for w in (self.net.w_v, self.net.w_s):
+                w.requires_grad_(False)  # chosen on the validation scenes, not learned
+        self.val_fusion: FusionWeightSearch | None = None
         self.bev_augment = self._make_bev_augment(bev_augment, stage1 if structural else None)
         self.loss = MultiHeadTripletLoss(margin, (alpha, beta, gamma), reducer)
         self.miner = self._make_miner(miner, miner_kwargs or {})
@@ -235,6 +252,8 @@ class BEV2PRModule(L.LightningModule):
             gt = RetrievalGroundTruth.from_index(dm.index, split=getattr(dm, "splits", None))
         self.val_recall = RecallAtK(gt, k=self.hparams.k)
         self.test_recall = RecallAtK(gt, k=self.hparams.k)
+        if self.hparams.get("fusion_weights") is not None:
+            self.val_fusion = FusionWeightSearch(gt, self.hparams.fusion_weights, k=self.hparams.k)
 
     def _check_stage1_carve(self, dm) -> None:
         """Stage I must have left out exactly the validation scenes of ``dm``: else validation would measure
@@ -420,7 +439,11 @@ class BEV2PRModule(L.LightningModule):
         return out["loss"]
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        self.val_recall.update(self(batch).fused.float(), batch["id"])
+        desc = self(batch)
+        if self.val_fusion is not None:  # the fused descriptor follows from the weight chosen at the epoch's end
+            self.val_fusion.update(desc.visual.float(), desc.structural.float(), batch["id"])
+        else:
+            self.val_recall.update(desc.fused.float(), batch["id"])
 
     def test_step(self, batch: dict, batch_idx: int) -> None:
         self.test_recall.update(self(batch).fused.float(), batch["id"])
@@ -446,10 +469,37 @@ class BEV2PRModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         if self.trainer.sanity_checking:  # a few batches hold too few places for a recall; the steps ran
             self.val_recall.reset()
+            if self.val_fusion is not None:
+                self.val_fusion.reset()
+            return
+        metric = self.val_recall if self.val_fusion is None else self._choose_fusion_weight()
+        if metric is None:
             return
         if self.hparams.get("pictures", 0) and self.trainer.is_global_zero and not self.trainer.fast_dev_run:
-            self.log_retrievals(self.val_recall.rankings(5))
-        self._log_recall(self.val_recall, "val")
+            self.log_retrievals(metric.rankings(5))
+        self._log_recall(metric, "val")
+
+    def _choose_fusion_weight(self) -> RecallAtK | None:
+        """``fusion_weights``: set ``w_s`` to the validation's best weight; the chosen weight's validation
+        descriptors in a recall metric of their own (every process holds all of them after the search's sync)."""
+        try:
+            found = self.val_fusion.compute()
+        except ValueError as err:
+            if self.trainer.fast_dev_run:  # Lightning's smoke test: one batch, no recall to be had
+                rank_zero_warn(f"val fusion weight not chosen under fast_dev_run: {err}")
+                self.val_fusion.reset()
+                return None
+            raise
+        with torch.no_grad():
+            self.net.w_v.fill_(1.0)
+            self.net.w_s.fill_(found["weight"])
+        desc, ids = self.val_fusion.fused(found["weight"])
+        self.val_fusion.reset()
+        self.val_recall.reset()
+        metric = RecallAtK(self.val_recall.gt, k=self.hparams.k, sync_on_compute=False).to(self.device)
+        metric.update(desc, ids)
+        self.log("val/fusion_weight", float(found["weight"]))
+        return metric
 
     def retrieval_picture(self, rankings: Rankings, n: int) -> np.ndarray | None:
         """RGB picture of ``n`` queries (hard ones first, in id order) beside their top 5, framed green where a
@@ -501,7 +551,7 @@ class BEV2PRModule(L.LightningModule):
     def configure_optimizers(self):
         lr, new_lr = self.hparams.lr, self.hparams.new_lr
         random_head = self.net.visual_head if self.hparams.visual_weights == "none" else None
-        new = {id(p) for m in (self.net.aggregator, getattr(self.net, "refinement", None),
+        new = {id(p) for m in (self.net.aggregator, getattr(self.net, "refinement", None), self.net.layout,
                                getattr(self.net, "structural_pool", None), getattr(self.net, "structural_head", None),
                                random_head)
                if m is not None for p in m.parameters()}

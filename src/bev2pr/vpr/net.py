@@ -41,6 +41,7 @@ from bev2pr.aggregators import create_aggregator
 from bev2pr.backbone import HEAD_CHANNELS, TOP_CHANNELS, EfficientNetTrunk, normalize_images
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.errors import Bev2prError
+from bev2pr.vpr.layout import MapLayout, layout_options
 from bev2pr.vpr.refinement import MOBILESAL_STAGES, FeatureRefinement
 
 #: Stride of the refinement's first four stages for each Stage I tap (see :class:`FeatureRefinement`).
@@ -96,6 +97,10 @@ class BEV2PRNet(nn.Module):
         refinement_strides: strides of the refinement's first four stages (``None``: the tap's default,
             ``REFINEMENT_STRIDES``; MobileSal's own are ``(2, 2, 2, 2)``, which bring the 13 × 13 bottleneck to
             1 × 1, so that GeM pools nothing).
+        structural_layout: replace the refinement and its pooling by :class:`~bev2pr.vpr.layout.MapLayout` with
+            these options (e.g. ``{grid: 10, hidden: 32}``): Stage I's map on a coarse grid plus a learned,
+            zero-initialised residual, a descriptor that keeps where things lie and starts from Stage I's maps.
+            Needs ``bev_tap: map`` and ``structural_dim`` = classes × grid cells (``None``: the paper's stream).
     """
 
     def __init__(self, stage1: CameraToBEV | None = None, aggregator: str = "convap",
@@ -105,7 +110,7 @@ class BEV2PRNet(nn.Module):
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
                  structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False,
                  structural_head: int = 0, w_s_init: float = 1.0,
-                 refinement_strides: Sequence[int] | None = None) -> None:
+                 refinement_strides: Sequence[int] | None = None, structural_layout: dict | None = None) -> None:
         super().__init__()
         if (structural or share_bottom) and stage1 is None:
             raise Bev2prError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
@@ -133,7 +138,22 @@ class BEV2PRNet(nn.Module):
         visual_dim = descriptor_dim - structural_dim if structural else descriptor_dim
         self.aggregator = create_aggregator(aggregator, HEAD_CHANNELS if visual_head else TOP_CHANNELS,
                                             out_dim=visual_dim, **(aggregator_kwargs or {}))
-        if structural:
+        structural_layout = layout_options(structural_layout)
+        self.layout = None
+        if structural and structural_layout is not None:
+            if bev_tap != "map":
+                raise Bev2prError(f"structural_layout pools Stage I's predicted map: it needs bev_tap: map, "
+                                  f"got {bev_tap!r}")
+            self.layout = MapLayout(stage1.tap_channels("map"), **structural_layout)
+            if structural_dim != self.layout.out_dim:
+                g = self.layout.grid
+                raise Bev2prError(f"structural_layout {structural_layout} gives a {self.layout.out_dim}-d structural "
+                                  f"descriptor ({self.layout.channels} classes × {g[0]} × {g[1]} cells): set "
+                                  f"structural_dim: {self.layout.out_dim} (got {structural_dim})")
+        if structural and self.layout is not None:
+            self.w_v = nn.Parameter(torch.ones(()))
+            self.w_s = nn.Parameter(torch.tensor(float(w_s_init)))
+        elif structural:
             tap_channels = stage1.tap_channels(bev_tap)
             strides = REFINEMENT_STRIDES[bev_tap] if refinement_strides is None else refinement_strides
             if (not isinstance(strides, Sequence) or isinstance(strides, str) or len(strides) != 4
@@ -214,10 +234,13 @@ class BEV2PRNet(nn.Module):
         bev = frozen["bev"].to(fmap.dtype)
         if self.normalize_bev:
             bev = bev / bev.abs().mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
-        refined = self.refinement(bev)
-        if self.structural_head is not None:
-            refined = self.structural_head(refined)
-        f_s = self.structural_pool(refined)
+        if self.layout is not None:
+            f_s = self.layout(bev)
+        else:
+            refined = self.refinement(bev)
+            if self.structural_head is not None:
+                refined = self.structural_head(refined)
+            f_s = self.structural_pool(refined)
         fused = torch.cat([self.w_v * f_v, self.w_s * f_s], dim=1)
         if self.normalize_fused:
             fused = F.normalize(fused, dim=1)

@@ -125,7 +125,7 @@ def export_metadata(ckpt: Stage2Checkpoint, net: BEV2PRNet, input_size: tuple[in
         "model": {k: hp.get(k) for k in ("aggregator", "aggregator_kwargs", "structural", "share_bottom",
                                          "visual_head", "bev_tap", "structural_aggregator",
                                          "structural_aggregator_kwargs", "normalize_bev", "structural_head",
-                                         "normalize_fused")},
+                                         "structural_layout", "normalize_fused")},
         "source_checkpoint": {"path": str(ckpt.path.absolute()), "sha256": ckpt.file_sha256},
         "check": {"reference": "BEV2PRNet.embed, eager, float32, CPU; onnx in onnxruntime (CPU)",
                   "inputs": "example_inputs: random uint8 images, front cameras 1.5 m above a flat road",

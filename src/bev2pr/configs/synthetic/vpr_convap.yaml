@@ -22,6 +22,7 @@ model:
   structural: false
   share_bottom: true
   visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
+  bev_tap: map                          # as vpr_convap_bev.yaml: the pair shares one feature cache
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
   new_lr: 1.0e-3                        # the randomly initialised parts
   feature_cache_dir: data/cache/vpr

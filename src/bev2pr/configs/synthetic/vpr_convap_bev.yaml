@@ -2,7 +2,7 @@
 #   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml          (Stage I first)
 #   bev2pr vpr fit --config configs/synthetic/vpr_convap_bev.yaml
 # The frozen parts' outputs are cached once (model.feature_cache_dir), so an epoch trains only the visual top,
-# the aggregator, the refinement and the fusion. Numbers on this town say the pipeline works, not how
+# the aggregator and the layout's residual. Numbers on this town say the pipeline works, not how
 # bev2pr does on real roads.
 seed_everything: 0
 trainer:
@@ -16,14 +16,18 @@ trainer:
 model:
   stage1_checkpoint: runs/bev_synthetic/version_0/checkpoints/last.ckpt
   aggregator: convap
-  aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 128·4 = 512-d + 128-d structural
+  aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 85·4 = 340-d + 300-d structural
   structural: true
   share_bottom: true
   visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
-  # The paper's structural stream: Stage I's 13×13 bottleneck → refinement → GeM (bev_tap: bottleneck,
-  # structural_aggregator: gem, the defaults). The synthetic-only deviations of earlier versions (map tap,
-  # 4×4 Conv-AP, normalize_bev, bev_augment, hard positives) added nothing on the town of three scenes per
-  # condition (README, "Stage II") and are options only.
+  # Synthetic-town deviations from the paper (configs/vpr/ keeps the paper's; configs/README.md says what each
+  # bought): the structural stream reads Stage I's predicted map and keeps where its lines lie (MapLayout: the
+  # map on a 10×10 grid, blurred, plus a learned residual that starts at zero; the paper's refinement → GeM
+  # drops the position), and the fusion weight w_s is the one of this list that the validation scenes prefer.
+  bev_tap: map
+  structural_dim: 300                   # 3 classes × 10 × 10
+  structural_layout: {grid: 10, hidden: 32}
+  fusion_weights: [0.5, 1, 1.5, 2, 3, 4, 6, 8]
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
   new_lr: 1.0e-3                        # the randomly initialised parts
   feature_cache_dir: data/cache/vpr
