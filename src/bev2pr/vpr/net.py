@@ -7,6 +7,8 @@
                                                                └─ structural: frozen Stage I (its blocks 12–16,
                                                                   depth/context, lift, splat, encoder down path)
                                                                   ─ FeatureRefinement ─ GeM ─ f_s (L2)
+                                                                  (structural_layout: the predicted map ─
+                                                                   MapLayout ─ f_s, see bev2pr.vpr.layout)
     f = concat(w_v · f_v, w_s · f_s)        (two learnable scalars; L2-normalised by default)
 
 The frozen parts run under ``no_grad`` and stay in eval mode whatever ``train()`` says, so batch-norm
@@ -150,10 +152,7 @@ class BEV2PRNet(nn.Module):
                 raise Bev2prError(f"structural_layout {structural_layout} gives a {self.layout.out_dim}-d structural "
                                   f"descriptor ({self.layout.channels} classes × {g[0]} × {g[1]} cells): set "
                                   f"structural_dim: {self.layout.out_dim} (got {structural_dim})")
-        if structural and self.layout is not None:
-            self.w_v = nn.Parameter(torch.ones(()))
-            self.w_s = nn.Parameter(torch.tensor(float(w_s_init)))
-        elif structural:
+        if structural and self.layout is None:
             tap_channels = stage1.tap_channels(bev_tap)
             strides = REFINEMENT_STRIDES[bev_tap] if refinement_strides is None else refinement_strides
             if (not isinstance(strides, Sequence) or isinstance(strides, str) or len(strides) != 4
@@ -175,6 +174,7 @@ class BEV2PRNet(nn.Module):
                 raise err.within("structural_aggregator") from None
             except TypeError as err:
                 raise TypeError(f"structural_aggregator: {err}") from None
+        if structural:
             self.w_v = nn.Parameter(torch.ones(()))
             self.w_s = nn.Parameter(torch.tensor(float(w_s_init)))
         self.descriptor_dim, self.visual_dim = descriptor_dim, visual_dim
