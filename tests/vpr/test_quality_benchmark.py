@@ -3,6 +3,7 @@ import importlib.util
 import json
 import re
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -17,7 +18,9 @@ def quality():
     try:
         spec = importlib.util.spec_from_file_location("vpr_quality", ROOT / "benchmarks" / "vpr_quality.py")
         module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
+        with warnings.catch_warnings():  # the suite imported huggingface_hub already, with HF_HUB_OFFLINE set
+            warnings.filterwarnings("ignore", "huggingface_hub was imported before", RuntimeWarning)
+            spec.loader.exec_module(module)
         yield module
     finally:
         sys.path.remove(str(ROOT / "benchmarks"))
