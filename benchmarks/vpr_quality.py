@@ -323,7 +323,8 @@ def main() -> None:
         for name, res in d.items():
             print(f"{name + f', Stage I {j}':<44}" + "".join(f"{res.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
     for variant, per_stage1 in results.items():
-        print(mean_std_row(f"{NAMES[variant]}, mean±std", sum(per_stage1, [])))
+        flat = sum(per_stage1, [])
+        print(mean_std_row(f"{NAMES[variant]}, mean±std", flat))
         for j, runs in enumerate(per_stage1):
             for seed, r in zip(args.seeds, runs):
                 print(f"{f'  Stage I {j}, seed {seed}':<44}"
@@ -333,10 +334,9 @@ def main() -> None:
               f"{spread['recall@1']['within']:.1f}; (hard R@1): {spread['hard/recall@1']['between']:.1f} / "
               f"{spread['hard/recall@1']['within']:.1f}")
         for stream in ("visual", "structural"):
-            if f"{stream}:recall@1" in per_stage1[0][0]:
-                print(mean_std_row(f"  {stream} stream alone", sum(per_stage1, []), prefix=f"{stream}:"))
-        if "w_v" in per_stage1[0][0]:
-            flat = sum(per_stage1, [])
+            if f"{stream}:recall@1" in flat[0]:
+                print(mean_std_row(f"  {stream} stream alone", flat, prefix=f"{stream}:"))
+        if "w_v" in flat[0]:
             print(f"  fusion weights, mean: w_v {np.mean([r['w_v'] for r in flat]):.3f}, "
                   f"w_s {np.mean([r['w_s'] for r in flat]):.3f}")
     for without, with_ in (("t4-2", "t4-4"), ("t4-1", "t4-4"), ("t4-1", "t4-3")):

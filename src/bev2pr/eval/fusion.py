@@ -46,8 +46,9 @@ class FusionWeightSearch(Metric):
             easy, semi-hard and hard R@1; ``recall@1`` where the protocol has no difficulties).
         k: the ranks of recall@k.
 
-    ``compute()`` returns ``{"weight": best w, "scores": {w: score}, "recall": RecallAtK's results at best w}``;
-    ties go to the smallest ``w``. States are concatenated across processes (DDP), as :class:`RecallAtK`'s.
+    ``compute()`` returns ``{"weight": best w, "scores": {w: score}, "recall": RecallAtK's results at best w,
+    "descriptors": the fused (N, D_a + D_b) at best w, "ids": (N,)}``; ties go to the smallest ``w``. States are
+    concatenated across processes (DDP), as :class:`RecallAtK`'s.
     """
 
     full_state_update = False
@@ -70,25 +71,21 @@ class FusionWeightSearch(Metric):
         self.b.append(b.detach().float())
         self.ids.append(ids.detach().long())
 
-    def fused(self, weight: float) -> tuple[Tensor, Tensor]:
-        """The collected samples' ``L2([a, weight·b])`` and their ids (after a sync: every process's)."""
+    def compute(self) -> dict:
         if isinstance(self.ids, list) and not self.ids:
             raise Bev2prError("FusionWeightSearch: no update() before compute()")
-        return fuse(dim_zero_cat(self.a), dim_zero_cat(self.b), weight), dim_zero_cat(self.ids)
-
-    def compute(self) -> dict:
-        scores, results = {}, {}
+        a, b, ids = dim_zero_cat(self.a), dim_zero_cat(self.b), dim_zero_cat(self.ids)  # once: every w reads them
+        scores, results, fused = {}, {}, {}
         for w in self.weights:
-            desc, ids = self.fused(w)
+            fused[w] = fuse(a, b, w)
             metric = RecallAtK(self.gt, k=self.k, sync_on_compute=False)  # the states are synced already
-            metric.update(desc, ids)
+            metric.update(fused[w], ids)
             res = {key: float(v) for key, v in metric.compute().items()}
             if self.score not in res:
                 raise Bev2prError(f"FusionWeightSearch score {self.score!r} is not a recall result; choose one of "
                                   f"{', '.join(sorted(res))}")
             scores[w], results[w] = res[self.score], res
         best = max(self.weights, key=lambda w: (np.nan_to_num(scores[w], nan=-np.inf), -w))
-        return {"weight": best, "scores": scores, "recall": results[best]}
-
+        return {"weight": best, "scores": scores, "recall": results[best], "descriptors": fused[best], "ids": ids}
 
 __all__ = ["FusionWeightSearch", "check_weights", "fuse"]

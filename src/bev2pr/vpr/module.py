@@ -493,11 +493,10 @@ class BEV2PRModule(L.LightningModule):
         with torch.no_grad():
             self.net.w_v.fill_(1.0)
             self.net.w_s.fill_(found["weight"])
-        desc, ids = self.val_fusion.fused(found["weight"])
         self.val_fusion.reset()
         self.val_recall.reset()
         metric = RecallAtK(self.val_recall.gt, k=self.hparams.k, sync_on_compute=False).to(self.device)
-        metric.update(desc, ids)
+        metric.update(found["descriptors"], found["ids"])
         self.log("val/fusion_weight", float(found["weight"]))
         return metric
 
