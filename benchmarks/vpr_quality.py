@@ -199,8 +199,13 @@ def stream_descriptors(module: BEV2PRModule, dm: VPRDataModule) -> dict[str, lis
     return out
 
 
-def row(name: str, res: dict[str, float]) -> str:
-    return f"{name:<40}" + "".join(f"{res.get(k, float('nan')):>7.1f}" for k, _ in COLUMNS)
+def row(name: str, res: dict[str, float], name_width: int = 40, width: int = 7) -> str:
+    return f"{name:<{name_width}}" + "".join(f"{res.get(k, float('nan')):>{width}.1f}" for k, _ in COLUMNS)
+
+
+def table_row(name: str, res: dict[str, float]) -> str:
+    """A row of the final table (wider than the progress lines)."""
+    return row(name, res, 44, 11)
 
 
 def mean_std_row(name: str, runs: list[dict[str, float]], prefix: str = "") -> str:
@@ -318,17 +323,16 @@ def main() -> None:
         print(f"{NAMES[v]}: {np.mean(minutes[v]):.1f} min a run (feature cache built in the first)")
     print(f"{'descriptor':<44}" + "".join(f"{h:>11}" for _, h in COLUMNS))
     for name, res in shared.items():
-        print(f"{name:<44}" + "".join(f"{res.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
+        print(table_row(name, res))
     for j, d in enumerate(refs):
         for name, res in d.items():
-            print(f"{name + f', Stage I {j}':<44}" + "".join(f"{res.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
+            print(table_row(f"{name}, Stage I {j}", res))
     for variant, per_stage1 in results.items():
         flat = sum(per_stage1, [])
         print(mean_std_row(f"{NAMES[variant]}, mean±std", flat))
         for j, runs in enumerate(per_stage1):
             for seed, r in zip(args.seeds, runs):
-                print(f"{f'  Stage I {j}, seed {seed}':<44}"
-                      + "".join(f"{r.get(k, float('nan')):>11.1f}" for k, _ in COLUMNS))
+                print(table_row(f"  Stage I {j}, seed {seed}", r))
         spread = summarise(per_stage1)
         print(f"  std between Stage I / within one (whole R@1): {spread['recall@1']['between']:.1f} / "
               f"{spread['recall@1']['within']:.1f}; (hard R@1): {spread['hard/recall@1']['between']:.1f} / "
