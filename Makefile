@@ -8,7 +8,7 @@ DEV_STAMP := $(VENV)/.bev2pr-dev-installed
 export HF_HUB_OFFLINE := 1
 export MPLBACKEND := Agg
 
-.PHONY: install test test-floors lint bench clean demo
+.PHONY: install test test-floors lint bench clean demo reproduce
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -52,64 +52,130 @@ $(FLOORS_VENV)/.installed: pyproject.toml constraints.txt constraints-floors.txt
 test-floors: $(FLOORS_VENV)/.installed
 	$(FLOORS_VENV)/bin/python -m pytest -q -p no:cacheprovider $(FLOOR_TESTS)
 
-# --- make demo: the synthetic town end to end, with the same `bev2pr` commands and configs a user runs ---------
-# Town and index go to data/ (the configs' paths), runs to runs/demo/. Every step leaves a stamp when it
+# --- make demo: the synthetic town end to end, with the configs' own recipe and the `bev2pr` commands a user runs --
+# Town and index go to data/ (the configs' paths), runs to runs/demo/. The recipe: the default 800×450 town, its
+# index, Stage I from configs/synthetic/bev_pretrain.yaml (8 epochs), its BEV maps of the test split, then
+# Conv-AP without BEV (configs/synthetic/vpr_convap.yaml, the paper's Table 4 ②) and with BEV
+# (vpr_convap_bev.yaml, ④) for each Stage II seed of DEMO_SEEDS, their test descriptors, and the report: each
+# seed's row, mean ± std, Δ per seed, and the training-free references. Every step leaves a stamp when it
 # finishes, so a second `make demo` redoes nothing; an interrupted training resumes from its last.ckpt.
-# The town is the default world rendered at 400×225 instead of 800×450: the demo's 256×96 input needs no
-# more, and it renders in 1.9 minutes instead of 3.3. `make demo DEMO_TOWN_SIZE=800x450` renders the full size.
 DEMO ?= runs/demo
+DEMO_SEEDS ?= 0 1 2
 BEV2PR := $(VENV)/bin/bev2pr
-# The demo's recipe (configs/synthetic/demo_stage*.yaml): the configs' method, fewer epochs, smaller images.
-# `make demo DEMO_STAGE1= DEMO_STAGE2=` trains the configs' full budget instead.
-DEMO_STAGE1 ?= --config configs/synthetic/demo_stage1.yaml
-DEMO_STAGE2 ?= --config configs/synthetic/demo_stage2.yaml
-DEMO_TOWN_SIZE ?= 400x225
-DEMO_RUN := --trainer.logger.init_args.save_dir=$(DEMO) --trainer.logger.init_args.version=0
-STAGE1 := $(DEMO)/bev_synthetic/version_0/checkpoints/last.ckpt
-DONE := $(DEMO)/.done
+SYNTH := configs/synthetic
+STAGE2_CONFIGS := vpr_convap vpr_convap_bev
+# The recipe's files: a run folder trained by other ones is never resumed or reported as this recipe's.
+RECIPE_FILES := $(SYNTH)/bev_pretrain.yaml $(addprefix $(SYNTH)/,$(addsuffix .yaml,$(STAGE2_CONFIGS)))
+MADE := runs/.make
+# $(call timed,FOLDER,STEP,COMMAND): COMMAND, then "STEP<tab>start<tab>end" (epoch seconds) in FOLDER/minutes.tsv.
+timed = t0=$$(date +%s) && $(3) && printf '%s\t%s\t%s\n' "$(2)" "$$t0" "$$(date +%s)" >> $(1)/minutes.tsv
+# $(call minutes,FOLDER): the minutes of each step and their sum.
+minutes = awk -F'\t' '{ m = ($$3 - $$2) / 60; t += m; printf "  %-60s %5.1f min\n", $$1, m } \
+	END { printf "  %-60s %5.1f min\n", "all steps above", t }' $(1)/minutes.tsv
 
-data/synth/.bev2pr-output.json: | $(STAMP)
-	@echo "== 1/5 the synthetic town (bev2pr synth)"
-	@mkdir -p $(DEMO)
-	$(BEV2PR) synth --out data/synth --image-size $(DEMO_TOWN_SIZE) --preview $(DEMO)/town.png --overwrite
+$(MADE)/town: | $(STAMP)
+	@echo "== the synthetic town (bev2pr synth): the default world, 800×450"
+	@mkdir -p $(MADE) $(DEMO)
+	@$(call timed,$(DEMO),town (bev2pr synth),$(BEV2PR) synth --out data/synth --preview $(DEMO)/town.png --overwrite)
+	@touch $@
 
-data/synth-index/.bev2pr-output.json: data/synth/.bev2pr-output.json
-	@echo "== 2/5 its VPR-NuScenes index (bev2pr index)"
-	$(BEV2PR) index --dataroot data/synth --out data/synth-index --overwrite
+$(MADE)/index: $(MADE)/town
+	@echo "== its VPR-NuScenes index (bev2pr index)"
+	@$(call timed,$(DEMO),index (bev2pr index),$(BEV2PR) index --dataroot data/synth --out data/synth-index --overwrite)
+	@touch $@
 
-$(DONE)/stage1: data/synth-index/.bev2pr-output.json
-	@echo "== 3/5 Stage I, camera to BEV, then its BEV maps of the test split"
-	$(BEV2PR) bev fit --config configs/synthetic/bev_pretrain.yaml $(DEMO_STAGE1) $(DEMO_RUN) \
-		$$(test -f $(STAGE1) && echo --ckpt_path=$(STAGE1))
-	$(BEV2PR) bev predict --config configs/synthetic/bev_pretrain.yaml $(DEMO_STAGE1) $(DEMO_RUN) --ckpt_path=$(STAGE1)
-	@mkdir -p $(DONE) && touch $@
+# $(call recipe_guard,FOLDER): refuse FOLDER when it holds runs of other recipe files than today's. The stamp is
+# rewritten only when the files' content changes (a checkout that only touches them retrains nothing).
+define recipe_guard
+$(1)/.done/recipe: $(RECIPE_FILES)
+	@mkdir -p $(1)/.done
+	@if [ -d $(1)/bev_synthetic ] && ! sha256sum --quiet -c $$@ 2>/dev/null; then \
+		echo "make: $(1)/ holds runs of other recipe files than $(RECIPE_FILES) today; move it away, or give \
+another folder (make $(if $(findstring demo,$(1)),demo DEMO,reproduce REPRODUCE)=runs/<new folder>)"; exit 2; fi
+	@sha256sum $(RECIPE_FILES) > $$@.tmp && if cmp -s $$@.tmp $$@; then rm $$@.tmp; else mv $$@.tmp $$@; fi
+endef
+$(eval $(call recipe_guard,$(DEMO)))
 
-# $(call stage2,config name): fit, then the test split's descriptors from the best checkpoint (vpr predict). The
-# report computes their recall@k, the numbers `vpr test` prints, so the demo does not run it (0.7 minutes a row).
-define stage2
-$(DONE)/$(1): $(DONE)/stage1
-	@echo "== 4/5 Stage II, $(1)"
-	$(BEV2PR) vpr fit --config configs/synthetic/$(1).yaml $(DEMO_STAGE2) $(DEMO_RUN) \
-		--model.stage1_checkpoint=$(STAGE1) --checkpoint.filename=best \
-		$$$$(test -f $(DEMO)/$(1)/version_0/checkpoints/last.ckpt && \
-		     echo --ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/last.ckpt)
-	$(BEV2PR) vpr predict --config configs/synthetic/$(1).yaml $(DEMO_STAGE2) $(DEMO_RUN) --model.stage1_checkpoint=$(STAGE1) \
-		--ckpt_path=$(DEMO)/$(1)/version_0/checkpoints/best.ckpt --data.predict_split=test
+# $(call stage1,FOLDER,SEED): Stage I of seed SEED (its config's own when empty) in FOLDER/bev_synthetic/version_N
+# (N = SEED, else 0), then its BEV maps of the whole test split (the report pools them, untrained).
+define stage1
+$(1)/.done/stage1-$(or $(2),0): $(MADE)/index $(1)/.done/recipe
+	@echo "== Stage I, camera to BEV ($(SYNTH)/bev_pretrain.yaml$(if $(2),$(comma) seed $(2))), then its BEV maps of the test split"
+	@$$(call timed,$(1),Stage I $(or $(2),0) (bev2pr bev fit),$(BEV2PR) bev fit --config $(SYNTH)/bev_pretrain.yaml \
+		--trainer.logger.init_args.save_dir=$(1) --trainer.logger.init_args.version=$(or $(2),0) $(if $(2),--seed_everything=$(2)) \
+		$$$$(test -f $(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt && \
+		     echo --ckpt_path=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt))
+	@$$(call timed,$(1),Stage I $(or $(2),0) maps of the test split (bev2pr bev predict),$(BEV2PR) bev predict \
+		--config $(SYNTH)/bev_pretrain.yaml --trainer.logger.init_args.save_dir=$(1) \
+		--trainer.logger.init_args.version=$(or $(2),0) --ckpt_path=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt)
 	@touch $$@
 endef
-$(eval $(call stage2,vpr_convap))
-$(eval $(call stage2,vpr_convap_bev))
+comma := ,
 
-$(DEMO)/report/results.md: $(DONE)/vpr_convap $(DONE)/vpr_convap_bev
-	@echo "== 5/5 the report: results table, recall curves, retrieval examples, BEV maps (bev2pr report)"
-	$(BEV2PR) report $(DEMO)/vpr_convap/version_0 $(DEMO)/vpr_convap_bev/version_0 \
-		--stage1 $(DEMO)/bev_synthetic/version_0 --out $(DEMO)/report --overwrite
+# $(call stage2,FOLDER,STAGE I SEED,CONFIG,SEED): fit CONFIG on that Stage I with seed SEED into
+# FOLDER/CONFIG[-stage1_S]/version_SEED, then the test split's descriptors from its best checkpoint (vpr predict).
+# The report computes their recall@k, the numbers `vpr test` prints, so `vpr test` is not run (0.7 minutes a row).
+define stage2
+$(1)/.done/$(3)-$(or $(2),0)-$(4): $(1)/.done/stage1-$(or $(2),0)
+	@echo "== Stage II, $(3), seed $(4)"
+	@$$(call timed,$(1),$(3) seed $(4)$(if $(2), on Stage I $(2)) (bev2pr vpr fit),$(BEV2PR) vpr fit --config $(SYNTH)/$(3).yaml \
+		--trainer.logger.init_args.save_dir=$(1) --trainer.logger.init_args.name=$(3)$(if $(2),-stage1_$(2)) \
+		--trainer.logger.init_args.version=$(4) --seed_everything=$(4) \
+		--model.stage1_checkpoint=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt --checkpoint.filename=best \
+		$$$$(test -f $(1)/$(3)$(if $(2),-stage1_$(2))/version_$(4)/checkpoints/last.ckpt && \
+		     echo --ckpt_path=$(1)/$(3)$(if $(2),-stage1_$(2))/version_$(4)/checkpoints/last.ckpt))
+	@$$(call timed,$(1),$(3) seed $(4)$(if $(2), on Stage I $(2)) test descriptors (bev2pr vpr predict),$(BEV2PR) vpr predict \
+		--config $(SYNTH)/$(3).yaml --trainer.logger.init_args.save_dir=$(1) \
+		--trainer.logger.init_args.name=$(3)$(if $(2),-stage1_$(2)) --trainer.logger.init_args.version=$(4) \
+		--model.stage1_checkpoint=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt \
+		--ckpt_path=$(1)/$(3)$(if $(2),-stage1_$(2))/version_$(4)/checkpoints/best.ckpt --data.predict_split=test)
+	@touch $$@
+endef
+
+$(eval $(call stage1,$(DEMO),))
+$(foreach seed,$(DEMO_SEEDS),$(foreach c,$(STAGE2_CONFIGS),$(eval $(call stage2,$(DEMO),,$(c),$(seed)))))
+DEMO_ROWS := $(foreach c,$(STAGE2_CONFIGS),$(foreach seed,$(DEMO_SEEDS),$(DEMO)/$(c)/version_$(seed)))
+
+$(DEMO)/report/results.md: $(foreach c,$(STAGE2_CONFIGS),$(foreach s,$(DEMO_SEEDS),$(DEMO)/.done/$(c)-0-$(s)))
+	@echo "== the report: mean ± std, Δ per seed, the training-free references, pictures (bev2pr report)"
+	@$(call timed,$(DEMO),report (bev2pr report),$(BEV2PR) report $(DEMO_ROWS) --stage1 $(DEMO)/bev_synthetic/version_0 \
+		--out $(DEMO)/report --overwrite > /dev/null)
 
 demo: $(DEMO)/report/results.md
-	@echo "Synthetic town, test split, one seed. Both rows share one frozen Stage I bottom: w/o BEV is the paper's"
-	@echo "Table 4 row 2 (no structural stream), w/ BEV is row 4 (BEV2PR); the delta is the structural stream's own."
-	@cat $(DEMO)/report/results.md
-	@echo "everything is in $(DEMO)/ (tensorboard --logdir $(DEMO))"
+	@echo "Synthetic town, test split. Both rows of a seed share one frozen Stage I bottom: w/o BEV is the paper's"
+	@echo "Table 4 row 2 (no structural stream), w/ BEV is row 4 (BEV2PR); their delta is the structural stream's own."
+	@sed -n '/^Mean/,/^Every run/p' $(DEMO)/report/results.md | sed '$$d'
+	@echo "Minutes of each step on this machine (install not included):"
+	@$(call minutes,$(DEMO))
+	@echo "everything is in $(DEMO)/: report/results.md (every run, pictures), tensorboard --logdir $(DEMO)"
+
+# --- make reproduce: the README's headline, 2 Stage I seeds × 3 Stage II seeds of the same recipe -------------
+# Same steps as make demo, in runs/reproduce/; the report checks the README's claim (CLAIM: the Δ, w/ − w/o BEV,
+# of its Stage II table, as SUBSET@K=MEAN:STD) and says whether the measured mean lies within the claim's std.
+REPRODUCE ?= runs/reproduce
+REPRODUCE_STAGE1_SEEDS ?= 11 12
+REPRODUCE_SEEDS ?= 21 22 23
+CLAIM ?= hard@1=23.5:6.0 whole@1=19.4:5.6
+$(eval $(call recipe_guard,$(REPRODUCE)))
+$(foreach s1,$(REPRODUCE_STAGE1_SEEDS),$(eval $(call stage1,$(REPRODUCE),$(s1))))
+$(foreach s1,$(REPRODUCE_STAGE1_SEEDS),$(foreach seed,$(REPRODUCE_SEEDS),$(foreach c,$(STAGE2_CONFIGS),\
+	$(eval $(call stage2,$(REPRODUCE),$(s1),$(c),$(seed))))))
+REPRODUCE_ROWS := $(foreach c,$(STAGE2_CONFIGS),$(foreach s1,$(REPRODUCE_STAGE1_SEEDS),$(foreach seed,$(REPRODUCE_SEEDS),\
+	$(REPRODUCE)/$(c)-stage1_$(s1)/version_$(seed))))
+
+$(REPRODUCE)/report/results.md: $(foreach c,$(STAGE2_CONFIGS),$(foreach s1,$(REPRODUCE_STAGE1_SEEDS),\
+		$(foreach s,$(REPRODUCE_SEEDS),$(REPRODUCE)/.done/$(c)-$(s1)-$(s))))
+	@echo "== the report, with the claim's verdict (bev2pr report --claim)"
+	@$(call timed,$(REPRODUCE),report (bev2pr report),$(BEV2PR) report $(REPRODUCE_ROWS) \
+		--stage1 $(foreach s1,$(REPRODUCE_STAGE1_SEEDS),$(REPRODUCE)/bev_synthetic/version_$(s1)) \
+		--claim $(CLAIM) --out $(REPRODUCE)/report --overwrite > /dev/null)
+
+# The town and the index are shared with make demo (their minutes go to runs/demo/minutes.tsv).
+reproduce: $(REPRODUCE)/report/results.md
+	@sed -n '/^Mean/,/^Every run/p' $(REPRODUCE)/report/results.md | sed '$$d'
+	@echo "Minutes of each step on this machine:"
+	@$(call minutes,$(REPRODUCE))
+	@echo "everything is in $(REPRODUCE)/ (report/results.md: every run, pictures)"
 
 bench: install
 	$(PY) benchmarks/aggregators.py

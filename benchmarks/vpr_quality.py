@@ -45,6 +45,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from bev2pr.aggregators import PAPER_640
 from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule
 from bev2pr.eval import RecallAtK, RetrievalGroundTruth
+from bev2pr.eval.references import l2_rows, pooled_map_descriptor, thumbnail_descriptor
 from bev2pr.vpr import BEV2PRModule
 
 COLUMNS = [("recall@1", "R@1"), ("recall@5", "R@5"), ("recall@10", "R@10"), ("easy/recall@1", "E@1"),
@@ -57,31 +58,17 @@ def recall_of(desc: np.ndarray, rows: np.ndarray, gt: RetrievalGroundTruth) -> d
     return {k: float(v) for k, v in metric.compute().items()}
 
 
-def l2(x: np.ndarray) -> np.ndarray:
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-
-
 def thumbnails(dm: VPRDataModule, rows: np.ndarray) -> np.ndarray:
-    """Normalised 32×18 grey thumbnails of the original images."""
-    out = []
-    for i in rows:
-        img = cv2.imread(str(dm.images.samples.image_path(int(i))), cv2.IMREAD_GRAYSCALE)
-        t = cv2.resize(img, (32, 18), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
-        out.append((t - t.mean()) / max(float(t.std()), 1e-6))
-    return l2(np.stack(out))
-
-
-def pooled_bev(maps: np.ndarray) -> np.ndarray:
-    """``(3, 200, 200)`` BEV maps, area-downsampled to 3×10×10 and blurred, as one row."""
-    return np.stack([cv2.GaussianBlur(cv2.resize(c, (10, 10), interpolation=cv2.INTER_AREA), (3, 3), 0.8)
-                     for c in maps.astype(np.float32)]).ravel()
+    """Normalised 32×18 grey thumbnails of the original images, L2."""
+    return l2_rows(np.stack([thumbnail_descriptor(cv2.imread(str(dm.images.samples.image_path(int(i))),
+                                                             cv2.IMREAD_GRAYSCALE)) for i in rows]))
 
 
 def bev_rasters(bdm: BEVPretrainDataModule, rows: np.ndarray) -> np.ndarray:
-    """Ground-truth BEV rasters, pooled (:func:`pooled_bev`), L2."""
+    """Ground-truth BEV rasters, pooled (:func:`pooled_map_descriptor`), L2."""
     s = bdm.images.samples
-    return l2(np.stack([pooled_bev(bdm.val_set.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i]))
-                        for i in rows]))
+    return l2_rows(np.stack([pooled_map_descriptor(bdm.val_set.gt(s.token[i], s.location[i], s.rotation[i],
+                                                                  s.translation[i])) for i in rows]))
 
 
 @torch.no_grad()
@@ -97,8 +84,8 @@ def predicted_bev(stage1_path: str, bdm: BEVPretrainDataModule, rows: np.ndarray
         item = bdm.images.item(int(i))
         prob = model(item["image"][None], *(item[k][None] for k in ("intrinsics", "post_rot", "post_tran",
                                                                      "bev_from_camera"))).sigmoid()[0]
-        out.append(pooled_bev(prob.numpy()))
-    return l2(np.stack(out))
+        out.append(pooled_map_descriptor(prob.numpy()))
+    return l2_rows(np.stack(out))
 
 
 class ValidationHistory(L.Callback):

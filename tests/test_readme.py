@@ -183,40 +183,78 @@ def test_option_table_matches_the_cli(capsys):
         assert yaml.safe_load(default) == node, f"--{option}: README says {default}, the CLI {node!r}"
 
 
-def test_demo_recipe_changes_the_budget_not_the_method():
-    """``make demo`` layers configs/synthetic/demo_stage*.yaml over the configs a user runs; the layers may set
-    the trainer's budget, the image size and Stage I's augmentation (issue 20, item 7), nothing of the model."""
-    allowed = ("trainer.", "data.augment", "data.transform.size")
-
-    def keys(node: dict, prefix: str = "") -> list[str]:
-        return [k for key, v in node.items()
-                for k in (keys(v, f"{prefix}{key}.") if isinstance(v, dict) else [f"{prefix}{key}"])]
-
-    def load(name: str) -> dict:
-        return yaml.safe_load((ROOT / "configs" / "synthetic" / f"{name}.yaml").read_text())
-
-    recipe = _demo_recipe()
-    layers = {p.stem: load(p.stem) for p in sorted((ROOT / "configs" / "synthetic").glob("demo_stage*.yaml"))}
-    assert set(layers) == {"demo_stage1", "demo_stage2"}
-    for name, layer in layers.items():
-        changed = keys(layer)
-        assert changed and all(k.startswith(allowed) for k in changed), (name, changed)
-        assert f"--config configs/synthetic/{name}.yaml" in recipe, name
-    sizes = [layers[name].get("data", {}).get("transform", {}).get("size", load(base)["data"]["transform"]["size"])
-             for name, base in (("demo_stage1", "bev_pretrain"), ("demo_stage2", "vpr_convap"))]
-    assert sizes[0] == sizes[1], f"both stages must see one image size, not {sizes}"
+def _make_n(target: str) -> list[str]:
+    run = subprocess.run(["make", "-n", "-B", target], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    return [" ".join(line.split()) for line in run.stdout.replace("\\\n", " ").splitlines()]
 
 
-@pytest.mark.parametrize("stage, base", [("bev", "bev_pretrain"), ("vpr", "vpr_convap"), ("vpr", "vpr_convap_bev")])
-def test_demo_layers_parse_over_their_configs(stage, base, capsys):
-    layer = "demo_stage1" if stage == "bev" else "demo_stage2"
-    with pytest.raises(SystemExit) as stop:
-        cli_main([stage, "fit", "--config", str(ROOT / f"configs/synthetic/{base}.yaml"),
-                  "--config", str(ROOT / f"configs/synthetic/{layer}.yaml"), "--print_config"])
-    assert stop.value.code in (0, None)
-    config = yaml.safe_load(capsys.readouterr().out)
-    want = yaml.safe_load((ROOT / f"configs/synthetic/{layer}.yaml").read_text())
-    assert config["trainer"]["max_epochs"] == want["trainer"]["max_epochs"]
+def _bev2pr_commands(lines: list[str]) -> list[list[str]]:
+    """The ``bev2pr`` commands of ``make -n`` lines (inside the timing wrapper), as argv after ``bev2pr``."""
+    out = []
+    for line in lines:
+        for part in re.findall(r"\.venv/bin/bev2pr (.+?)(?: && printf| > /dev/null|$)", line):
+            out.append(shlex.split(re.sub(r"\$\(test -f .*?\)", "", part)))
+    return out
+
+
+@pytest.mark.parametrize("target, stage1_seeds, seeds", [("demo", [None], [0, 1, 2]),
+                                                         ("reproduce", [11, 12], [21, 22, 23])])
+def test_demo_and_reproduce_run_the_configs_recipe(target, stage1_seeds, seeds):
+    """``make demo`` (issue 36): the configs with no other layer, Stage I then ② and ④ for each Stage II seed, then
+    the report of every row with the Stage I run (the references); ``make reproduce``: the same for 2 Stage I seeds
+    × 3, and the README's claim."""
+    cmds = _bev2pr_commands(_make_n(target))
+    assert all(c[c.index("--config") + 1].startswith("configs/synthetic/") for c in cmds if "--config" in c)
+    assert all(c.count("--config") <= 1 for c in cmds), "no layer over the configs"
+    synth = [c for c in cmds if c[0] == "synth"]
+    assert synth and not any("--image-size" in c for c in synth)  # the default town
+    fits = [c for c in cmds if c[:2] == ["bev", "fit"]]
+    assert [next((a for a in c if a.startswith("--seed_everything")), None) for c in fits] == \
+        [None if s is None else f"--seed_everything={s}" for s in stage1_seeds]
+    allowed = ("--config", "--trainer.logger.init_args.", "--seed_everything=", "--model.stage1_checkpoint=",
+               "--checkpoint.filename=", "--ckpt_path=", "--data.predict_split=test")
+    overrides = [a for c in cmds if c[0] in ("bev", "vpr") for a in c[2:] if a.startswith("--")]
+    assert all(a.startswith(allowed) for a in overrides), [a for a in overrides if not a.startswith(allowed)]
+    rows = [(c[3], a) for c in cmds if c[:2] == ["vpr", "fit"] for a in c if a.startswith("--seed_everything")]
+    assert sorted(rows) == sorted((f"configs/synthetic/{n}.yaml", f"--seed_everything={s}") for n in
+                                  ("vpr_convap", "vpr_convap_bev") for s in seeds for _ in stage1_seeds)
+    predicts = [c for c in cmds if c[:2] == ["vpr", "predict"]]
+    assert len(predicts) == len(rows) and all("--data.predict_split=test" in c for c in predicts)
+    report = next(c for c in cmds if c[0] == "report")
+    folders = [a for a in report[1:report.index("--stage1")]]
+    assert len(folders) == len(rows) == len(set(folders))
+    stage1 = report[report.index("--stage1") + 1:report.index("--stage1") + 1 + len(stage1_seeds)]
+    assert all(p.endswith(f"bev_synthetic/version_{s or 0}") for p, s in zip(stage1, stage1_seeds))
+    if target == "reproduce":
+        claims = report[report.index("--claim") + 1:report.index("--out")]
+        section = README.split("Synthetic-town numbers: the configs' recipe", 1)[1]
+        for claim in claims:
+            subset, mean, std = re.fullmatch(r"(\w+)@1=([\d.]+):([\d.]+)", claim).groups()
+            assert f"+{mean} ± {std} {subset}" in section, f"--claim {claim} is not the README's"
+
+
+def test_the_demo_refuses_runs_of_another_recipe(tmp_path):
+    """A folder whose runs were trained by other config files is refused in one line, never resumed."""
+    import os
+    import shutil
+
+    for name in ("Makefile", "configs"):
+        (shutil.copytree if (ROOT / name).is_dir() else shutil.copy)(ROOT / name, tmp_path / name)
+    demo = tmp_path / "runs" / "demo"
+    (demo / "bev_synthetic" / "version_0").mkdir(parents=True)
+    (demo / ".done").mkdir()
+    (demo / ".done" / "recipe").write_text("0" * 64 + "  configs/synthetic/bev_pretrain.yaml\n")
+    os.utime(demo / ".done" / "recipe", (0, 0))  # older than the configs: they changed since
+    run = subprocess.run(["make", "-s", "runs/demo/.done/recipe"], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=60)
+    assert run.returncode != 0
+    assert "runs/demo/ holds runs of other recipe files" in run.stdout and "DEMO=runs/<new folder>" in run.stdout
+    shutil.rmtree(demo / "bev_synthetic")  # nothing trained yet: the recipe is recorded
+    run = subprocess.run(["make", "-s", "runs/demo/.done/recipe"], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=60)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "bev_pretrain.yaml" in (demo / ".done" / "recipe").read_text()
 
 
 def test_real_nuscenes_section_runs_as_written(tmp_path):

@@ -279,3 +279,93 @@ def test_stage1_examples(runs, vpr_data, tmp_path, capsys):
     assert "is not a Stage I run folder" in _fail(["report", str(runs["with"]), "--stage1", str(tmp_path / "r"),
                                                    "--out", str(tmp_path / "r2")], capsys)
     assert not (tmp_path / "r2").exists()
+
+
+def _hand_thumbnail(path) -> np.ndarray:
+    t = cv2.resize(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), (32, 18), interpolation=cv2.INTER_AREA)
+    t = t.astype(np.float64).ravel()
+    t = (t - t.mean()) / t.std()
+    return t / np.linalg.norm(t)
+
+
+def _hand_pooling(maps: np.ndarray) -> np.ndarray:
+    cells = np.stack([cv2.GaussianBlur(cv2.resize(m.astype(np.float32), (10, 10), interpolation=cv2.INTER_AREA),
+                                       (3, 3), 0.8) for m in maps]).ravel()
+    return cells / np.linalg.norm(cells)
+
+
+def test_seeds_summary_and_references(vpr_data, index, index_dir, tmp_path, capsys):
+    """Three seeds of each kind: each row's mean ± std and the Δ of each seed's pair against numpy of the brute-force
+    recall; the thumbnail, the pooling of a Stage I's maps and the ceiling against descriptors made by hand and
+    ranked by brute force; the claim's verdict."""
+    from bev2pr.report import delta_pairs, load_references, load_stage1, summary_table
+
+    rng = np.random.default_rng(1)
+    test = index.rows("test")
+    tokens = index.tokens[test]
+    root = tmp_path / "runs"
+    paths = {}
+    for structural, name in ((False, "vpr_convap"), (True, "vpr_convap_bev")):
+        for seed in (0, 1, 2):
+            cfg = _config(vpr_data, index_dir, "convap", structural, name)
+            cfg["seed_everything"] = seed
+            cfg["model"]["stage1_checkpoint"] = "runs/bev/version_0/checkpoints/last.ckpt"
+            desc = (_position_descriptors(index, test, rng, 1.0 + seed) if structural
+                    else rng.standard_normal((len(test), 4)))
+            paths[structural, seed] = _make_run(root / name / f"version_{seed}", cfg, tokens, desc)
+    order = [paths[s, seed] for s in (False, True) for seed in (0, 1, 2)]
+    runs = load_runs(order)
+    assert [r.name for r in runs] == [f"Conv-AP {w} BEV, seed {s}" for w in ("w/o", "w/") for s in (0, 1, 2)]
+    pairs = delta_pairs(runs)
+    assert [(a.seed, b.seed) for _, a, b in pairs] == [(0, 0), (1, 1), (2, 2)]
+    brute = {p: brute_force(p, index) for p in order}
+    table = summary_table(runs)
+    for kind, rows in (("Conv-AP w/o BEV", order[:3]), ("Conv-AP w/ BEV", order[3:])):
+        line = next(t for t in table.splitlines() if t.startswith(f"| {kind} |"))
+        v = np.array([brute[p]["hard", 1] for p in rows])
+        assert line.split("|")[2].strip() == "3"
+        assert line.split("|")[8].strip() == f"{v.mean():.1f} ± {v.std():.1f}"  # H R@1
+    d = np.array([brute[order[3 + i]]["whole", 1] - brute[order[i]]["whole", 1] for i in range(3)])
+    delta = next(t for t in table.splitlines() if t.startswith("| Δ Conv-AP"))
+    assert delta.split("|")[3].strip() == f"{d.mean():+.1f} ± {d.std():.1f}"  # Whole R@1
+
+    # A Stage I run whose predictions are the ground-truth rasters of every test sample: its pooling is the ceiling.
+    gt_of = BEVGroundTruth(vpr_data.dataroot, None, RasterConfig().grid(index.config.ahead_m))
+    samples = index.samples(vpr_data.dataroot)
+    stage1 = _make_run(root / "bev" / "version_0", {"model": {}, "data": {
+        "dataroot": vpr_data.dataroot, "index_dir": str(index_dir), "index": dataclasses.asdict(IndexConfig()),
+        "val_fraction": 0}})
+    (stage1 / "predictions").mkdir()
+    thumbs, pooled = [], []
+    for i in test:
+        gt = gt_of(samples.token[i], samples.location[i], samples.rotation[i], samples.translation[i])
+        cv2.imwrite(str(stage1 / "predictions" / f"{samples.token[i]}.png"),
+                    np.ascontiguousarray((gt * 255).astype(np.uint8).transpose(1, 2, 0)[..., ::-1]))
+        thumbs.append(_hand_thumbnail(samples.image_path(int(i))))
+        pooled.append(_hand_pooling(gt))
+    (stage1 / "predictions" / "tokens.csv").write_text("token\n" + "\n".join(tokens) + "\n")
+    refs, notes = load_references(runs[0], [load_stage1(stage1)])
+    assert not notes and [r.name.split(":")[0] for r in refs] == ["floor", "Stage I's predicted maps, 3×10×10 (no "
+                                                                             "training)", "ceiling"]
+    for ref, hand in ((refs[0], thumbs), (refs[1], pooled), (refs[2], pooled)):
+        want = brute_force(_make_run(tmp_path / "hand" / ref.name[:5] / str(len(list(tmp_path.glob("hand/*/*")))),
+                                     _config(vpr_data, index_dir, "gem", False, "h"), tokens, np.stack(hand)), index)
+        for subset in ("whole", "easy", "hard"):
+            for k in (1, 5):
+                assert ref.recall_at(subset, k) == pytest.approx(want[subset, k], abs=1e-9, nan_ok=True)
+
+    cli_main(["report", *map(str, order), "--stage1", str(stage1), "--out", str(tmp_path / "r"),
+              "--claim", f"whole@1={d.mean():.3f}:0.5", "hard@1=+99:1"])
+    printed = capsys.readouterr().out
+    md = (tmp_path / "r" / "results.md").read_text()
+    assert "| floor: 32×18 grey thumbnail (no training) | – |" in md and "| ceiling: ground-truth BEV" in md
+    verdicts = [line for line in md.splitlines() if line.startswith("- verdict")]
+    assert len(verdicts) == 2 and ": within the claim's std" in verdicts[0] and "NOT within" in verdicts[1]
+    assert "verdict" in printed and "| Δ Conv-AP (w/ − w/o BEV) | 3 |" in printed
+    assert "bev2pr report: --claim 'hard@1=lots'" in _fail(["report", str(order[0]), "--claim", "hard@1=lots",
+                                                            "--out", str(tmp_path / "r3")], capsys)
+    # Predictions of part of the test split: the pooling is left out, with the command that predicts them all.
+    (stage1 / "predictions" / "tokens.csv").write_text("token\n" + "\n".join(tokens[:3]) + "\n")
+    refs, notes = load_references(runs[0], [load_stage1(stage1)])
+    assert [r.name.split(":")[0] for r in refs] == ["floor", "ceiling"]
+    assert f"hold 3 of the {len(tokens)} test samples" in notes[0] and "bev2pr bev predict" in notes[0]

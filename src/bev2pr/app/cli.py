@@ -5,6 +5,7 @@ import argparse
 import sys
 import warnings
 from collections.abc import Sequence
+from pathlib import Path
 
 from bev2pr import __version__
 from bev2pr.app.arguments import float_in, image_size, int_in, one_line_errors
@@ -169,9 +170,16 @@ def _add_report(sub) -> None:
                                  "e.g. runs/report)")
     p.add_argument("--names", nargs="+", metavar="NAME",
                    help="row names, one per RUN in order (default: aggregator and w/o BEV or w/ BEV)")
-    p.add_argument("--stage1", metavar="RUN_OR_CKPT",
-                   help="a Stage I run folder (or a checkpoint in its checkpoints/) with predictions/ of "
-                        "`bev2pr bev predict`: draws its BEV predictions beside the ground truth")
+    p.add_argument("--stage1", metavar="RUN_OR_CKPT", nargs="+",
+                   help="Stage I run folders (or checkpoints in their checkpoints/) with predictions/ of `bev2pr bev "
+                        "predict` of the whole test split: the first draws its BEV predictions beside the ground "
+                        "truth and gives the ceiling (its ground-truth rasters pooled), each gives the untrained "
+                        "pooling of its maps")
+    p.add_argument("--no-references", dest="references", action="store_false",
+                   help="leave out the training-free references (the thumbnail, the map poolings, the ceiling)")
+    p.add_argument("--claim", nargs="+", metavar="SUBSET@K=MEAN:STD", default=[],
+                   help="claimed Δ (w/ − w/o BEV) to check, e.g. hard@1=23.5:6.0: results.md and the output give "
+                        "the measured mean ± std over every pair of runs and whether it lies within the claim's std")
     p.add_argument("--queries", type=int_in(1, 32), default=4,
                    help="queries in retrieval_examples.png, hard ones first, 1 to 32 (default 4)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out that `bev2pr report` wrote")
@@ -179,16 +187,20 @@ def _add_report(sub) -> None:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from bev2pr.app.report import default_out, find_run, load_runs, results_table, write_report
+    from bev2pr.app.report import default_out, find_run, load_runs, write_report
+    from bev2pr.app.report.tables import Claim
     from bev2pr.utils.io import check_output_dir
 
     with one_line_errors("report"):
+        claims = [Claim.parse(c) for c in args.claim]
         first = find_run(args.runs[0])
         out = args.out or str(default_out(first))
         check_output_dir(out, "report", args.overwrite)  # before reading every run
         runs = load_runs(args.runs, args.names)
-        write_report(runs, out, stage1=args.stage1, overwrite=args.overwrite, n_queries=args.queries)
-    print(results_table(runs))
+        write_report(runs, out, stage1=args.stage1, overwrite=args.overwrite, n_queries=args.queries,
+                     references=args.references, claims=claims)
+    text = (Path(out) / "results.md").read_text()
+    print(text.split("\n![", 1)[0].split("# BEV²PR results\n", 1)[-1].strip())
     if args.stage1 is None:
         print("BEV predictions: skipped (no --stage1 run given)")
     print(f"wrote {out}/results.md, results.csv, recall_at_n.png, retrieval_examples.png"

@@ -173,6 +173,35 @@ def best_checkpoint(path: str | Path) -> Path:
                          f"(runs/<name>/ or runs/<name>/version_<n>/) with checkpoints/*.ckpt")
 
 
+def run_summary(run: str | Path) -> dict[str, float | int | str | None]:
+    """What a finished training run says of itself, from :func:`checkpoint_of` ``run``: ``epochs`` and ``steps``
+    trained, ``monitor`` and ``score`` (the metric its ``ModelCheckpoint`` watches and that checkpoint's value of
+    it, ``None`` without one), ``minutes`` (wall time from ``config.yaml``, which ``fit`` writes as it starts, to
+    the checkpoint: validation included; a resumed run counts from its last start) and ``seconds_per_step``.
+
+    Raises:
+        RunFolderError: no checkpoint, or one that is not a Lightning checkpoint.
+    """
+    import torch
+
+    ckpt = checkpoint_of(Path(run))
+    if not ckpt.is_file():
+        raise RunFolderError(f"{run} holds no checkpoint ({ckpt}): it has not finished `fit`")
+    try:
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+        epochs, steps = int(state["epoch"]) + 1, int(state["global_step"])
+    except (KeyError, TypeError, RuntimeError, OSError) as err:
+        raise RunFolderError(f"{ckpt} is not a Lightning checkpoint of `bev2pr bev|vpr fit` ({err})") from None
+    monitor = score = None
+    for cb in (state.get("callbacks") or {}).values():
+        if isinstance(cb, dict) and cb.get("monitor") and cb.get("current_score") is not None:
+            monitor, score = str(cb["monitor"]), float(cb["current_score"])
+    config = Path(run) / CONFIG_FILE
+    minutes = (ckpt.stat().st_mtime - config.stat().st_mtime) / 60 if config.is_file() else float("nan")
+    return {"epochs": epochs, "steps": steps, "monitor": monitor, "score": score, "minutes": minutes,
+            "seconds_per_step": minutes * 60 / steps if steps else float("nan")}
+
+
 def predictions_dir(output_dir: str | Path | None, log_dir: str | Path | None) -> Path:
     """Where ``predict`` writes: ``output_dir``, else the run folder's ``predictions/`` (``log_dir`` is the
     Trainer's; the current folder without a logger)."""
@@ -190,4 +219,4 @@ def predict_command(run: str | Path, stage: str = "vpr") -> str:
 __all__ = ["CHECKPOINTS_DIR", "CONFIG_FILE", "PICTURES_DIR", "PREDICTIONS_DIR", "RunFolderError", "best_checkpoint",
            "checkpoint_of",
            "config_section", "find_run", "find_stage1_run", "launch_dir", "predict_command", "predictions_dir",
-           "read_config", "resolve_path", "version_dirs"]
+           "read_config", "resolve_path", "run_summary", "version_dirs"]

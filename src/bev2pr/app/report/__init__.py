@@ -4,8 +4,10 @@ The report library of the app wing (like :mod:`bev2pr.app.cli`): it reads run fo
 VPR-NuScenes index, the test-split descriptors that ``bev2pr vpr predict --data.predict_split test``
 writes, and computes recall with :class:`bev2pr.eval.RecallAtK` — the numbers ``bev2pr vpr test`` logs.
 :mod:`bev2pr.report` re-exports it and stays its stable import path. Its modules, each importing only
-those before it: :mod:`~bev2pr.app.report.runs` (loading runs and their recall, Stage I examples),
-:mod:`~bev2pr.app.report.tables` (Table 3, CSV), :mod:`~bev2pr.app.report.figures` (the pictures) and
+those before it: :mod:`~bev2pr.app.report.runs` (loading runs and their recall, Stage I runs and examples),
+:mod:`~bev2pr.app.report.references` (the training-free references: thumbnail, map pooling, ceiling),
+:mod:`~bev2pr.app.report.tables` (Table 3, the mean ± std summary, CSV,
+claims), :mod:`~bev2pr.app.report.figures` (the pictures) and
 :mod:`~bev2pr.app.report.writing` (the report folder).
 
 A run folder is ``runs/<name>/version_<n>/`` with ``config.yaml`` (``data.dataroot``, ``data.index_dir``,
@@ -35,24 +37,37 @@ from bev2pr.app.report.figures import (
     retrievals,
     save_figure,
 )
+from bev2pr.app.report.references import Reference, load_references
 from bev2pr.app.report.runs import (
     RECALL_N,
     SUBSETS,
     BEVExample,
     ReportError,
     RunResult,
+    Stage1Run,
     default_name,
     load_bev_examples,
     load_run,
     load_runs,
+    load_stage1,
     recall_curves,
 )
-from bev2pr.app.report.tables import delta_pairs, results_csv, results_rows, results_table
+from bev2pr.app.report.tables import (
+    Claim,
+    claim_lines,
+    delta_lines,
+    delta_pairs,
+    results_csv,
+    results_rows,
+    results_table,
+    summary_table,
+)
 from bev2pr.app.report.writing import default_out, report_markdown, write_report
 from bev2pr.runs.layout import find_run, find_stage1_run, predict_command, read_config
 
-__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "ReportError", "RunResult", "default_name", "default_out",
-           "delta_pairs", "example_queries", "find_run", "find_stage1_run", "load_bev_examples", "load_run",
-           "load_runs", "plot_bev", "plot_recall_curves", "plot_retrievals", "predict_command", "read_config",
-           "recall_curves", "report_markdown", "results_csv", "results_rows", "results_table", "retrievals",
-           "save_figure", "write_report"]
+__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "Claim", "Reference", "ReportError", "RunResult", "Stage1Run",
+           "claim_lines", "default_name", "default_out", "delta_lines", "delta_pairs", "example_queries", "find_run",
+           "find_stage1_run", "load_bev_examples", "load_references", "load_run", "load_runs", "load_stage1",
+           "plot_bev", "plot_recall_curves", "plot_retrievals", "predict_command", "read_config", "recall_curves",
+           "report_markdown", "results_csv", "results_rows", "results_table", "retrievals", "save_figure",
+           "summary_table", "write_report"]

@@ -62,6 +62,8 @@ class RunResult:
             ``<subset>/recall@k`` for ``easy``, ``semi_hard``, ``hard`` (NaN without queries), ``queries``
             and ``<subset>/queries``.
         rankings: :meth:`RecallAtK.rankings` behind ``recall``: each query's first 25 test samples.
+        seed: the config's ``seed_everything`` (``None`` if it has none).
+        stage1: ``model.stage1_checkpoint`` as the config gives it (``None`` without one).
     """
 
     path: Path
@@ -75,6 +77,8 @@ class RunResult:
     descriptors: np.ndarray
     recall: dict[str, float] = field(default_factory=dict)
     rankings: Rankings | None = None
+    seed: int | None = None
+    stage1: str | None = None
 
     def recall_at(self, subset: str, k: int) -> float:
         """Recall@k in percent of ``subset`` (``whole``, ``easy``, ``semi_hard``, ``hard``); NaN without queries."""
@@ -134,10 +138,6 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
             malformed predictions (the message gives the ``bev2pr vpr predict`` command), predictions of another
             index, of another split or of part of the test split, NaN descriptors.
     """
-    import torch
-
-    from bev2pr.eval.recall import RecallAtK, RetrievalGroundTruth
-
     run = find_run(path)
     cfg = read_config(run)
     model, data = config_section(cfg, "model"), config_section(cfg, "data")
@@ -175,15 +175,31 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
         raise ReportError(f"{desc_path} holds descriptors of {len(rows)} of the {len(all_test)} test samples "
                           f"(the first missing: {index.tokens[missing[0]]}); recall needs the whole test split: "
                           f"predict it without --trainer.limit_predict_batches: {predict_command(run)}")
-    metric = RecallAtK(RetrievalGroundTruth.from_index(index), k=RECALL_N)
     try:
-        metric.update(torch.from_numpy(desc), torch.from_numpy(rows))
-        recall = {k: float(v) for k, v in metric.compute().items()}
-        rankings = metric.rankings()
+        recall, rankings = split_recall(index, rows, desc)
     except ValueError as err:
         raise ReportError(f"{desc_path}: {err}") from None
+    seed = cfg.get("seed_everything")
+    stage1 = model.get("stage1_checkpoint")
     return RunResult(run, name or default_name(aggregator, structural), aggregator, structural, cfg, dataroot, index,
-                     rows, desc, recall, rankings)
+                     rows, desc, recall, rankings, seed if isinstance(seed, int) else None,
+                     None if stage1 is None else str(stage1))
+
+
+def split_recall(index: VPRIndex, rows: np.ndarray, descriptors: np.ndarray) -> tuple[dict[str, float], Rankings]:
+    """Recall@1..25 in percent (:meth:`RecallAtK.compute`, as floats) and its rankings of ``descriptors``
+    ``(N, D)``, row ``i`` describing index row ``rows[i]`` (the whole test split).
+
+    Raises:
+        ValueError: NaN descriptors, rows outside the index.
+    """
+    import torch
+
+    from bev2pr.eval.recall import RecallAtK, RetrievalGroundTruth
+
+    metric = RecallAtK(RetrievalGroundTruth.from_index(index), k=RECALL_N)
+    metric.update(torch.from_numpy(np.asarray(descriptors, np.float32)), torch.from_numpy(rows))
+    return {k: float(v) for k, v in metric.compute().items()}, metric.rankings()
 
 
 def load_runs(paths: Sequence[str | Path], names: Sequence[str] | None = None) -> list[RunResult]:
@@ -197,11 +213,30 @@ def load_runs(paths: Sequence[str | Path], names: Sequence[str] | None = None) -
                           f"the same order")
     runs = [load_run(p, None if names is None else names[i]) for i, p in enumerate(paths)]
     if names is None:
-        seen = [r.name for r in runs]
-        for r in runs:
-            if seen.count(r.name) > 1:
-                r.name = f"{r.name} ({r.path.parent.name}/{r.path.name})"
+        for name in {r.name for r in runs}:
+            same = [r for r in runs if r.name == name]
+            if len(same) < 2:
+                continue
+            keys = [(r.stage1, r.seed) for r in same]
+            if len(set(keys)) < len(same) or any(r.seed is None for r in same):
+                for r in same:
+                    r.name = f"{r.name} ({r.path.parent.name}/{r.path.name})"
+                continue
+            several = len({r.stage1 for r in same}) > 1
+            for r in same:
+                r.name = f"{r.name}, " + (f"Stage I {stage1_label(r.stage1)}, " if several else "") + f"seed {r.seed}"
     return runs
+
+
+def stage1_label(checkpoint: str | None) -> str:
+    """A short name of a Stage I checkpoint: ``<name>/<version>`` of its run folder
+    (``runs/bev_synthetic/version_11/checkpoints/last.ckpt`` → ``bev_synthetic/version_11``), else its file name."""
+    if checkpoint is None:
+        return "none"
+    p = Path(checkpoint)
+    if p.parent.name == "checkpoints" and len(p.parents) > 2:
+        return f"{p.parents[2].name}/{p.parents[1].name}"
+    return p.name
 
 
 # --- numbers --------------------------------------------------------------------------------------------------
@@ -225,10 +260,45 @@ class BEVExample:
     classes: tuple[str, ...]
 
 
-def load_bev_examples(stage1: str | Path, n: int = 4) -> list[BEVExample]:
-    """The first ``n`` predictions of a Stage I run (``predictions/<token>.png`` of ``bev2pr bev predict``, in
-    ``tokens.csv`` order) with their ground truth, drawn from the map through the run's
-    :class:`~bev2pr.data.BEVPretrainDataModule` (its ``data:`` section of ``config.yaml``)."""
+@dataclass
+class Stage1Run:
+    """A Stage I run folder read for the report: its config, classes and the
+    :class:`~bev2pr.data.BEVPretrainDataModule` of its ``data:`` section (set up for predict), whose rasters are
+    the ground truth."""
+
+    path: Path
+    config: dict
+    classes: tuple[str, ...]
+    datamodule: object
+    row_of: dict[str, int] = field(default_factory=dict)  # sample token → row of the datamodule's samples
+
+    @property
+    def predictions(self) -> Path:
+        return self.path / PREDICTIONS_DIR
+
+    def fix(self) -> str:
+        """What writes the run's predictions (for error messages)."""
+        return f"write them with: {predict_command(self.path, 'bev')}"
+
+    def ground_truth(self, token: str) -> np.ndarray:
+        """``(C, H, W)`` uint8 raster of sample ``token`` in the BEV grid, channels :attr:`classes`; KeyError for a
+        token outside the run's index."""
+        dm = self.datamodule
+        s = dm.samples
+        i = self.row_of[token]
+        gt = dm.val_set.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i])
+        return gt[[CLASSES.index(c) for c in self.classes]]
+
+    def has(self, token: str) -> bool:
+        return token in self.row_of
+
+
+def load_stage1(stage1: str | Path) -> Stage1Run:
+    """Read a Stage I run (``runs/<name>/version_<n>/``, ``runs/<name>/`` or a checkpoint inside one).
+
+    Raises:
+        ReportError: not a Stage I run, unknown classes, no ``data.dataroot``, data that cannot be read.
+    """
     from bev2pr.data.datamodules import BEVPretrainDataModule
     from bev2pr.data.errors import DatasetError
 
@@ -245,10 +315,8 @@ def load_bev_examples(stage1: str | Path, n: int = 4) -> list[BEVExample]:
     bad = [c for c in classes if c not in CLASSES]
     if bad:
         raise ReportError(f"{where}: model.classes names {bad[0]!r}; valid: {', '.join(CLASSES)}")
-    fix = f"write them with: {predict_command(run, 'bev')}"
-    pred_dir = run / PREDICTIONS_DIR
-    tokens = read_tokens(pred_dir, fix)[:n]
-    kwargs = {k: data[k] for k in ("version", "index", "transform", "raster") if data.get(k) is not None}
+    kwargs = {k: data[k] for k in ("version", "index", "transform", "raster", "val_fraction")
+              if data.get(k) is not None}
     for k in ("index_dir", "cache_dir"):
         if data.get(k):
             kwargs[k] = str(resolve_path(str(data[k]), run, cfg))
@@ -262,22 +330,31 @@ def load_bev_examples(stage1: str | Path, n: int = 4) -> list[BEVExample]:
         raise err.within(f"Stage I run {run}") from None
     except TypeError as err:
         raise ReportError(f"Stage I run {run}: {err}") from None
-    row_of = {t: i for i, t in enumerate(dm.samples.token)}
-    channels = [CLASSES.index(c) for c in classes]
+    return Stage1Run(run, cfg, classes, dm, {t: i for i, t in enumerate(dm.samples.token)})
+
+
+def load_bev_examples(stage1: str | Path | Stage1Run, n: int = 4) -> list[BEVExample]:
+    """The first ``n`` predictions of a Stage I run (``predictions/<token>.png`` of ``bev2pr bev predict``, in
+    ``tokens.csv`` order) with their ground truth, drawn from the map through the run's
+    :class:`~bev2pr.data.BEVPretrainDataModule` (its ``data:`` section of ``config.yaml``)."""
+    run = stage1 if isinstance(stage1, Stage1Run) else load_stage1(stage1)
+    fix = run.fix()
+    tokens = read_tokens(run.predictions, fix)[:n]
+    channels = [CLASSES.index(c) for c in run.classes]
     out = []
     for t in tokens:
-        pred = read_bev_map(pred_dir, t, fix)
-        if t not in row_of:
-            raise ReportError(f"{pred_dir / TOKENS_FILE} names sample {t} that the index of {where} lacks; {fix}")
-        i = row_of[t]
-        s = dm.samples
-        gt = dm.val_set.gt(s.token[i], s.location[i], s.rotation[i], s.translation[i])
+        pred = read_bev_map(run.predictions, t, fix)
+        if not run.has(t):
+            raise ReportError(f"{run.predictions / TOKENS_FILE} names sample {t} that the index of "
+                              f"{run.path / 'config.yaml'} lacks; {fix}")
+        gt = run.ground_truth(t)
         if pred.shape[1:] != gt.shape[1:]:
-            raise ReportError(f"{pred_dir / t}.png is {pred.shape[2]}×{pred.shape[1]} but the ground truth grid of "
-                              f"{where} is {gt.shape[2]}×{gt.shape[1]}; {fix}")
-        out.append(BEVExample(t, gt[channels], pred[channels], classes))
+            raise ReportError(f"{run.predictions / t}.png is {pred.shape[2]}×{pred.shape[1]} but the ground truth "
+                              f"grid of {run.path / 'config.yaml'} is {gt.shape[2]}×{gt.shape[1]}; {fix}")
+        out.append(BEVExample(t, gt, pred[channels], run.classes))
     return out
 
 
-__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "ReportError", "RunResult", "default_name", "load_bev_examples",
-           "load_run", "load_runs", "recall_curves"]
+__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "ReportError", "RunResult", "Stage1Run", "default_name",
+           "load_bev_examples", "load_run", "load_runs", "load_stage1", "recall_curves", "split_recall",
+           "stage1_label"]

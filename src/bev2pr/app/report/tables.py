@@ -4,11 +4,16 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from bev2pr.aggregators.registry import aggregator_title
-from bev2pr.app.report.runs import RunResult
+from bev2pr.app.report.references import Reference
+from bev2pr.app.report.runs import SUBSETS, ReportError, RunResult, default_name, stage1_label
 
 #: Column groups of the paper's Table 3, in its order, with their short names.
 TABLE_SUBSETS: tuple[tuple[str, str], ...] = (("whole", "Whole"), ("easy", "E"), ("hard", "H"), ("semi_hard", "SH"))
@@ -17,13 +22,23 @@ TABLE_K: tuple[int, ...] = (1, 5, 10)
 
 
 def delta_pairs(runs: Sequence[RunResult]) -> list[tuple[str, RunResult, RunResult]]:
-    """``(row name, without-BEV run, with-BEV run)`` for each aggregator with exactly one run of each kind."""
+    """``(row name, without-BEV run, with-BEV run)`` per aggregator: its one pair if it has exactly one run of each
+    kind, else each with-BEV run beside the without-BEV run of the same Stage I checkpoint and seed (runs without
+    such a partner get no Δ)."""
     out = []
     for agg in dict.fromkeys(r.aggregator for r in runs):
         without = [r for r in runs if r.aggregator == agg and not r.structural]
         with_ = [r for r in runs if r.aggregator == agg and r.structural]
+        title = aggregator_title(agg)
         if len(without) == 1 and len(with_) == 1:
-            out.append((f"Δ {aggregator_title(agg)} (w/ − w/o BEV)", without[0], with_[0]))
+            out.append((f"Δ {title} (w/ − w/o BEV)", without[0], with_[0]))
+            continue
+        several = len({r.stage1 for r in with_}) > 1
+        for r in with_:
+            match = [w for w in without if (w.stage1, w.seed) == (r.stage1, r.seed)]
+            if len(match) == 1 and r.seed is not None:
+                where = (f"Stage I {stage1_label(r.stage1)}, " if several else "") + f"seed {r.seed}"
+                out.append((f"Δ {title}, {where} (w/ − w/o BEV)", match[0], r))
     return out
 
 
@@ -88,4 +103,107 @@ def results_csv(runs: Sequence[RunResult]) -> str:
     return buf.getvalue()
 
 
-__all__ = ["TABLE_K", "TABLE_SUBSETS", "delta_pairs", "results_csv", "results_rows", "results_table"]
+#: Columns of :func:`summary_table`: (subset, k, header).
+SUMMARY_COLUMNS: tuple[tuple[str, int, str], ...] = (
+    ("whole", 1, "Whole R@1"), ("whole", 5, "Whole R@5"), ("whole", 10, "Whole R@10"), ("easy", 1, "E R@1"),
+    ("semi_hard", 1, "SH R@1"), ("hard", 1, "H R@1"), ("hard", 5, "H R@5"))
+
+
+def _mean_std(values: Sequence[float], delta: bool = False) -> str:
+    v = np.asarray(values, dtype=np.float64)
+    if not np.isfinite(v).any():
+        return "–"
+    m = float(np.nanmean(v))
+    text = f"{m:+.1f}" if delta else f"{m:.1f}"
+    return text + (f" ± {float(np.nanstd(v)):.1f}" if len(v) > 1 else "")
+
+
+def group_runs(runs: Sequence[RunResult]) -> list[tuple[str, list[RunResult]]]:
+    """The runs by aggregator and structural stream, in the order they come: ``(row name, runs)``."""
+    groups: dict[tuple[str, bool], list[RunResult]] = {}
+    for r in runs:
+        groups.setdefault((r.aggregator, r.structural), []).append(r)
+    return [(default_name(agg, st), rs) for (agg, st), rs in groups.items()]
+
+
+def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = ()) -> str:
+    """Markdown: each group of runs (:func:`group_runs`) as mean ± std over its runs (population std), the Δ of
+    each aggregator's pairs (:func:`delta_pairs`) alike, and the training-free references: the floor and the
+    poolings above the runs, the ceiling below."""
+    cols = [h for *_, h in SUMMARY_COLUMNS]
+    lines = ["| Descriptor | runs | " + " | ".join(cols) + " |", "|---|---:|" + "---:|" * len(cols)]
+
+    def line(name: str, n: str, cells: list[str]) -> None:
+        lines.append(f"| {name.replace('|', chr(92) + '|')} | {n} | " + " | ".join(cells) + " |")
+
+    below = [ref for ref in references if ref.name.startswith("ceiling")]
+    for ref in references:
+        if ref not in below:
+            line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k, _ in SUMMARY_COLUMNS])
+    for name, group in group_runs(runs):
+        line(name, str(len(group)), [_mean_std([r.recall_at(s, k) for r in group]) for s, k, _ in SUMMARY_COLUMNS])
+    pairs = delta_pairs(runs)
+    for agg in dict.fromkeys(without.aggregator for _, without, _ in pairs):
+        mine = [(a, b) for _, a, b in pairs if a.aggregator == agg]
+        line(f"Δ {aggregator_title(agg)} (w/ − w/o BEV)", str(len(mine)),
+             [_mean_std([b.recall_at(s, k) - a.recall_at(s, k) for a, b in mine], delta=True)
+              for s, k, _ in SUMMARY_COLUMNS])
+    for ref in below:
+        line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k, _ in SUMMARY_COLUMNS])
+    return "\n".join(lines)
+
+
+def delta_lines(runs: Sequence[RunResult]) -> list[str]:
+    """One line per aggregator: each pair's Δ of whole and hard R@1, in run order."""
+    pairs = delta_pairs(runs)
+    out = []
+    for agg in dict.fromkeys(without.aggregator for _, without, _ in pairs):
+        mine = [(a, b) for _, a, b in pairs if a.aggregator == agg]
+        several = len({b.stage1 for _, b in mine}) > 1
+        labels = [(f"Stage I {stage1_label(b.stage1)} " if several else "")
+                  + (f"seed {b.seed}" if b.seed is not None else f"{b.path.parent.name}/{b.path.name}")
+                  for _, b in mine]
+        per = {s: " ".join(f"{b.recall_at(s, 1) - a.recall_at(s, 1):+.1f}" for a, b in mine) for s in ("whole", "hard")}
+        out.append(f"Δ {aggregator_title(agg)} (w/ − w/o BEV) per run ({', '.join(labels)}): whole R@1 {per['whole']}; "
+                   f"hard R@1 {per['hard']}")
+    return out
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A claimed Δ (w/ − w/o BEV) of ``subset`` R@``k``: ``mean`` ± ``std`` percentage points."""
+
+    subset: str
+    k: int
+    mean: float
+    std: float
+
+    @classmethod
+    def parse(cls, text: str) -> Claim:
+        """``hard@1=23.5:6.0`` → hard R@1 Δ +23.5 ± 6.0 (subsets: whole, easy, semi_hard, hard)."""
+        m = re.fullmatch(r"(\w+)@(\d+)=([-+]?[\d.]+):([\d.]+)", text.strip())
+        if not m or m.group(1) not in SUBSETS:
+            raise ReportError(f"--claim {text!r}: write SUBSET@K=MEAN:STD, e.g. hard@1=23.5:6.0, with SUBSET one of "
+                              f"{', '.join(SUBSETS)}")
+        return cls(m.group(1), int(m.group(2)), float(m.group(3)), float(m.group(4)))
+
+
+def claim_lines(runs: Sequence[RunResult], claims: Sequence[Claim]) -> list[str]:
+    """One verdict line per claim: the measured Δ, mean ± std over every pair of :func:`delta_pairs`, and whether
+    its mean lies within the claim's std of the claimed mean."""
+    pairs = delta_pairs(runs)
+    out = []
+    for c in claims:
+        d = np.array([b.recall_at(c.subset, c.k) - a.recall_at(c.subset, c.k) for _, a, b in pairs])
+        if not len(d):
+            out.append(f"verdict, Δ {c.subset} R@{c.k}: no pair of runs without and with BEV to measure it")
+            continue
+        m, sd = float(d.mean()), float(d.std())
+        ok = abs(m - c.mean) <= c.std
+        out.append(f"verdict, Δ {c.subset} R@{c.k}: measured {m:+.1f} ± {sd:.1f} over {len(d)} runs against the "
+                   f"claimed {c.mean:+.1f} ± {c.std:.1f}: {'within' if ok else 'NOT within'} the claim's std")
+    return out
+
+
+__all__ = ["SUMMARY_COLUMNS", "TABLE_K", "TABLE_SUBSETS", "Claim", "claim_lines", "delta_lines", "delta_pairs",
+           "group_runs", "results_csv", "results_rows", "results_table", "summary_table"]

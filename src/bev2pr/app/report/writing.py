@@ -5,8 +5,19 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bev2pr.app.report.figures import plot_bev, plot_recall_curves, plot_retrievals
-from bev2pr.app.report.runs import ReportError, RunResult, load_bev_examples
-from bev2pr.app.report.tables import TABLE_SUBSETS, results_csv, results_table
+from bev2pr.app.report.references import Reference, load_references
+from bev2pr.app.report.runs import ReportError, RunResult, Stage1Run, load_bev_examples, load_stage1
+from bev2pr.app.report.tables import (
+    TABLE_SUBSETS,
+    Claim,
+    claim_lines,
+    delta_lines,
+    group_runs,
+    results_csv,
+    results_table,
+    summary_table,
+)
+from bev2pr.runs.layout import RunFolderError, run_summary
 from bev2pr.utils.io import atomic_output_dir, write_text_atomic
 
 
@@ -16,12 +27,39 @@ def default_out(run: str | Path) -> Path:
     return Path(run).parent.parent / "report"
 
 
-def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None) -> str:
-    """The text of ``results.md``: the table, query counts, the runs and the pictures."""
-    lines = ["# BEV²PR results", "",
-             "Recall@k (%) on the test split — the numbers `bev2pr vpr test` logs — in the layout of the paper's "
-             "Table 3: Whole, Easy (E), Hard (H), Semi-Hard (SH). Δ: with BEV minus without BEV.", "",
-             results_table(runs), "", "Test queries:", ""]
+def stage1_lines(stage1: Sequence[Stage1Run]) -> list[str]:
+    """One line per Stage I run: its monitored score, epochs, steps, minutes and seconds a step
+    (:func:`bev2pr.runs.layout.run_summary`)."""
+    out = []
+    for s in stage1:
+        try:
+            info = run_summary(s.path)
+        except RunFolderError as err:
+            out.append(f"Stage I {s.path}: {err}")
+            continue
+        score = f"{info['monitor']} {info['score']:.3f} (its last epoch), " if info["score"] is not None else ""
+        out.append(f"Stage I {s.path.parent.name}/{s.path.name}: {score}{info['epochs']} epochs, {info['steps']} "
+                   f"training steps in {info['minutes']:.1f} minutes, {info['seconds_per_step']:.2f} s a step "
+                   f"(validation included; scale the demo's minutes by it on another machine)")
+    return out
+
+
+def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None,
+                    references: Sequence[Reference] = (), stage1: Sequence[Stage1Run] = (),
+                    claims: Sequence[Claim] = (), notes: Sequence[str] = ()) -> str:
+    """The text of ``results.md``: with several runs of a kind or references, the summary (mean ± std, Δ, the
+    training-free references, each pair's Δ, the claims' verdicts, the Stage I runs), then the table of every run,
+    query counts, the runs and the pictures."""
+    lines = ["# BEV²PR results", ""]
+    if references or any(len(g) > 1 for _, g in group_runs(runs)):
+        lines += ["Mean ± std over the runs of each row (population std), the Δ of each pair (w/ BEV − w/o BEV, the "
+                  "same Stage I and seed), and training-free references on the same test split:", "",
+                  summary_table(runs, references), ""]
+        lines += [f"- {x}" for x in [*delta_lines(runs), *claim_lines(runs, claims), *stage1_lines(stage1), *notes]]
+        lines += ["", "Every run:", ""]
+    lines += ["Recall@k (%) on the test split — the numbers `bev2pr vpr test` logs — in the layout of the paper's "
+              "Table 3: Whole, Easy (E), Hard (H), Semi-Hard (SH). Δ: with BEV minus without BEV.", "",
+              results_table(runs), "", "Test queries:", ""]
     for r in runs:
         counts = ", ".join(f"{short} {r.queries(s)}" for s, short in TABLE_SUBSETS[1:])
         lines.append(f"- {r.name}: {r.queries()} ({counts}); run `{r.path}`, aggregator `{r.aggregator}`, "
@@ -31,19 +69,26 @@ def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None) -> s
     return "\n".join(lines)
 
 
-def write_report(runs: Sequence[RunResult], out: str | Path, stage1: str | Path | None = None,
-                 overwrite: bool = False, n_queries: int = 4, n_bev: int = 4) -> Path:
+def write_report(runs: Sequence[RunResult], out: str | Path, stage1: str | Path | Sequence[str | Path] | None = None,
+                 overwrite: bool = False, n_queries: int = 4, n_bev: int = 4, references: bool = True,
+                 claims: Sequence[Claim] = ()) -> Path:
     """Write the report folder ``out`` atomically: ``results.md``, ``results.csv``, ``recall_at_n.png``,
-    ``retrieval_examples.png`` and, with a Stage I run ``stage1``, ``bev_examples.png`` (without it,
-    ``results.md`` says it was skipped). ``out`` must be new or empty, or an earlier report with ``overwrite``.
+    ``retrieval_examples.png`` and, with Stage I runs ``stage1`` (one, or several), ``bev_examples.png`` of the
+    first (without one, ``results.md`` says it was skipped). With ``references``, ``results.md`` also gives the
+    training-free references (:func:`~bev2pr.app.report.references.load_references`: the thumbnail; with
+    Stage I runs, each one's map pooling, which needs its predictions of the whole test split, and the ceiling)
+    and, for ``claims``, a verdict each. ``out`` must be new or empty, or an earlier report with ``overwrite``.
     Returns ``out``."""
     if not runs:
         raise ReportError("give at least one Stage II run")
-    examples = load_bev_examples(stage1, n_bev) if stage1 is not None else None
+    paths = [] if stage1 is None else [stage1] if isinstance(stage1, (str, Path)) else list(stage1)
+    stage1_runs = [load_stage1(p) for p in paths]
+    examples = load_bev_examples(stage1_runs[0], n_bev) if stage1_runs else None
     note = None if examples is not None else ("BEV predictions: skipped — no Stage I run given "
                                               "(`bev2pr report … --stage1 runs/<stage I name>/version_<n>`).")
+    refs, left_out = load_references(runs[0], stage1_runs) if references else ([], [])
     with atomic_output_dir(out, "report", overwrite) as tmp:
-        write_text_atomic(tmp / "results.md", report_markdown(runs, note))
+        write_text_atomic(tmp / "results.md", report_markdown(runs, note, refs, stage1_runs, claims, left_out))
         write_text_atomic(tmp / "results.csv", results_csv(runs))
         plot_recall_curves(runs, tmp / "recall_at_n.png")
         plot_retrievals(runs, tmp / "retrieval_examples.png", n_queries=n_queries)
@@ -52,4 +97,4 @@ def write_report(runs: Sequence[RunResult], out: str | Path, stage1: str | Path 
     return Path(out)
 
 
-__all__ = ["default_out", "report_markdown", "write_report"]
+__all__ = ["default_out", "report_markdown", "stage1_lines", "write_report"]

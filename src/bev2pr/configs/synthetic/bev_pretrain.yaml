@@ -1,11 +1,12 @@
-# Stage I on the default synthetic town, sized for a CPU (2 cores, about 40 minutes).
+# Stage I on the default synthetic town, sized for a CPU: 8 epochs (the same work on any machine; about 10
+# minutes on 2 quiet cores, 0.5–0.7 s a training step of 4 with validation). make demo and make reproduce run it.
 #   bev2pr synth --out data/synth && bev2pr index --dataroot data/synth --out data/synth-index
 #   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml
 # Numbers measured on this town say the pipeline works, not how bev2pr does on real roads.
 seed_everything: 0
 trainer:
-  max_time: "00:00:40:00"
-  max_epochs: 100
+  max_time: null
+  max_epochs: 8
   precision: 32-true
   log_every_n_steps: 10
   logger:

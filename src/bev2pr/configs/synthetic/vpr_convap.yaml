@@ -16,7 +16,7 @@ trainer:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args: {save_dir: runs, name: vpr_convap}
 model:
-  stage1_checkpoint: runs/bev_synthetic/version_0/checkpoints/last.ckpt
+  stage1_checkpoint: runs/bev_synthetic           # the best checkpoint of its newest version_<n>/
   aggregator: convap
   aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 160·4 = 640-d
   structural: false

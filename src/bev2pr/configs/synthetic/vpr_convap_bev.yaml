@@ -14,7 +14,7 @@ trainer:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args: {save_dir: runs, name: vpr_convap_bev}
 model:
-  stage1_checkpoint: runs/bev_synthetic/version_0/checkpoints/last.ckpt
+  stage1_checkpoint: runs/bev_synthetic           # the best checkpoint of its newest version_<n>/
   aggregator: convap
   aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 85·4 = 340-d + 300-d structural
   structural: true

@@ -1,0 +1,85 @@
+"""Training-free references of ``bev2pr report``: where the trained rows stand.
+
+On the test split of the first run's index, scored with the same recall as the runs
+(:func:`~bev2pr.app.report.runs.split_recall`):
+
+- **floor**: each image as a 32×18 grey thumbnail (:func:`bev2pr.eval.references.thumbnail_descriptor`);
+- **pooling**: each Stage I run's predicted maps (``predictions/`` of ``bev2pr bev predict``, the whole test split)
+  pooled to 3×10×10, untrained (:func:`~bev2pr.eval.references.pooled_map_descriptor`): what Stage II starts from;
+- **ceiling**: the ground-truth rasters pooled alike: what a perfect Stage I would give this descriptor.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from bev2pr.app.report.runs import ReportError, RunResult, Stage1Run, split_recall
+from bev2pr.eval.references import l2_rows, pooled_map_descriptor, thumbnail_descriptor
+from bev2pr.runs.predictions import read_bev_map, read_tokens
+
+FLOOR = "floor: 32×18 grey thumbnail (no training)"
+CEILING = "ceiling: ground-truth BEV 3×10×10 (no training)"
+
+
+def pooling_name(stage1: Stage1Run) -> str:
+    """``Stage I's predicted maps, 3×10×10 (no training): bev_synthetic/version_0``."""
+    return f"Stage I's predicted maps, 3×10×10 (no training): {stage1.path.parent.name}/{stage1.path.name}"
+
+
+@dataclass
+class Reference:
+    """A training-free descriptor's test-split recall (percent, keys as :attr:`RunResult.recall`)."""
+
+    name: str
+    recall: dict[str, float]
+
+    def recall_at(self, subset: str, k: int) -> float:
+        return self.recall[f"recall@{k}" if subset == "whole" else f"{subset}/recall@{k}"]
+
+
+def _score(name: str, run: RunResult, desc: np.ndarray) -> Reference:
+    return Reference(name, split_recall(run.index, run.rows, l2_rows(desc))[0])
+
+
+def load_references(run: RunResult, stage1: Sequence[Stage1Run] = ()) -> tuple[list[Reference], list[str]]:
+    """The floor, then each Stage I's pooling, then (with a Stage I run, whose rasters are the ground truth) the
+    ceiling, on ``run``'s test split; and a note for each pooling left out because its Stage I predicted part of
+    the test split only (it says the command that predicts the whole).
+
+    Raises:
+        ReportError: an unreadable image; a Stage I run whose index lacks a test sample of ``run``.
+    """
+    samples = run.index.samples(run.dataroot)
+    thumbs = []
+    for i in run.rows:
+        path = samples.image_path(int(i))
+        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if gray is None:
+            raise ReportError(f"cannot read image {path} of run {run.path}'s test split (the floor reference)")
+        thumbs.append(thumbnail_descriptor(gray))
+    out, notes = [_score(FLOOR, run, np.stack(thumbs))], []
+    tokens = [str(t) for t in run.index.tokens[run.rows]]
+    for s in stage1:
+        have = set(read_tokens(s.predictions, s.fix()))
+        missing = [t for t in tokens if t not in have]
+        if missing:
+            notes.append(f"{pooling_name(s)}: left out, its predictions/ hold {len(tokens) - len(missing)} of the "
+                         f"{len(tokens)} test samples; {s.fix()} (without --trainer.limit_predict_batches)")
+            continue
+        out.append(_score(pooling_name(s), run, np.stack([pooled_map_descriptor(read_bev_map(s.predictions, t,
+                                                                                             s.fix()))
+                                                          for t in tokens])))
+    if stage1:
+        gt = stage1[0]
+        absent = [t for t in tokens if not gt.has(t)]
+        if absent:
+            raise ReportError(f"--stage1 {gt.path}: its index lacks test sample {absent[0]} of run {run.path}: give "
+                              f"a Stage I run of the same data")
+        out.append(_score(CEILING, run, np.stack([pooled_map_descriptor(gt.ground_truth(t)) for t in tokens])))
+    return out, notes
+
+
+__all__ = ["CEILING", "FLOOR", "Reference", "load_references", "pooling_name"]
