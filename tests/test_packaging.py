@@ -111,3 +111,21 @@ def test_help_does_not_import_the_heavy_modules():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "[]"
+
+
+def test_the_version_is_the_changelogs_newest_release():
+    """``bev2pr --version``, the package metadata (pyproject.toml reads ``bev2pr.__version__``) and the newest
+    release of CHANGELOG.md agree."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import bev2pr
+
+    root = Path(__file__).resolve().parents[1]
+    releases = re.findall(r"^## \[(\d+\.\d+\.\d+)\] - \d{4}-\d{2}-\d{2}$", (root / "CHANGELOG.md").read_text(), re.M)
+    assert releases and releases[0] == bev2pr.__version__
+    assert 'version = { attr = "bev2pr.__version__" }' in (root / "pyproject.toml").read_text()
+    out = subprocess.run([sys.executable, "-m", "bev2pr", "--version"], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["bev2pr", bev2pr.__version__]

@@ -1,4 +1,4 @@
-"""Every command of the README is run, so that none goes stale.
+"""Every command of the README and of the pages of docs/ (but DESIGN.md) is run, so that none goes stale.
 
 * ``python`` blocks run as written, in a folder whose ``data/synth`` is the default town (tiny images),
   ``data/synth-index`` its index and ``runs/bev_synthetic/…/last.ckpt`` a tiny Stage I checkpoint; the
@@ -7,7 +7,7 @@
   ``bev2pr configs`` run as written; the LightningCLI commands (``bev2pr bev|vpr …``) run with
   ``--print_config`` appended, which parses the config and every option (their training is what ``make demo``
   and tests/vpr/test_vpr.py run); the lines ``make demo`` runs must appear in its recipe (``make -n demo``).
-* The option table of "Configs and options" matches the CLI's own defaults.
+* The option table of docs/configs.md matches the CLI's own defaults.
 """
 import re
 import shlex
@@ -25,7 +25,10 @@ from helpers import TINY_MODEL, write_tiny_stage2
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
-BLOCKS = re.findall(r"```(\w+)\n(.*?)```", README, re.S)
+#: The pages whose commands a user runs: the README, then docs/ (DESIGN.md's snippets are notation, not commands).
+PAGES = {"README.md": README, **{f"docs/{p.name}": p.read_text() for p in sorted((ROOT / "docs").glob("*.md"))
+                                 if p.name != "DESIGN.md"}}
+BLOCKS = [block for text in PAGES.values() for block in re.findall(r"```(\w+)\n(.*?)```", text, re.S)]
 PYTHON = [b for lang, b in BLOCKS if lang == "python"]
 BASH = [line.split(" #")[0].strip() for lang, b in BLOCKS if lang == "bash" for line in b.splitlines()]
 BASH = [c for line in BASH for c in line.split(" && ") if c]
@@ -93,7 +96,7 @@ def test_python_block_runs(workdir, k):
     code = PYTHON[k]
     run = subprocess.run([sys.executable, "-c", PRELUDE + code], cwd=workdir, capture_output=True, text=True,
                          timeout=600, env={**__import__("os").environ, "PYTHONWARNINGS": "ignore"})
-    assert run.returncode == 0, f"README python block {k}:\n{code}\n{run.stderr[-4000:]}"
+    assert run.returncode == 0, f"python block {k} of the README or docs/:\n{code}\n{run.stderr[-4000:]}"
 
 
 def _demo_recipe() -> str:
@@ -166,7 +169,7 @@ def test_demo_runs_the_commands_the_readme_lists():
 
 def test_option_table_matches_the_cli(capsys):
     """Each row of the README's option table names a real option with the default the CLI prints."""
-    section = README.split("## Configs and options", 1)[1].split("\n## ", 1)[0]
+    section = PAGES["docs/configs.md"]
     rows = re.findall(r"^\| `--([\w.]+)` \| (.+?) \|", section, re.M)
     assert len(rows) >= 10
     with pytest.raises(SystemExit):
@@ -228,7 +231,7 @@ def test_demo_and_reproduce_run_the_configs_recipe(target, stage1_seeds, seeds):
     assert all(p.endswith(f"bev_synthetic/version_{s or 0}") for p, s in zip(stage1, stage1_seeds))
     if target == "reproduce":
         claims = report[report.index("--claim") + 1:report.index("--out")]
-        section = README.split("Synthetic-town numbers: the configs' recipe", 1)[1]
+        section = PAGES["docs/results.md"].split("Synthetic-town numbers: the configs' recipe", 1)[1]
         for claim in claims:
             subset, mean, std = re.fullmatch(r"(\w+)@1=([\d.]+):([\d.]+)", claim).groups()
             assert f"+{mean} ± {std} {subset}" in section, f"--claim {claim} is not the README's"
@@ -258,7 +261,7 @@ def test_the_demo_refuses_runs_of_another_recipe(tmp_path):
 
 
 def test_real_nuscenes_section_runs_as_written(tmp_path):
-    """The README's "Real nuScenes" lines, one after another, on a world in ``v1.0-trainval`` form at
+    """The README's "Train on nuScenes" lines, one after another, on a world in ``v1.0-trainval`` form at
     ``data/nuscenes`` (the default town's 24 scenes, 8 frames each: enough validation scenes for a recall), with
     the shipped configs (``configs copy`` writes the paths the next lines use) and ``weights: imagenet`` from a
     warm huggingface_hub cache. Only image size, epoch length, workers and the device's precision (the configs'
@@ -267,7 +270,7 @@ def test_real_nuscenes_section_runs_as_written(tmp_path):
     from bev2pr.synth import WorldConfig, generate_world
     from helpers import warm_hub_cache
 
-    section = README.split("## Real nuScenes", 1)[1].split("\n## ", 1)[0]
+    section = README.split("## Train on nuScenes", 1)[1].split("\n## ", 1)[0]
     lines = [line.split(" #")[0].strip() for lang, b in re.findall(r"```(\w+)\n(.*?)```", section, re.S)
              if lang == "bash" for line in b.splitlines() if line.strip()]
     assert [c.split()[:3] for c in lines] == [["bev2pr", "index", "--dataroot"], ["bev2pr", "configs", "copy"],
@@ -290,3 +293,26 @@ def test_real_nuscenes_section_runs_as_written(tmp_path):
     stage2 = torch.load(next((tmp_path / "runs" / "table3_convap_bev" / "version_0" / "checkpoints").glob("last.ckpt")),
                         weights_only=True)
     assert Path(tmp_path, stage2["hyper_parameters"]["stage1_checkpoint"]) == Path(tmp_path, best)  # the file meant
+
+
+def test_the_readme_is_short_and_every_link_resolves():
+    """The README is read in five minutes (≤ 200 lines); every relative link of it and of docs/, CONTRIBUTING.md and
+    configs/README.md names a file that exists, and every #anchor a heading of that file."""
+    assert len(README.splitlines()) <= 200
+
+    def anchors(text: str) -> set[str]:
+        return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+                for h in re.findall(r"^#+ (.+)$", text, re.M)}
+
+    pages = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", ROOT / "configs" / "README.md",
+             *sorted((ROOT / "docs").glob("*.md"))]
+    for page in pages:
+        text = page.read_text()
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+://", target):
+                continue
+            path, _, anchor = target.partition("#")
+            file = (page.parent / path).resolve() if path else page
+            assert file.exists(), f"{page.relative_to(ROOT)} links to {target}, which does not exist"
+            if anchor and file.suffix == ".md":
+                assert anchor in anchors(file.read_text()), f"{page.relative_to(ROOT)}: no heading #{anchor} in {path}"

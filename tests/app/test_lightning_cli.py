@@ -134,3 +134,18 @@ def test_fast_dev_run_fits_both_stages(tiny_root, vpr_data, stage1_ckpt, tmp_pat
         cli_main(["bev", "fit", *bev, *logger])
         cli_main(["vpr", "fit", *vpr, *logger])
     assert not (tmp_path / "runs").exists()  # fast_dev_run writes no run folder, checkpoint or picture
+
+
+def test_validate_in_a_run_folder_keeps_the_fits_config(tiny_root, vpr_data, stage1_ckpt, fitted, monkeypatch):
+    """``config.yaml`` records how the run was trained: a later ``vpr validate`` in the same folder saves its own
+    config beside it (``config_validate.yaml``) and leaves the fit's, seed included, as it was."""
+    import yaml
+
+    run = fitted.parent.parent
+    monkeypatch.chdir(run.parent.parent.parent)  # where the fit ran: runs/vpr_convap_bev/version_0 below it
+    before = (run / "config.yaml").read_bytes()
+    cli_main(["vpr", "validate", *_cli_args(tiny_root, vpr_data, stage1_ckpt), f"--ckpt_path={fitted}",
+              "--trainer.logger.init_args.name=vpr_convap_bev", "--trainer.logger.init_args.version=0",
+              "--seed_everything=123"])
+    assert (run / "config.yaml").read_bytes() == before
+    assert yaml.safe_load((run / "config_validate.yaml").read_text())["seed_everything"] == 123

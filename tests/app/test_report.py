@@ -369,3 +369,26 @@ def test_seeds_summary_and_references(vpr_data, index, index_dir, tmp_path, caps
     refs, notes = load_references(runs[0], [load_stage1(stage1)])
     assert [r.name.split(":")[0] for r in refs] == ["floor", "ceiling"]
     assert f"hold 3 of the {len(tokens)} test samples" in notes[0] and "bev2pr bev predict" in notes[0]
+
+
+def test_run_summary_reads_the_checkpoint_and_the_run_folders_times(tmp_path):
+    """Epochs, steps and the monitored score from the checkpoint; minutes from config.yaml (written as fit starts)
+    to the checkpoint, and the seconds a step they make."""
+    import os
+
+    import torch
+
+    from bev2pr.runs.layout import run_summary
+
+    run = _make_run(tmp_path / "runs" / "bev" / "version_0", {"model": {}})
+    (run / "checkpoints").mkdir()
+    torch.save({"epoch": 7, "global_step": 1040, "callbacks": {"ModelCheckpoint{'monitor': 'val/miou'}": {
+        "monitor": "val/miou", "current_score": torch.tensor(0.25)}}}, run / "checkpoints" / "last.ckpt")
+    os.utime(run / "config.yaml", (1000.0, 1000.0))
+    os.utime(run / "checkpoints" / "last.ckpt", (1000.0 + 780.0, 1000.0 + 780.0))
+    info = run_summary(run)
+    assert (info["epochs"], info["steps"], info["monitor"]) == (8, 1040, "val/miou")
+    assert info["score"] == pytest.approx(0.25) and info["minutes"] == pytest.approx(13.0)
+    assert info["seconds_per_step"] == pytest.approx(0.75)
+    with pytest.raises(RunFolderError, match="holds no checkpoint"):
+        run_summary(_make_run(tmp_path / "runs" / "bev" / "version_1", {"model": {}}))

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from bev2pr.app.arguments import one_line_errors
-from bev2pr.runs.layout import predictions_dir
+from bev2pr.runs.layout import CONFIG_FILE, predictions_dir, stage_config_file
 from bev2pr.runs.predictions import write_bev_map, write_descriptors, write_tokens
 from bev2pr.utils.config import init_args, plain
 from bev2pr.utils.io import write_bytes_atomic
@@ -255,6 +255,18 @@ def config_files(argv: Sequence[str]) -> list[str]:
     return out
 
 
+class RunConfigCallback(SaveConfigCallback):
+    """Saves the CLI's config in the run folder as :func:`~bev2pr.runs.layout.stage_config_file` names it: a
+    ``validate`` / ``test`` / ``predict`` in a folder that ``fit`` wrote goes to ``config_<stage>.yaml`` and leaves
+    the fit's ``config.yaml`` (its seed, its checkpoint settings, its start time) as it is."""
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        log_dir = trainer.log_dir
+        name = str(getattr(stage, "value", stage))  # Lightning passes a TrainerFn ("fit", "validate", …)
+        self.config_filename = stage_config_file(name, bool(log_dir) and (Path(log_dir) / CONFIG_FILE).is_file())
+        super().setup(trainer, pl_module, stage)
+
+
 def run(stage: str, argv: Sequence[str]) -> None:
     """``bev2pr bev …`` (Stage I) or ``bev2pr vpr …`` (Stage II) through the LightningCLI.
 
@@ -286,5 +298,6 @@ def run(stage: str, argv: Sequence[str]) -> None:
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")  # we pass ours on purpose
         # auto_configure_optimizers=False: the modules build their own optimiser (the lr / new_lr groups) and
         # take --model.lr_schedule, so LightningCLI's --optimizer / --lr_scheduler would only be dead options.
-        cli(model, data, args=argv, trainer_defaults={"logger": logger}, save_config_kwargs={"overwrite": True},
+        cli(model, data, args=argv, trainer_defaults={"logger": logger}, save_config_callback=RunConfigCallback,
+            save_config_kwargs={"overwrite": True},
             parser_kwargs={"prog": f"bev2pr {stage}"}, auto_configure_optimizers=False, **mode)

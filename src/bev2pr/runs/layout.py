@@ -3,6 +3,7 @@
 A run is ``<save_dir>/<name>/version_<n>/``, the folder of its TensorBoard logger (default ``runs/<config file
 name>/``): ``config.yaml`` (the LightningCLI's whole config), ``hparams.yaml``, the event log, ``checkpoints/``
 (the best by the monitored metric and ``last.ckpt``), ``pictures/`` and, after ``predict``, ``predictions/``
+and ``config_predict.yaml`` (likewise ``config_validate.yaml``, ``config_test.yaml``: :func:`stage_config_file`)
 (:mod:`bev2pr.runs.predictions`). A command given ``runs/<name>/`` takes its newest ``version_<n>/``, preferring
 one that holds what the command reads. Paths inside ``config.yaml`` are resolved from the current folder, else
 from the folder the run was launched from (:func:`resolve_path`).
@@ -17,8 +18,15 @@ import yaml
 from bev2pr.errors import Bev2prError
 from bev2pr.runs.predictions import DESCRIPTORS_FILE, TOKENS_FILE
 
-#: The LightningCLI's config of the run.
+#: The LightningCLI's config of the run: how ``fit`` trained it (validate, test and predict leave it as it is).
 CONFIG_FILE = "config.yaml"
+
+
+def stage_config_file(stage: str, run_has_config: bool) -> str:
+    """Where ``bev2pr bev|vpr <stage>`` saves its config in a run folder: ``config.yaml`` for ``fit`` and for a
+    folder without one (a predict of its own); beside a fit's ``config.yaml``, ``config_<stage>.yaml``, so that
+    the run's record of how it was trained is never replaced by a later validate, test or predict."""
+    return CONFIG_FILE if stage == "fit" or not run_has_config else f"config_{stage}.yaml"
 #: Checkpoints of the run (``last.ckpt`` and the best).
 CHECKPOINTS_DIR = "checkpoints"
 #: What ``predict`` writes by default.
@@ -219,4 +227,4 @@ def predict_command(run: str | Path, stage: str = "vpr") -> str:
 __all__ = ["CHECKPOINTS_DIR", "CONFIG_FILE", "PICTURES_DIR", "PREDICTIONS_DIR", "RunFolderError", "best_checkpoint",
            "checkpoint_of",
            "config_section", "find_run", "find_stage1_run", "launch_dir", "predict_command", "predictions_dir",
-           "read_config", "resolve_path", "run_summary", "version_dirs"]
+           "read_config", "resolve_path", "run_summary", "stage_config_file", "version_dirs"]

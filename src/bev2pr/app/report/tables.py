@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from bev2pr.aggregators.registry import aggregator_title
-from bev2pr.app.report.references import Reference
+from bev2pr.app.report.references import CEILING, Reference
 from bev2pr.app.report.runs import SUBSETS, ReportError, RunResult, default_name, stage1_label
 
 #: Column groups of the paper's Table 3, in its order, with their short names.
@@ -118,6 +118,14 @@ def _mean_std(values: Sequence[float], delta: bool = False) -> str:
     return text + (f" ± {float(np.nanstd(v)):.1f}" if len(v) > 1 else "")
 
 
+def _pairs_by_aggregator(runs: Sequence[RunResult]) -> dict[str, list[tuple[RunResult, RunResult]]]:
+    """:func:`delta_pairs` as ``{aggregator: [(without, with), …]}``, in run order."""
+    out: dict[str, list[tuple[RunResult, RunResult]]] = {}
+    for _, without, with_ in delta_pairs(runs):
+        out.setdefault(without.aggregator, []).append((without, with_))
+    return out
+
+
 def group_runs(runs: Sequence[RunResult]) -> list[tuple[str, list[RunResult]]]:
     """The runs by aggregator and structural stream, in the order they come: ``(row name, runs)``."""
     groups: dict[tuple[str, bool], list[RunResult]] = {}
@@ -136,15 +144,13 @@ def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = (
     def line(name: str, n: str, cells: list[str]) -> None:
         lines.append(f"| {name.replace('|', chr(92) + '|')} | {n} | " + " | ".join(cells) + " |")
 
-    below = [ref for ref in references if ref.name.startswith("ceiling")]
+    below = [ref for ref in references if ref.name == CEILING]
     for ref in references:
         if ref not in below:
             line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k, _ in SUMMARY_COLUMNS])
     for name, group in group_runs(runs):
         line(name, str(len(group)), [_mean_std([r.recall_at(s, k) for r in group]) for s, k, _ in SUMMARY_COLUMNS])
-    pairs = delta_pairs(runs)
-    for agg in dict.fromkeys(without.aggregator for _, without, _ in pairs):
-        mine = [(a, b) for _, a, b in pairs if a.aggregator == agg]
+    for agg, mine in _pairs_by_aggregator(runs).items():
         line(f"Δ {aggregator_title(agg)} (w/ − w/o BEV)", str(len(mine)),
              [_mean_std([b.recall_at(s, k) - a.recall_at(s, k) for a, b in mine], delta=True)
               for s, k, _ in SUMMARY_COLUMNS])
@@ -155,10 +161,8 @@ def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = (
 
 def delta_lines(runs: Sequence[RunResult]) -> list[str]:
     """One line per aggregator: each pair's Δ of whole and hard R@1, in run order."""
-    pairs = delta_pairs(runs)
     out = []
-    for agg in dict.fromkeys(without.aggregator for _, without, _ in pairs):
-        mine = [(a, b) for _, a, b in pairs if a.aggregator == agg]
+    for agg, mine in _pairs_by_aggregator(runs).items():
         several = len({b.stage1 for _, b in mine}) > 1
         labels = [(f"Stage I {stage1_label(b.stage1)} " if several else "")
                   + (f"seed {b.seed}" if b.seed is not None else f"{b.path.parent.name}/{b.path.name}")
