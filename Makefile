@@ -29,8 +29,10 @@ install: $(DEV_STAMP)
 lint: install
 	$(VENV)/bin/ruff check src tests benchmarks
 
+# Two pytest-xdist workers (one thread each), a test file to a worker: its module fixtures are built once.
+TEST_WORKERS ?= 2
 test: lint
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # The lower bounds of the requirements (constraints-floors.txt) on the tests that exercise those libraries:
 # Lightning and jsonargparse (the CLIs), timm (the trunk), torchmetrics (recall), faiss (the place database, recall
@@ -144,7 +146,7 @@ $(DEMO)/report/results.md: $(foreach c,$(STAGE2_CONFIGS),$(foreach s,$(DEMO_SEED
 demo: $(DEMO)/report/results.md
 	@echo "Synthetic town, test split. Both rows of a seed share one frozen Stage I bottom: w/o BEV is the paper's"
 	@echo "Table 4 row 2 (no structural stream), w/ BEV is row 4 (BEV2PR); their delta is the structural stream's own."
-	@sed -n '/^Mean/,/^Every run/p' $(DEMO)/report/results.md | sed '$$d'
+	@sed -n '/^Each run and/,/^Every run/p' $(DEMO)/report/results.md | sed '$$d'
 	@echo "Minutes of each step on this machine (install not included):"
 	@$(call minutes,$(DEMO))
 	@echo "everything is in $(DEMO)/: report/results.md (every run, pictures), tensorboard --logdir $(DEMO)"
@@ -172,7 +174,7 @@ $(REPRODUCE)/report/results.md: $(foreach c,$(STAGE2_CONFIGS),$(foreach s1,$(REP
 
 # The town and the index are shared with make demo (their minutes go to runs/demo/minutes.tsv).
 reproduce: $(REPRODUCE)/report/results.md
-	@sed -n '/^Mean/,/^Every run/p' $(REPRODUCE)/report/results.md | sed '$$d'
+	@sed -n '/^Each run and/,/^Every run/p' $(REPRODUCE)/report/results.md | sed '$$d'
 	@echo "Minutes of each step on this machine:"
 	@$(call minutes,$(REPRODUCE))
 	@echo "everything is in $(REPRODUCE)/ (report/results.md: every run, pictures)"

@@ -14,6 +14,12 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# `make test` runs two pytest-xdist workers on 2 cores: one thread each (and for the commands they start), not two
+# threads each fighting over the same two cores.
+WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if WORKERS > 1:
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
 
 import textwrap  # noqa: E402
 import warnings  # noqa: E402
@@ -25,7 +31,7 @@ import torch  # noqa: E402
 from bev2pr.synth import WorldConfig, generate_world  # noqa: E402
 from helpers import SIZE, TINY, TINY_MODEL  # noqa: E402
 
-torch.set_num_threads(min(2, torch.get_num_threads()))
+torch.set_num_threads(1 if WORKERS > 1 else min(2, torch.get_num_threads()))
 
 
 @pytest.fixture(scope="session")

@@ -2,7 +2,7 @@
 
 * ``python`` blocks run as written, in a folder whose ``data/synth`` is the default town (tiny images),
   ``data/synth-index`` its index and ``runs/bev_synthetic/…/last.ckpt`` a tiny Stage I checkpoint; the
-  Trainer is cut to one training batch per fit (validation and test run whole).
+  Trainer is cut to one training batch per fit (validation and test run whole: recall needs their queries).
 * ``bash`` lines: ``bev2pr synth`` runs on a tiny world (a few scenes and frames appended), ``bev2pr index`` and
   ``bev2pr configs`` run as written; the LightningCLI commands (``bev2pr bev|vpr …``) run with
   ``--print_config`` appended, which parses the config and every option (their training is what ``make demo``

@@ -321,13 +321,19 @@ def test_seeds_summary_and_references(vpr_data, index, index_dir, tmp_path, caps
     brute = {p: brute_force(p, index) for p in order}
     table = summary_table(runs)
     for kind, rows in (("Conv-AP w/o BEV", order[:3]), ("Conv-AP w/ BEV", order[3:])):
-        line = next(t for t in table.splitlines() if t.startswith(f"| {kind} |"))
+        line = next(t for t in table.splitlines() if t.startswith(f"| {kind}, mean ± std |"))
         v = np.array([brute[p]["hard", 1] for p in rows])
         assert line.split("|")[2].strip() == "3"
         assert line.split("|")[8].strip() == f"{v.mean():.1f} ± {v.std():.1f}"  # H R@1
+        for seed, p in enumerate(rows):  # each seed's row before the mean
+            one = next(t for t in table.splitlines() if t.startswith(f"| {kind}, seed {seed} |"))
+            assert one.split("|")[8].strip() == f"{brute[p]['hard', 1]:.1f}"
     d = np.array([brute[order[3 + i]]["whole", 1] - brute[order[i]]["whole", 1] for i in range(3)])
-    delta = next(t for t in table.splitlines() if t.startswith("| Δ Conv-AP"))
+    delta = next(t for t in table.splitlines() if t.startswith("| Δ Conv-AP (w/ − w/o BEV), mean ± std |"))
     assert delta.split("|")[3].strip() == f"{d.mean():+.1f} ± {d.std():.1f}"  # Whole R@1
+    for seed in range(3):
+        one = next(t for t in table.splitlines() if t.startswith(f"| Δ Conv-AP, seed {seed} |"))
+        assert one.split("|")[3].strip() == f"{d[seed]:+.1f}"
 
     # A Stage I run whose predictions are the ground-truth rasters of every test sample: its pooling is the ceiling.
     gt_of = BEVGroundTruth(vpr_data.dataroot, None, RasterConfig().grid(index.config.ahead_m))
@@ -361,7 +367,7 @@ def test_seeds_summary_and_references(vpr_data, index, index_dir, tmp_path, caps
     assert "| floor: 32×18 grey thumbnail (no training) | – |" in md and "| ceiling: ground-truth BEV" in md
     verdicts = [line for line in md.splitlines() if line.startswith("- verdict")]
     assert len(verdicts) == 2 and ": within the claim's std" in verdicts[0] and "NOT within" in verdicts[1]
-    assert "verdict" in printed and "| Δ Conv-AP (w/ − w/o BEV) | 3 |" in printed
+    assert "verdict" in printed and "| Δ Conv-AP (w/ − w/o BEV), mean ± std | 3 |" in printed
     assert "bev2pr report: --claim 'hard@1=lots'" in _fail(["report", str(order[0]), "--claim", "hard@1=lots",
                                                             "--out", str(tmp_path / "r3")], capsys)
     # Predictions of part of the test split: the pooling is left out, with the command that predicts them all.
@@ -372,7 +378,7 @@ def test_seeds_summary_and_references(vpr_data, index, index_dir, tmp_path, caps
 
 
 def test_run_summary_reads_the_checkpoint_and_the_run_folders_times(tmp_path):
-    """Epochs, steps and the monitored score from the checkpoint; minutes from config.yaml (written as fit starts)
+    """Epochs, steps and the best monitored score from the checkpoint; minutes from config.yaml (written as fit starts)
     to the checkpoint, and the seconds a step they make."""
     import os
 
@@ -382,8 +388,9 @@ def test_run_summary_reads_the_checkpoint_and_the_run_folders_times(tmp_path):
 
     run = _make_run(tmp_path / "runs" / "bev" / "version_0", {"model": {}})
     (run / "checkpoints").mkdir()
-    torch.save({"epoch": 7, "global_step": 1040, "callbacks": {"ModelCheckpoint{'monitor': 'val/miou'}": {
-        "monitor": "val/miou", "current_score": torch.tensor(0.25)}}}, run / "checkpoints" / "last.ckpt")
+    state = {"monitor": "val/miou", "best_model_score": torch.tensor(0.25), "current_score": torch.tensor(0.2)}
+    torch.save({"epoch": 7, "global_step": 1040, "callbacks": {"ModelCheckpoint{'monitor': 'val/miou'}": state}},
+               run / "checkpoints" / "last.ckpt")
     os.utime(run / "config.yaml", (1000.0, 1000.0))
     os.utime(run / "checkpoints" / "last.ckpt", (1000.0 + 780.0, 1000.0 + 780.0))
     info = run_summary(run)

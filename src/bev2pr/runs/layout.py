@@ -183,9 +183,10 @@ def best_checkpoint(path: str | Path) -> Path:
 
 def run_summary(run: str | Path) -> dict[str, float | int | str | None]:
     """What a finished training run says of itself, from :func:`checkpoint_of` ``run``: ``epochs`` and ``steps``
-    trained, ``monitor`` and ``score`` (the metric its ``ModelCheckpoint`` watches and that checkpoint's value of
-    it, ``None`` without one), ``minutes`` (wall time from ``config.yaml``, which ``fit`` writes as it starts, to
-    the checkpoint: validation included; a resumed run counts from its last start) and ``seconds_per_step``.
+    trained, ``monitor`` and ``score`` (the metric its ``ModelCheckpoint`` watches and the best value it saw,
+    ``None`` without one), ``minutes`` (wall time from ``config.yaml``, which ``fit`` writes as it starts, to
+    the checkpoint: validation included; a resumed run counts from its last start; NaN when ``config.yaml`` is
+    not older than the checkpoint) and ``seconds_per_step``.
 
     Raises:
         RunFolderError: no checkpoint, or one that is not a Lightning checkpoint.
@@ -202,10 +203,12 @@ def run_summary(run: str | Path) -> dict[str, float | int | str | None]:
         raise RunFolderError(f"{ckpt} is not a Lightning checkpoint of `bev2pr bev|vpr fit` ({err})") from None
     monitor = score = None
     for cb in (state.get("callbacks") or {}).values():
-        if isinstance(cb, dict) and cb.get("monitor") and cb.get("current_score") is not None:
-            monitor, score = str(cb["monitor"]), float(cb["current_score"])
+        if isinstance(cb, dict) and cb.get("monitor") and cb.get("best_model_score") is not None:
+            monitor, score = str(cb["monitor"]), float(cb["best_model_score"])
     config = Path(run) / CONFIG_FILE
     minutes = (ckpt.stat().st_mtime - config.stat().st_mtime) / 60 if config.is_file() else float("nan")
+    if not minutes > 0:  # a config.yaml rewritten after the fit (bev2pr before 0.1.0 let predict do so)
+        minutes = float("nan")
     return {"epochs": epochs, "steps": steps, "monitor": monitor, "score": score, "minutes": minutes,
             "seconds_per_step": minutes * 60 / steps if steps else float("nan")}
 

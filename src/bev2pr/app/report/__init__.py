@@ -55,7 +55,6 @@ from bev2pr.app.report.runs import (
 from bev2pr.app.report.tables import (
     Claim,
     claim_lines,
-    delta_lines,
     delta_pairs,
     results_csv,
     results_rows,
@@ -66,7 +65,7 @@ from bev2pr.app.report.writing import default_out, report_markdown, write_report
 from bev2pr.runs.layout import find_run, find_stage1_run, predict_command, read_config
 
 __all__ = ["RECALL_N", "SUBSETS", "BEVExample", "Claim", "Reference", "ReportError", "RunResult", "Stage1Run",
-           "claim_lines", "default_name", "default_out", "delta_lines", "delta_pairs", "example_queries", "find_run",
+           "claim_lines", "default_name", "default_out", "delta_pairs", "example_queries", "find_run",
            "find_stage1_run", "load_bev_examples", "load_references", "load_run", "load_runs", "load_stage1",
            "plot_bev", "plot_recall_curves", "plot_retrievals", "predict_command", "read_config", "recall_curves",
            "report_markdown", "results_csv", "results_rows", "results_table", "retrievals", "save_figure",

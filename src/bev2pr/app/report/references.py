@@ -37,6 +37,7 @@ class Reference:
     recall: dict[str, float]
 
     def recall_at(self, subset: str, k: int) -> float:
+        """Recall@k in percent of ``subset`` (``whole``, ``easy``, ``semi_hard``, ``hard``); NaN without queries."""
         return self.recall[f"recall@{k}" if subset == "whole" else f"{subset}/recall@{k}"]
 
 

@@ -274,6 +274,7 @@ class Stage1Run:
 
     @property
     def predictions(self) -> Path:
+        """The run's ``predictions/`` folder (``bev2pr bev predict``: ``tokens.csv`` and a PNG map per sample)."""
         return self.path / PREDICTIONS_DIR
 
     def fix(self) -> str:
@@ -290,6 +291,7 @@ class Stage1Run:
         return gt[[CLASSES.index(c) for c in self.classes]]
 
     def has(self, token: str) -> bool:
+        """Whether sample ``token`` is in the run's index (so :meth:`ground_truth` can draw it)."""
         return token in self.row_of
 
 

@@ -134,43 +134,44 @@ def group_runs(runs: Sequence[RunResult]) -> list[tuple[str, list[RunResult]]]:
     return [(default_name(agg, st), rs) for (agg, st), rs in groups.items()]
 
 
+def _pair_label(without: RunResult, with_: RunResult, several_stage1: bool) -> str:
+    return ((f"Stage I {stage1_label(with_.stage1)}, " if several_stage1 else "")
+            + (f"seed {with_.seed}" if with_.seed is not None else f"{with_.path.parent.name}/{with_.path.name}"))
+
+
 def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = ()) -> str:
-    """Markdown: each group of runs (:func:`group_runs`) as mean ± std over its runs (population std), the Δ of
-    each aggregator's pairs (:func:`delta_pairs`) alike, and the training-free references: the floor and the
-    poolings above the runs, the ceiling below."""
+    """Markdown: the floor and the poolings (training-free references) first; then each group of runs
+    (:func:`group_runs`), one row per run and, for several, their mean ± std (population std); then the Δ of each
+    aggregator's pairs (:func:`delta_pairs`) alike, one row per pair and their mean ± std; the ceiling last."""
     cols = [h for *_, h in SUMMARY_COLUMNS]
     lines = ["| Descriptor | runs | " + " | ".join(cols) + " |", "|---|---:|" + "---:|" * len(cols)]
 
-    def line(name: str, n: str, cells: list[str]) -> None:
+    def line(name: str, n: int | str, cells: list[str]) -> None:
         lines.append(f"| {name.replace('|', chr(92) + '|')} | {n} | " + " | ".join(cells) + " |")
 
+    def rows(name: str, values: list[dict[tuple[str, int], float]], labels: list[str], delta: bool) -> None:
+        if len(values) > 1:
+            for label, v in zip(labels, values):
+                line(label, 1, [_cell(v[s, k], delta) for s, k, _ in SUMMARY_COLUMNS])
+        line(f"{name}, mean ± std" if len(values) > 1 else labels[0], len(values),
+             [_mean_std([v[s, k] for v in values], delta) for s, k, _ in SUMMARY_COLUMNS])
+
+    keys = [(s, k) for s, k, _ in SUMMARY_COLUMNS]
     below = [ref for ref in references if ref.name == CEILING]
     for ref in references:
         if ref not in below:
-            line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k, _ in SUMMARY_COLUMNS])
+            line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k in keys])
     for name, group in group_runs(runs):
-        line(name, str(len(group)), [_mean_std([r.recall_at(s, k) for r in group]) for s, k, _ in SUMMARY_COLUMNS])
-    for agg, mine in _pairs_by_aggregator(runs).items():
-        line(f"Δ {aggregator_title(agg)} (w/ − w/o BEV)", str(len(mine)),
-             [_mean_std([b.recall_at(s, k) - a.recall_at(s, k) for a, b in mine], delta=True)
-              for s, k, _ in SUMMARY_COLUMNS])
-    for ref in below:
-        line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k, _ in SUMMARY_COLUMNS])
-    return "\n".join(lines)
-
-
-def delta_lines(runs: Sequence[RunResult]) -> list[str]:
-    """One line per aggregator: each pair's Δ of whole and hard R@1, in run order."""
-    out = []
+        rows(name, [{(s, k): r.recall_at(s, k) for s, k in keys} for r in group], [r.name for r in group], False)
     for agg, mine in _pairs_by_aggregator(runs).items():
         several = len({b.stage1 for _, b in mine}) > 1
-        labels = [(f"Stage I {stage1_label(b.stage1)} " if several else "")
-                  + (f"seed {b.seed}" if b.seed is not None else f"{b.path.parent.name}/{b.path.name}")
-                  for _, b in mine]
-        per = {s: " ".join(f"{b.recall_at(s, 1) - a.recall_at(s, 1):+.1f}" for a, b in mine) for s in ("whole", "hard")}
-        out.append(f"Δ {aggregator_title(agg)} (w/ − w/o BEV) per run ({', '.join(labels)}): whole R@1 {per['whole']}; "
-                   f"hard R@1 {per['hard']}")
-    return out
+        title = f"Δ {aggregator_title(agg)} (w/ − w/o BEV)"
+        rows(title, [{(s, k): b.recall_at(s, k) - a.recall_at(s, k) for s, k in keys} for a, b in mine],
+             [f"Δ {aggregator_title(agg)}, {_pair_label(a, b, several)}" if len(mine) > 1 else title
+              for a, b in mine], True)
+    for ref in below:
+        line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k in keys])
+    return "\n".join(lines)
 
 
 @dataclass(frozen=True)
@@ -209,5 +210,5 @@ def claim_lines(runs: Sequence[RunResult], claims: Sequence[Claim]) -> list[str]
     return out
 
 
-__all__ = ["SUMMARY_COLUMNS", "TABLE_K", "TABLE_SUBSETS", "Claim", "claim_lines", "delta_lines", "delta_pairs",
-           "group_runs", "results_csv", "results_rows", "results_table", "summary_table"]
+__all__ = ["SUMMARY_COLUMNS", "TABLE_K", "TABLE_SUBSETS", "Claim", "claim_lines", "delta_pairs", "group_runs",
+           "results_csv", "results_rows", "results_table", "summary_table"]

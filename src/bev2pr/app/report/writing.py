@@ -1,6 +1,7 @@
 """The report folder of ``bev2pr report``: ``results.md`` and what it shows, written as one atomic output."""
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -11,7 +12,6 @@ from bev2pr.app.report.tables import (
     TABLE_SUBSETS,
     Claim,
     claim_lines,
-    delta_lines,
     group_runs,
     results_csv,
     results_table,
@@ -37,10 +37,11 @@ def stage1_lines(stage1: Sequence[Stage1Run]) -> list[str]:
         except RunFolderError as err:
             out.append(f"Stage I {s.path}: {err}")
             continue
-        score = f"{info['monitor']} {info['score']:.3f} (its last epoch), " if info["score"] is not None else ""
+        score = f"best {info['monitor']} {info['score']:.3f}, " if info["score"] is not None else ""
+        timing = (f" in {info['minutes']:.1f} minutes, {info['seconds_per_step']:.2f} s a step (validation included; "
+                  f"scale the demo's minutes by it on another machine)" if math.isfinite(info["minutes"]) else "")
         out.append(f"Stage I {s.path.parent.name}/{s.path.name}: {score}{info['epochs']} epochs, {info['steps']} "
-                   f"training steps in {info['minutes']:.1f} minutes, {info['seconds_per_step']:.2f} s a step "
-                   f"(validation included; scale the demo's minutes by it on another machine)")
+                   f"training steps{timing}")
     return out
 
 
@@ -52,10 +53,10 @@ def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None,
     query counts, the runs and the pictures."""
     lines = ["# BEV²PR results", ""]
     if references or any(len(g) > 1 for _, g in group_runs(runs)):
-        lines += ["Mean ± std over the runs of each row (population std), the Δ of each pair (w/ BEV − w/o BEV, the "
-                  "same Stage I and seed), and training-free references on the same test split:", "",
+        lines += ["Each run and the mean ± std of its kind (population std), each pair's Δ (w/ BEV − w/o BEV, the same "
+                  "Stage I and seed) and their mean, and training-free references on the same test split:", "",
                   summary_table(runs, references), ""]
-        lines += [f"- {x}" for x in [*delta_lines(runs), *claim_lines(runs, claims), *stage1_lines(stage1), *notes]]
+        lines += [f"- {x}" for x in [*claim_lines(runs, claims), *stage1_lines(stage1), *notes]]
         lines += ["", "Every run:", ""]
     lines += ["Recall@k (%) on the test split — the numbers `bev2pr vpr test` logs — in the layout of the paper's "
               "Table 3: Whole, Easy (E), Hard (H), Semi-Hard (SH). Δ: with BEV minus without BEV.", "",
