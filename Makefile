@@ -29,10 +29,11 @@ install: $(DEV_STAMP)
 lint: install
 	$(VENV)/bin/ruff check src tests benchmarks
 
-# Two pytest-xdist workers (one thread each), a test file to a worker: its module fixtures are built once.
+# Two pytest-xdist workers (one thread each), a test file to a worker: its module fixtures are built once. The
+# 15 slowest tests are listed at the end.
 TEST_WORKERS ?= 2
 test: lint
-	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 # The lower bounds of the requirements (constraints-floors.txt) on the tests that exercise those libraries:
 # Lightning and jsonargparse (the CLIs), timm (the trunk), torchmetrics (recall), faiss (the place database, recall

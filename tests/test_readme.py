@@ -296,8 +296,8 @@ def test_real_nuscenes_section_runs_as_written(tmp_path):
 
 
 def test_the_readme_is_short_and_every_link_resolves():
-    """The README is read in five minutes (≤ 200 lines); every relative link of it and of docs/, CONTRIBUTING.md and
-    configs/README.md names a file that exists, and every #anchor a heading of that file."""
+    """The README is read in five minutes (≤ 200 lines); every relative link of it and of docs/, examples/,
+    CONTRIBUTING.md and configs/README.md names a file that exists, and every #anchor a heading of that file."""
     assert len(README.splitlines()) <= 200
 
     def anchors(text: str) -> set[str]:
@@ -305,7 +305,7 @@ def test_the_readme_is_short_and_every_link_resolves():
                 for h in re.findall(r"^#+ (.+)$", text, re.M)}
 
     pages = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", ROOT / "configs" / "README.md",
-             *sorted((ROOT / "docs").glob("*.md"))]
+             *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "examples").rglob("*.md"))]
     for page in pages:
         text = page.read_text()
         for target in re.findall(r"\]\(([^)\s]+)\)", text):
