@@ -72,9 +72,10 @@ RECIPE_FILES := $(SYNTH)/bev_pretrain.yaml $(addprefix $(SYNTH)/,$(addsuffix .ya
 MADE := runs/.make
 # $(call timed,FOLDER,STEP,COMMAND): COMMAND, then "STEP<tab>start<tab>end" (epoch seconds) in FOLDER/minutes.tsv.
 timed = t0=$$(date +%s) && $(3) && printf '%s\t%s\t%s\n' "$(2)" "$$t0" "$$(date +%s)" >> $(1)/minutes.tsv
-# $(call minutes,FOLDER): the minutes of each step and their sum.
-minutes = awk -F'\t' '{ m = ($$3 - $$2) / 60; t += m; printf "  %-60s %5.1f min\n", $$1, m } \
-	END { printf "  %-60s %5.1f min\n", "all steps above", t }' $(1)/minutes.tsv
+# $(call minutes,FOLDER): the minutes of each step (of its last run, when a step ran again) and their sum.
+minutes = awk -F'\t' '{ if (!($$1 in m)) order[++n] = $$1; m[$$1] = ($$3 - $$2) / 60 } \
+	END { for (i = 1; i <= n; i++) { t += m[order[i]]; printf "  %-60s %5.1f min\n", order[i], m[order[i]] } \
+	      printf "  %-60s %5.1f min\n", "all steps above", t }' $(1)/minutes.tsv
 
 $(MADE)/town: | $(STAMP)
 	@echo "== the synthetic town (bev2pr synth): the default world, 800×450"
