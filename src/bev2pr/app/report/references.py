@@ -64,15 +64,15 @@ def load_references(run: RunResult, stage1: Sequence[Stage1Run] = ()) -> tuple[l
     out, notes = [_score(FLOOR, run, np.stack(thumbs))], []
     tokens = [str(t) for t in run.index.tokens[run.rows]]
     for s in stage1:
-        have = set(read_tokens(s.predictions, s.fix()))
+        fix = s.fix()  # one look for the checkpoint, not one a sample
+        have = set(read_tokens(s.predictions, fix))
         missing = [t for t in tokens if t not in have]
         if missing:
             notes.append(f"{pooling_name(s)}: left out, its predictions/ hold {len(tokens) - len(missing)} of the "
-                         f"{len(tokens)} test samples; {s.fix()} (without --trainer.limit_predict_batches)")
+                         f"{len(tokens)} test samples; {fix} (without --trainer.limit_predict_batches)")
             continue
-        out.append(_score(pooling_name(s), run, np.stack([pooled_map_descriptor(read_bev_map(s.predictions, t,
-                                                                                             s.fix()))
-                                                          for t in tokens])))
+        maps = [read_bev_map(s.predictions, t, fix) for t in tokens]
+        out.append(_score(pooling_name(s), run, np.stack([pooled_map_descriptor(m) for m in maps])))
     if stage1:
         gt = stage1[0]
         absent = [t for t in tokens if not gt.has(t)]

@@ -224,8 +224,15 @@ def load_runs(paths: Sequence[str | Path], names: Sequence[str] | None = None) -
                 continue
             several = len({r.stage1 for r in same}) > 1
             for r in same:
-                r.name = f"{r.name}, " + (f"Stage I {stage1_label(r.stage1)}, " if several else "") + f"seed {r.seed}"
+                r.name = f"{r.name}, {run_label(r, several)}"
     return runs
+
+
+def run_label(run: RunResult, several_stage1: bool = False) -> str:
+    """What tells a run from others of its kind: ``seed 21``, with several Stage I models ``Stage I
+    bev_synthetic/version_11, seed 21``; without a seed, its folder (``vpr_convap/version_2``)."""
+    stage1 = f"Stage I {stage1_label(run.stage1)}, " if several_stage1 else ""
+    return stage1 + (f"seed {run.seed}" if run.seed is not None else f"{run.path.parent.name}/{run.path.name}")
 
 
 def stage1_label(checkpoint: str | None) -> str:
@@ -358,5 +365,5 @@ def load_bev_examples(stage1: str | Path | Stage1Run, n: int = 4) -> list[BEVExa
 
 
 __all__ = ["RECALL_N", "SUBSETS", "BEVExample", "ReportError", "RunResult", "Stage1Run", "default_name",
-           "load_bev_examples", "load_run", "load_runs", "load_stage1", "recall_curves", "split_recall",
-           "stage1_label"]
+           "load_bev_examples", "load_run", "load_runs", "load_stage1", "recall_curves", "run_label",
+           "split_recall", "stage1_label"]

@@ -13,7 +13,7 @@ import numpy as np
 
 from bev2pr.aggregators.registry import aggregator_title
 from bev2pr.app.report.references import CEILING, Reference
-from bev2pr.app.report.runs import SUBSETS, ReportError, RunResult, default_name, stage1_label
+from bev2pr.app.report.runs import SUBSETS, ReportError, RunResult, default_name, run_label
 
 #: Column groups of the paper's Table 3, in its order, with their short names.
 TABLE_SUBSETS: tuple[tuple[str, str], ...] = (("whole", "Whole"), ("easy", "E"), ("hard", "H"), ("semi_hard", "SH"))
@@ -37,8 +37,7 @@ def delta_pairs(runs: Sequence[RunResult]) -> list[tuple[str, RunResult, RunResu
         for r in with_:
             match = [w for w in without if (w.stage1, w.seed) == (r.stage1, r.seed)]
             if len(match) == 1 and r.seed is not None:
-                where = (f"Stage I {stage1_label(r.stage1)}, " if several else "") + f"seed {r.seed}"
-                out.append((f"Δ {title}, {where} (w/ − w/o BEV)", match[0], r))
+                out.append((f"Δ {title}, {run_label(r, several)} (w/ − w/o BEV)", match[0], r))
     return out
 
 
@@ -134,11 +133,6 @@ def group_runs(runs: Sequence[RunResult]) -> list[tuple[str, list[RunResult]]]:
     return [(default_name(agg, st), rs) for (agg, st), rs in groups.items()]
 
 
-def _pair_label(without: RunResult, with_: RunResult, several_stage1: bool) -> str:
-    return ((f"Stage I {stage1_label(with_.stage1)}, " if several_stage1 else "")
-            + (f"seed {with_.seed}" if with_.seed is not None else f"{with_.path.parent.name}/{with_.path.name}"))
-
-
 def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = ()) -> str:
     """Markdown: the floor and the poolings (training-free references) first; then each group of runs
     (:func:`group_runs`), one row per run and, for several, their mean ± std (population std); then the Δ of each
@@ -167,7 +161,7 @@ def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = (
         several = len({b.stage1 for _, b in mine}) > 1
         title = f"Δ {aggregator_title(agg)} (w/ − w/o BEV)"
         rows(title, [{(s, k): b.recall_at(s, k) - a.recall_at(s, k) for s, k in keys} for a, b in mine],
-             [f"Δ {aggregator_title(agg)}, {_pair_label(a, b, several)}" if len(mine) > 1 else title
+             [f"Δ {aggregator_title(agg)}, {run_label(b, several)}" if len(mine) > 1 else title
               for a, b in mine], True)
     for ref in below:
         line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k in keys])
