@@ -93,11 +93,14 @@ def test_every_index_type_against_brute_force(tmp_path, kind):
     loaded = PlaceDatabase.load(tmp_path / "db")  # index memory-mapped
     assert np.array_equal(loaded.search(q, 10).ids, res.ids)
     loaded.add(q, tokens(50, prefix="q"))  # a memory-mapped index is read back before it grows
-    hit = loaded.search(q, 1)
+    # HNSW is approximate and its multithreaded add is not deterministic: a deep search finds each added copy.
+    deep = {"ef_search": 1024} if kind.startswith("hnsw") else {}
+    hit = loaded.search(q, 1, **deep)
     assert np.array_equal(hit.ids[:, 0], 4000 + np.arange(50)) and np.allclose(hit.distances[:, 0], 0, atol=1e-3)
     loaded.save()
     assert len(PlaceDatabase.load(tmp_path / "db")) == 4050
-    assert PlaceDatabase.load(tmp_path / "db", mmap=False).search(q[:3], 1).ids[:, 0].tolist() == [4000, 4001, 4002]
+    in_memory = PlaceDatabase.load(tmp_path / "db", mmap=False)
+    assert in_memory.search(q[:3], 1, **deep).ids[:, 0].tolist() == [4000, 4001, 4002]
 
 
 def test_manifest_and_marker(tmp_path):
