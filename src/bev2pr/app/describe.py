@@ -14,9 +14,12 @@ needs none.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence, Sized
+from itertools import islice
 
 import numpy as np
+import torch
+from tqdm.auto import tqdm
 
 from bev2pr.app.images import (
     CAMERA_JSON,
@@ -27,8 +30,106 @@ from bev2pr.app.images import (
     as_camera,
     model_items,
 )
-from bev2pr.app.place.model import default_device, embed, load_model, model_record, transform_of
-from bev2pr.vpr.checkpoint import read_stage2_checkpoint
+from bev2pr.data.transforms import ResizeCrop
+from bev2pr.errors import Bev2prError
+from bev2pr.geometry import CAMERA_KEYS
+from bev2pr.utils.config import as_config, plain
+from bev2pr.vpr.checkpoint import Stage2Checkpoint, read_stage2_checkpoint
+from bev2pr.vpr.module import BEV2PRModule
+
+
+class DeviceError(Bev2prError):
+    """A torch device that does not name one this machine has (``--device``, ``load(device=...)``)."""
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """The torch device ``device`` names, checked against this machine (default: ``cuda`` when a GPU is there,
+    else ``cpu``).
+
+    Raises:
+        DeviceError: a name torch does not know (``gpu``), a CUDA device without CUDA, or an index past the last GPU.
+    """
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise DeviceError(f"device {device!r} is not a torch device; give cpu, cuda, cuda:N or mps") from None
+    if dev.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0:
+            raise DeviceError(f"device {device!r}: this machine has no CUDA GPU; give cpu (or leave it out)")
+        if dev.index is not None and dev.index >= n:
+            raise DeviceError(f"device {device!r}: this machine has {n} CUDA GPU(s), cuda:0 … cuda:{n - 1}")
+    elif dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise DeviceError(f"device {device!r}: MPS is not available here; give cpu")
+    elif dev.type not in ("cpu", "cuda", "mps"):
+        raise DeviceError(f"device {device!r}: bev2pr runs on cpu, cuda, cuda:N or mps")
+    return dev
+
+
+def default_device() -> str:
+    """``cuda`` when a GPU is there, else ``cpu``."""
+    return str(resolve_device(None))
+
+
+def transform_of(ck: Stage2Checkpoint) -> ResizeCrop:
+    """The image transform the model was trained with (the DataModule's; default ``ResizeCrop()``)."""
+    raw = ck.transform_params()
+    return as_config(ResizeCrop, raw, "transform") if raw is not None else ResizeCrop()
+
+
+def model_record(ck: Stage2Checkpoint) -> dict:
+    """What a place database's manifest and a results file record of the model: ``sha256`` (of the weights),
+    ``checkpoint`` (absolute), ``aggregator``, ``structural``, ``descriptor_dim``, ``transform``."""
+    return {"sha256": ck.sha256, "checkpoint": str(ck.path.absolute()), "aggregator": ck.hparams.get("aggregator"),
+            "structural": ck.structural, "descriptor_dim": ck.descriptor_dim, "transform": plain(transform_of(ck))}
+
+
+def load_model(ck: Stage2Checkpoint, device: str | torch.device | None = None) -> BEV2PRModule:
+    """The :class:`~bev2pr.vpr.BEV2PRModule` of a checkpoint, its weights loaded, in eval mode on ``device``
+    (:func:`resolve_device`; :meth:`bev2pr.vpr.BEV2PRModule.from_checkpoint`: built from the hyper-parameters
+    alone, no Stage I file, no ImageNet file, no feature cache).
+
+    Raises:
+        DeviceError: a device this machine lacks (checked before the model is built).
+        CheckpointError: a module that cannot be rebuilt, or weights that do not fit it.
+    """
+    dev = resolve_device(device)
+    return BEV2PRModule.from_checkpoint(ck).to(dev).eval()
+
+
+def embed(model: BEV2PRModule, items: Iterable[dict], batch_size: int = 16, progress: bool = False,
+          desc: str = "bev2pr: describing images", total: int | None = None) -> np.ndarray:
+    """``(N, D)`` float32 fused descriptors of items holding ``image`` ``(3, H, W)`` uint8 and the cameras.
+
+    ``items`` may be a generator: it is read ``batch_size`` at a time, so a folder of any size needs the memory of
+    one batch. ``total``: the number of items, for the bar (default ``len(items)`` where it has one)."""
+    device = next(model.parameters()).device
+    total = total if total is not None else len(items) if isinstance(items, Sized) else None
+    bar = tqdm(total=total, desc=desc, unit="image", disable=not progress)
+    out = []
+    it = iter(items)
+    with torch.no_grad(), bar:
+        while chunk := list(islice(it, batch_size)):
+            batch = {k: torch.stack([c[k] for c in chunk]).to(device) for k in ("image", *CAMERA_KEYS)
+                     if k in chunk[0]}
+            cams = [batch[k] for k in CAMERA_KEYS] if model.net.structural else []
+            out.append(model.net(batch["image"], *cams).fused.float().cpu().numpy())
+            bar.update(len(chunk))
+    return np.concatenate(out) if out else np.zeros((0, model.hparams.descriptor_dim), np.float32)
+
+
+def embed_loader(model: BEV2PRModule, loader, progress: bool,
+                 desc: str = "bev2pr place: describing images") -> np.ndarray:
+    """``(N, D)`` float32 fused descriptors of the batches of a DataModule's image ``loader``."""
+    device = next(model.parameters()).device
+    out = []
+    with torch.no_grad():
+        for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress):
+            batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+            out.append(model(batch).fused.float().cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0, model.hparams.descriptor_dim), np.float32)
 
 
 class ImageDescriber:
@@ -47,17 +148,18 @@ class ImageDescriber:
             checkpoint.
     """
 
-    def __init__(self, checkpoint: str | os.PathLike, device: str | None = None, batch_size: int = 16,
-                 reader: str = "bev2pr.load") -> None:
-        ck = read_stage2_checkpoint(checkpoint, reader)
+    def __init__(self, checkpoint: str | os.PathLike | Stage2Checkpoint, device: str | None = None,
+                 batch_size: int = 16, reader: str = "bev2pr.load") -> None:
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ImageInputError(f"batch_size must be a positive integer, got {batch_size!r}")
+        dev = resolve_device(device)  # before the file is read: a wrong device is the cheaper mistake to report
+        ck = checkpoint if isinstance(checkpoint, Stage2Checkpoint) else read_stage2_checkpoint(checkpoint, reader)
         self.checkpoint = ck.path
         self.sha256 = ck.sha256
         self.descriptor_dim = ck.descriptor_dim
         self.structural = ck.structural
         self.transform = transform_of(ck)
-        self.module = load_model(ck, device or default_device()).eval()
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ImageInputError(f"batch_size must be a positive integer, got {batch_size!r}")
+        self.module = load_model(ck, dev)
         self.batch_size = batch_size
         self.record = {**model_record(ck), "file_sha256": ck.file_sha256}
 
@@ -106,7 +208,13 @@ class ImageDescriber:
         bs = self.batch_size if batch_size is None else batch_size
         if isinstance(bs, bool) or not isinstance(bs, int) or bs < 1:
             raise ImageInputError(f"batch_size must be a positive integer, got {bs!r}")
-        return embed(self.module, model_items(seq, cams, self.transform), bs, progress, total=n)
+        return self.embed(model_items(seq, cams, self.transform), n, bs, progress)
+
+    def embed(self, items: Iterable[dict], total: int | None = None, batch_size: int | None = None,
+              progress: bool = False, desc: str = "bev2pr: describing images") -> np.ndarray:
+        """``(N, D)`` float32 descriptors of model inputs (:func:`bev2pr.app.images.model_items`: images after
+        :attr:`transform`, with their cameras), read ``batch_size`` at a time (:func:`embed`)."""
+        return embed(self.module, items, self.batch_size if batch_size is None else batch_size, progress, desc, total)
 
     def __repr__(self) -> str:
         return (f"ImageDescriber({str(self.checkpoint)!r}, aggregator={self.record['aggregator']!r}, "
@@ -124,5 +232,6 @@ def load(checkpoint: str | os.PathLike, device: str | None = None, batch_size: i
 
     Raises:
         CheckpointError: a missing or unreadable file, a Stage I or foreign checkpoint.
+        DeviceError: a device this machine lacks (``"gpu"``, ``"cuda:9"``).
     """
     return ImageDescriber(checkpoint, device, batch_size)

@@ -18,7 +18,6 @@ import numpy as np
 from bev2pr import __version__
 from bev2pr.app.describe import ImageDescriber
 from bev2pr.app.images import CAMERA_JSON, folder_cameras, model_items, read_rgb
-from bev2pr.app.place.model import embed
 from bev2pr.app.poses import PosesError, PoseTable, read_poses, to_metres
 from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.radius import (
@@ -178,9 +177,8 @@ def evaluate_folders(checkpoint: str | os.PathLike, database: str | os.PathLike,
     desc = {}
     for t, flag in ((db, "--database"), (q, "--queries")):
         names = [str(t.folder / p) for p in t.image]
-        desc[flag] = embed(describer.module, model_items(names, cams.get(flag), describer.transform, names),
-                           describer.batch_size, progress, desc=f"bev2pr eval: describing {flag[2:]}",
-                           total=len(t))
+        desc[flag] = describer.embed(model_items(names, cams.get(flag), describer.transform, names), len(t),
+                                     progress=progress, desc=f"bev2pr eval: describing {flag[2:]}")
     results = evaluate_by_radius(desc["--database"], desc["--queries"], db_xy, q_xy, protocol, db.heading_deg,
                                  q.heading_deg, seq_db, seq_q, labels)
     return FolderEvaluation(db, q, desc["--database"], desc["--queries"], results, protocol, frame,

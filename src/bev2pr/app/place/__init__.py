@@ -22,9 +22,9 @@ dataroot (a path under it, or a sample token) takes it from the index; an image 
 source's camera; any other image from ``--camera-from TOKEN`` (a sample of the database's index shot by the same
 rig at the same image size) or ``--camera camera.json``.
 """
+from bev2pr.app.describe import default_device, embed, load_model, model_record, transform_of
 from bev2pr.app.images import CAMERA_JSON, VehicleCamera, plain_item, read_rgb
 from bev2pr.app.place.errors import PlaceBuildError
-from bev2pr.app.place.model import default_device, embed, load_model, model_record, read_stage2, transform_of
 from bev2pr.app.place.queries import (
     QueryImage,
     QueryResult,
@@ -43,6 +43,7 @@ from bev2pr.app.place.sources import (
     check_index_type,
     check_split,
     database_checkpoint,
+    read_stage2,
 )
 
 __all__ = ["CAMERA_JSON", "PLACE_SPLITS", "PlaceBuildError", "PlaceSource", "QueryImage", "QueryResult",

@@ -11,9 +11,9 @@ from typing import Any
 
 import numpy as np
 
+from bev2pr.app.describe import embed, load_model, transform_of
 from bev2pr.app.images import VehicleCamera, plain_item, read_rgb
 from bev2pr.app.place.errors import PlaceBuildError
-from bev2pr.app.place.model import default_device, embed, load_model, transform_of
 from bev2pr.app.place.sources import database_checkpoint
 from bev2pr.data.datasets import FrontCameraImages
 from bev2pr.data.errors import DatasetError
@@ -223,7 +223,7 @@ def query_database(db: PlaceDatabase, queries: Sequence[str], k: int = 5, ckpt: 
         if value is not None and not ok:
             raise PlaceBuildError(f"{name} does not apply to the index of {db.folder}, which is {kind}")
     items = resolve_queries(db, ck, queries, camera_from, camera_json)
-    model = load_model(ck, device or default_device())
+    model = load_model(ck, device)
     desc = embed(model, [q.item for q in items], batch_size)
     scenes = db.places["scene"]
     extra = max((int((scenes == q.scene.encode()).sum()) for q in items if q.scene), default=0) if exclude_scene else 0

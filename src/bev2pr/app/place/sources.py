@@ -8,17 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bev2pr.app.describe import embed, embed_loader, load_model, model_record, transform_of
 from bev2pr.app.images import CAMERA_JSON, folder_cameras, model_items
 from bev2pr.app.place.errors import PlaceBuildError
-from bev2pr.app.place.model import (
-    default_device,
-    embed,
-    embed_loader,
-    load_model,
-    model_record,
-    read_stage2,
-    transform_of,
-)
 from bev2pr.app.poses import METRES, read_poses
 from bev2pr.data.datamodules import VPRDataModule
 from bev2pr.data.errors import DatasetError
@@ -27,7 +19,7 @@ from bev2pr.place.database import PlaceDatabase
 from bev2pr.place.index_type import parse_index_type
 from bev2pr.protocol import DEFAULT_VAL_FRACTION
 from bev2pr.runs.predictions import DESCRIPTORS_FILE, TOKENS_FILE, read_descriptors
-from bev2pr.vpr.checkpoint import Stage2Checkpoint
+from bev2pr.vpr.checkpoint import Stage2Checkpoint, read_stage2_checkpoint
 from bev2pr.vpr.module import BEV2PRModule
 
 PLACE_SPLITS = ("train", "val", "test", "bev_only", "all")
@@ -54,6 +46,16 @@ class PlaceSource:
     predictions: str | None = None
     images: str | None = None
     camera: str | None = None
+
+
+def read_stage2(path: str | os.PathLike) -> Stage2Checkpoint:
+    """Read the Stage II checkpoint of a place database (:func:`bev2pr.vpr.read_stage2_checkpoint`,
+    ``weights_only``).
+
+    Raises:
+        CheckpointError: a missing or unreadable file, a Stage I or foreign checkpoint.
+    """
+    return read_stage2_checkpoint(path, "a place database")
 
 
 @dataclass
@@ -224,7 +226,7 @@ def build_database(out: str | os.PathLike, ckpt: str | os.PathLike, source: Plac
     ck = read_stage2(ckpt)
     db = PlaceDatabase.create(out, ck.descriptor_dim, index_type, model=model_record(ck), nprobe=nprobe,
                               ef_search=ef_search, rerank=rerank, overwrite=overwrite)
-    model = load_model(ck, device or default_device())
+    model = load_model(ck, device)
     add_source(db, ck, model, source, batch_size, workers, progress=progress)
     if not len(db):
         raise PlaceBuildError(f"the source holds no place (split {source.split!r} is empty?); nothing was written")
@@ -255,7 +257,7 @@ def add_to_database(db_path: str | os.PathLike, source: PlaceSource, ckpt: str |
     """``bev2pr place add``: add ``source``'s places to the database at ``db_path`` and save it (atomically)."""
     db = PlaceDatabase.load(db_path)
     ck = database_checkpoint(db, ckpt)
-    model = load_model(ck, device or default_device())
+    model = load_model(ck, device)
     added = add_source(db, ck, model, source, batch_size, workers, skip_existing, progress)
     if added:
         db.save(progress=progress)
