@@ -10,6 +10,16 @@ allows, else copies), a ``poses.csv`` with ``image,x,y,heading_deg,token,scene,c
 positions and view directions, in metres of the map frame) and one ``camera.json`` per camera under ``cameras/``:
 the structural stream needs only the camera's height above the ground and its tilt, so the camera's pose in the
 map frame (ground at z = 0) serves as its pose on the vehicle.
+
+``--layout vpr-datasets-downloader`` writes the same images as VPR-datasets-downloader formats public test sets
+instead: ``OUT/images/<split>/database`` and ``…/queries``, each image named
+``@x@y@@@@@token@@heading@@@@@scene@.jpg`` (the map frame's x, y as UTM east, north with no zone, as the
+downloader's Nordland; heading as a compass heading, clockwise from north, in whole degrees; the scene as the
+note), with no poses.csv and no camera::
+
+    python examples/town_folders.py --dataroot data/synth --index-dir data/synth-index \
+        --layout vpr-datasets-downloader --out data/town-vpr
+    bev2pr eval --ckpt <visual-only Stage II checkpoint> --dataset data/town-vpr -k 1 5 10 20
 """
 from __future__ import annotations
 
@@ -63,6 +73,23 @@ def write_folder(out: Path, index: VPRIndex, samples, rows: np.ndarray) -> int:
     return len(lines)
 
 
+def write_named_folder(out: Path, index: VPRIndex, samples, rows: np.ndarray) -> int:
+    """Write the images of index ``rows`` to ``out`` under VPR-datasets-downloader names (module doc); returns the
+    count."""
+    out.mkdir(parents=True, exist_ok=True)
+    for r in rows:
+        r = int(r)
+        src = samples.image_path(r)
+        compass = (90.0 - float(index["heading_deg"][r])) % 360.0
+        name = (f"@{float(index['x'][r]):.2f}@{float(index['y'][r]):.2f}@@@@@{index.tokens[r]}@@"
+                f"{int(round(compass)) % 360:03d}@@@@@{index['scene_name'][r]}@{src.suffix}")
+        try:
+            os.link(src, out / name)
+        except OSError:
+            shutil.copyfile(src, out / name)
+    return len(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataroot", required=True, help="nuScenes dataroot (real or `bev2pr synth` output)")
@@ -70,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split", default="test", choices=SPLITS, help="the index split to take (default test)")
     p.add_argument("--database-conditions", nargs="+", default=["day"], choices=[*CONDITIONS, "all"])
     p.add_argument("--query-conditions", nargs="+", default=["night"], choices=[*CONDITIONS, "all"])
+    p.add_argument("--layout", choices=["poses.csv", "vpr-datasets-downloader"], default="poses.csv",
+                   help="poses.csv (default): OUT/database and OUT/queries with a poses.csv each; "
+                        "vpr-datasets-downloader: OUT/images/<split>/database and …/queries, positions in the names")
     p.add_argument("--out", required=True, help="a new folder: OUT/database and OUT/queries are written")
     args = p.parse_args(argv)
     out = Path(args.out)
@@ -83,7 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         pick = rows if "all" in wanted else rows[np.isin(cond, wanted)]
         if not len(pick):
             p.error(f"split {args.split} has no image under {', '.join(wanted)}")
-        print(f"wrote {write_folder(out / name, index, samples, pick)} images to {out / name}")
+        if args.layout == "poses.csv":
+            print(f"wrote {write_folder(out / name, index, samples, pick)} images to {out / name}")
+        else:
+            folder = out / "images" / args.split / name
+            print(f"wrote {write_named_folder(folder, index, samples, pick)} images to {folder}")
     return 0
 
 

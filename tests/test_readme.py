@@ -63,9 +63,14 @@ def workdir(default_poses_root, tmp_path_factory):
         "transform": {"size": [176, 64], "crop_bottom": 0}, "val_fraction": 0.15}
     torch.save(saved, stage2)
     export_descriptor_model(stage2, work / "exports" / "convap_bev", "both", progress=False)
-    # The folder pair "Your own images" describes, where its Python block reads it.
+    # The folder pair "Your own images" describes, where its Python block reads it; the same images in the
+    # VPR-datasets-downloader layout, and a visual-only Stage II run, where docs/own-data.md evaluates them.
     _example(["examples/town_folders.py", "--dataroot", "data/synth", "--index-dir", "data/synth-index", "--out",
               "data/town-folders"], work)
+    _example(["examples/town_folders.py", "--dataroot", "data/synth", "--index-dir", "data/synth-index", "--layout",
+              "vpr-datasets-downloader", "--out", "data/town-vpr"], work)
+    write_tiny_stage2(work / "runs" / "demo" / "vpr_convap" / "version_0" / "checkpoints" / "last.ckpt", ckpt,
+                      structural=False)
     return work
 
 

@@ -4,6 +4,8 @@ a numpy brute force on generated layouts; lat/lon goes to UTM as pyproj puts it;
 import importlib.util
 import json
 import os
+import re
+from pathlib import Path
 
 import numpy as np
 import pyproj
@@ -16,7 +18,7 @@ from bev2pr.app.cli import main as cli_main
 from bev2pr.app.poses import read_poses, to_metres
 from bev2pr.eval import RecallAtK, RetrievalGroundTruth
 from bev2pr.eval.radius import RadiusProtocol, evaluate_by_radius
-from helpers import ROOT, _cli_args
+from helpers import ROOT, _cli_args, run_cli
 
 
 def _town_folders():
@@ -257,3 +259,148 @@ def test_eval_on_town_folders(fitted, folders, vpr_data, tmp_path, capsys):
     with pytest.raises(SystemExit, match=r"--out .*dn.json exists; pass --overwrite"):
         cli_main(["eval", "--ckpt", str(ckpt), "--database", str(dn / "database"), "--queries", str(dn / "queries"),
                   "--out", str(out)])
+
+
+@pytest.fixture(scope="module")
+def visual_ckpt(stage1_ckpt, tmp_path_factory):
+    """A tiny visual-only Stage II checkpoint (no training): it needs no camera."""
+    from helpers import write_tiny_stage2
+
+    path = tmp_path_factory.mktemp("visual") / "visual.ckpt"
+    write_tiny_stage2(path, stage1_ckpt, structural=False)
+    return path
+
+
+def _as_downloader(src, dst, zone="17@T"):
+    """Link the images of a poses.csv folder into ``dst`` under VPR-datasets-downloader names: x, y as UTM east,
+    north (exact), heading as a compass heading (clockwise from north), the scene as the note."""
+    table = read_poses(src)
+    dst.mkdir(parents=True)
+    for i, image in enumerate(table.image):
+        x, y = table.position[i]
+        compass = (90.0 - table.heading_deg[i]) % 360.0
+        cols = {k: v[i] for k, v in table.columns.items()}
+        name = f"@{x!r}@{y!r}@{zone}@@@{cols['token']}@@{compass!r}@@@@@{cols['scene']}@{Path(image).suffix}"
+        os.link(src / image, dst / name)
+    return table
+
+
+def test_eval_reads_vpr_datasets_downloader_folders(visual_ckpt, folders, tmp_path, capsys):
+    """The same images as poses.csv folders and as a VPR-datasets-downloader dataset (names only, no camera: a
+    visual-only model): the same recall, query by query, with the heading limit and the sequence exclusion."""
+    root = tmp_path / "town"
+    for part in ("database", "queries"):
+        _as_downloader(folders / "all" / part, root / "images" / "test" / part)
+    common = ["--ckpt", str(visual_ckpt), "--radius", "10", "--max-heading-deg", "30", "-k", "1", "5", "10", "20",
+              "--no-progress"]
+    assert cli_main(["eval", *common, "--database", str(folders / "all" / "database"), "--queries",
+                     str(folders / "all" / "queries"), "--exclude-same-sequence", "scene",
+                     "--out", str(tmp_path / "csv.json")]) == 0
+    capsys.readouterr()
+    assert cli_main(["eval", *common, "--dataset", str(root), "--split", "test", "--exclude-same-sequence", "note",
+                     "--out", str(tmp_path / "names.json")]) == 0
+    printed = capsys.readouterr().out
+    csv, names = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("csv", "names"))
+    assert names["recall"] == csv["recall"] and set(names["recall"]) == {f"recall@{k}" for k in (1, 5, 10, 20)}
+    assert names["queries"]["counted"] == csv["queries"]["counted"] > 0
+    by_token = {q["image"].split(".")[0]: q["first_positive_rank"] for q in csv["per_query"]}
+    assert {q["image"].split("@")[7]: q["first_positive_rank"] for q in names["per_query"]} == by_token
+    assert [names[p]["format"] for p in ("database", "queries")] == ["vpr-datasets-downloader"] * 2
+    assert [csv[p]["format"] for p in ("database", "queries")] == ["poses.csv"] * 2
+    assert names["protocol"]["frame"]["name"] == "UTM zone 17T" and names["protocol"]["frame"]["zone"] == 17
+    assert "positives within 10 m (UTM zone 17T) and 30°" in printed
+    assert "| queries | R@1 | R@5 | R@10 | R@20 | counted |" in printed
+    assert re.search(r"described \d+ images in [\d.]+ s: [\d.]+ images/s on cpu", printed)
+    assert names["describing"]["images_per_second"] > 0
+
+
+def _named(folder, names, size=(96, 54)):
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, name in enumerate(names):
+        Image.new("RGB", size, (10 * i, 20, 30)).save(folder / name)
+    return folder
+
+
+GOOD = [f"@{584300 + 2 * i}.00@4477400.00@17@T@@@p{i}@@090@@@@@@.jpg" for i in range(3)]
+NAMED_CASES = {
+    "an empty easting": (["@@4477400.00@17@T@@@p9@@@@@@@@.jpg"], [], r"q/@@4477400.00@17@T@@@p9@@@@@@@@.jpg: UTM_east "
+                                                                     r"is empty; a VPR-datasets-downloader name needs"),
+    "a non-numeric easting": (["@east@4477400.00@17@T@@@p9@@@@@@@@.jpg"], [],
+                              r"q/@east@4477400.00@17@T@@@p9@@@@@@@@.jpg: UTM_east is 'east', expected a number"),
+    "two zones in one folder": (["@500000.00@4477400.00@18@T@@@p9@@090@@@@@@.jpg"], [],
+                                r"--queries .*q mixes UTM zones: .*q/@500000.00@.* is in zone 18 \(northern "
+                                r"hemisphere\) but .*q/@584300.00@.* in zone 17"),
+    "a heading limit without headings": (["@584301.00@4477400.00@17@T@@@p9@@@@@@@@.jpg"], ["--max-heading-deg", "30"],
+                                         r"--max-heading-deg needs every image's heading, but the heading field of "
+                                         r".*q/@584301.00@4477400.00@17@T@@@p9@@@@@@@@.jpg is empty"),
+    "an image without a name": (["stray.jpg"], [], r"q/stray.jpg: the name holds no position, and --queries .*q has "
+                                                   r"no poses.csv"),
+}
+
+
+@pytest.mark.parametrize("case", list(NAMED_CASES))
+def test_eval_refuses_bad_downloader_names(case, visual_ckpt, tmp_path, capsys):
+    extra, flags, message = NAMED_CASES[case]
+    _named(tmp_path / "db", GOOD)
+    _named(tmp_path / "q", GOOD[:1] + extra)
+    msg = run_cli(["eval", "--ckpt", str(visual_ckpt), "--database", str(tmp_path / "db"), "--queries",
+                   str(tmp_path / "q"), "--out", str(tmp_path / "r.json"), "--no-progress", *flags], capsys)
+    assert msg.startswith("bev2pr eval: ") and "\n" not in msg.strip(), msg
+    assert re.search(message, msg), msg
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_eval_dataset_layout_and_cameras(visual_ckpt, fitted, tmp_path, capsys):
+    root = tmp_path / "set"
+    _named(root / "images" / "test" / "database", GOOD)
+    _named(root / "images" / "test" / "queries", GOOD[1:])
+    _named(root / "images" / "val" / "database", GOOD)
+    base = ["eval", "--ckpt", str(visual_ckpt), "--out", str(tmp_path / "r.json"), "--no-progress"]
+    for flags, message in (
+            (["--dataset", str(root), "--database", str(root)], r"give --dataset ROOT or --database DIR --queries "
+                                                                r"DIR, not both"),
+            (["--dataset", str(root), "--split", "train"], r"--dataset .*set has no .*set/images/train \(the layout "
+                                                           r"is ROOT/images/<split>/database and ROOT/images/<split>/"
+                                                           r"queries\); its splits: test, val"),
+            (["--dataset", str(root), "--split", "val"], r"--dataset .*set has no .*set/images/val/queries; the "
+                                                         r"layout is ROOT/images/<split>/database and"),
+            (["--database", str(root)], r"give --queries DIR \(or --dataset ROOT"),
+            (["--split", "test", "--database", str(root), "--queries", str(root)], r"--split names a split of "
+                                                                                   r"--dataset ROOT")):
+        msg = run_cli([*base, *flags], capsys)
+        assert re.search(message, msg), msg
+    # Names of another zone than the other folder's; a poses.csv folder beside a folder of names.
+    _named(tmp_path / "other", [n.replace("@17@T@", "@17@G@") for n in GOOD])
+    msg = run_cli([*base, "--database", str(root / "images" / "test" / "database"), "--queries",
+                   str(tmp_path / "other")], capsys)
+    assert re.search(r"database/@584300.00@.* is in UTM zone 17 \(northern hemisphere\) but .*other/@584300.00@.* "
+                     r"in zone 17 \(southern hemisphere\): the database and the queries must lie in one zone", msg)
+    csv = _named(tmp_path / "csv", ["0.png"])
+    (csv / "poses.csv").write_text("image,x,y\n0.png,584300,4477400\n")
+    msg = run_cli([*base, "--database", str(root / "images" / "test" / "database"), "--queries", str(csv)], capsys)
+    assert "give both folders in one format" in msg
+    # A visual-only model needs no camera; a BEV model on names without calibration is refused, naming --camera.
+    assert cli_main([*base, "--dataset", str(root)]) == 0
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["queries"]["counted"] == 2 and res["recall"]["recall@1"] >= 0 and res["database"]["images"] == 3
+    ckpt, _ = fitted
+    msg = run_cli(["eval", "--ckpt", str(ckpt), "--dataset", str(root), "--out", str(tmp_path / "b.json"),
+                   "--no-progress"], capsys)
+    assert re.search(r"has the structural \(BEV\) stream, which needs each image's camera, and --database .*database "
+                     r"has none: give --camera camera.json \(for both folders\), put a camera.json in the folder; a "
+                     r"camera.json holds the camera's intrinsics and its pose above the ground: \{\"width\": W, "
+                     r"\"height\": H, \"camera_intrinsic\"", msg), msg
+    assert "poses.csv" not in msg
+
+
+def test_place_build_reads_downloader_names(visual_ckpt, tmp_path):
+    from bev2pr.place import PlaceDatabase
+
+    folder = _named(tmp_path / "names", GOOD[:2] + ["@584310.50@4477401.25@17@T@@@p7@@180@@@@@@.jpg"])
+    assert cli_main(["place", "build", "--ckpt", str(visual_ckpt), "--images", str(folder), "--out",
+                     str(tmp_path / "db"), "--no-progress"]) == 0
+    db = PlaceDatabase.load(tmp_path / "db")
+    assert db.tokens == sorted(GOOD[:2] + ["@584310.50@4477401.25@17@T@@@p7@@180@@@@@@.jpg"])
+    # x, y = UTM east, north; compass 90 (east) → 0°, 180 (south) → −90° counter-clockwise from east.
+    assert np.allclose(db.poses, [[584300, 4477400, 0], [584302, 4477400, 0], [584310.5, 4477401.25, -90]])
+    assert db.manifest["sources"][0]["format"] == "vpr-datasets-downloader"

@@ -13,28 +13,39 @@ def add_eval(sub) -> None:
     p = sub.add_parser(
         "eval",
         help="recall@k of a Stage II model on your own database and query image folders",
-        description="Describe every image of --database and --queries (folders of images with poses.csv: "
-                    "image,x,y in metres or image,lat,lon in degrees, projected to one UTM zone; optional "
-                    "heading_deg and any other column) and rank the database for each query by L2. A positive is a "
-                    "database image within --radius metres (and --max-heading-deg). Prints recall@k over the "
-                    "queries with a positive and counts those without (left out, as the KITTI protocol does); "
-                    "writes results.json with the protocol, the counts, each query's outcome and the checkpoint's "
-                    "sha256. A query never retrieves its own image file.",
+        description="Describe every image of --database and --queries and rank the database for each query by "
+                    "L2. Each folder holds images with a poses.csv (image,x,y in metres or image,lat,lon in "
+                    "degrees, projected to one UTM zone; optional heading_deg and any other column), or images "
+                    "whose names give their position as VPR-datasets-downloader formats public test sets "
+                    "(@UTM_east@UTM_north@zone@letter@lat@lon@pano_id@tile@heading@…@.jpg; poses.csv wins where "
+                    "both exist); --dataset ROOT takes that tool's ROOT/images/<split>/{database,queries}. A "
+                    "positive is a database image within --radius metres (and --max-heading-deg). Prints recall@k "
+                    "over the queries with a positive and counts those without (left out, as the KITTI protocol "
+                    "does; VPR-methods-evaluation counts them as misses), and the images described per second; "
+                    "writes results.json with the protocol, each folder's format, the counts, each query's outcome "
+                    "and the checkpoint's sha256. A query never retrieves its own image file. A model with the "
+                    "structural (BEV) stream needs the cameras (--camera); a visual-only one none.",
     )
     p.add_argument("--ckpt", required=True, help="Stage II checkpoint of `bev2pr vpr fit`")
-    p.add_argument("--database", required=True, metavar="DIR", help="database images with poses.csv")
-    p.add_argument("--queries", required=True, metavar="DIR", help="query images with poses.csv")
+    p.add_argument("--database", metavar="DIR", help="database images with poses.csv, or with positions in their "
+                                                     "names (VPR-datasets-downloader)")
+    p.add_argument("--queries", metavar="DIR", help="query images, as --database")
+    p.add_argument("--dataset", metavar="ROOT", help="instead of --database and --queries: a VPR-datasets-downloader "
+                                                     "dataset, ROOT/images/<split>/database and …/queries")
+    p.add_argument("--split", default=None, help="the split of --dataset: a folder of ROOT/images (train, val, "
+                                                 "test; default test)")
     p.add_argument("--radius", type=float_in(0, low_open=True), default=25.0,
-                   help="largest distance of a positive, metres (default 25)")
+                   help="largest distance of a positive, metres (default 25, as VPR-methods-evaluation)")
     p.add_argument("--max-heading-deg", type=float_in(0, 180), default=None,
-                   help="largest angle between query and positive views, degrees (default: any); needs heading_deg")
+                   help="largest angle between query and positive views, degrees (default: any); needs every "
+                        "image's heading (heading_deg, or the names' heading field)")
     p.add_argument("--exclude-same-sequence", metavar="COLUMN", default=None,
                    help="a poses.csv column (e.g. sequence, scene): a query never ranks database images with its "
                         "value (VPR-NuScenes' consecutive-frame exclusion)")
     p.add_argument("--subsets", metavar="COLUMN", default=None,
                    help="a column of the queries' poses.csv (e.g. condition): recall by each of its values too")
     p.add_argument("-k", type=int_in(1, 1000), nargs="+", default=[1, 5, 10, 25], metavar="K",
-                   help="recall@K to report (default 1 5 10 25)")
+                   help="recall@K to report (default 1 5 10 25; VPR-methods-evaluation's table: -k 1 5 10 20)")
     p.add_argument("--camera", metavar="JSON", help="camera.json of both folders (needed by a model with the "
                                                     "structural stream; default: each folder's camera.json, or a "
                                                     "camera column in its poses.csv)")
@@ -58,7 +69,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         from bev2pr.eval.radius import RadiusProtocol
 
         protocol = RadiusProtocol(args.radius, args.max_heading_deg, tuple(args.k))
-        ev = evaluate_folders(args.ckpt, args.database, args.queries, protocol, args.exclude_same_sequence,
+        ev = evaluate_folders(args.ckpt, *_folders(args), protocol, args.exclude_same_sequence,
                               args.subsets, args.camera, args.batch_size, args.device, progress=not args.no_progress)
         print(ev.summary(), end="")
         print(f"wrote {write_results(ev, args.out)}")
@@ -66,3 +77,22 @@ def _run_eval(args: argparse.Namespace) -> int:
             ev.picture(args.picture)
             print(f"wrote {args.picture}")
     return 0
+
+
+def _folders(args: argparse.Namespace) -> tuple[str, str]:
+    """The database and query folders: ``--database`` and ``--queries``, or those of ``--dataset`` (``--split``)."""
+    from bev2pr.errors import Bev2prError
+
+    if args.dataset is not None:
+        if args.database is not None or args.queries is not None:
+            raise Bev2prError("give --dataset ROOT or --database DIR --queries DIR, not both")
+        from bev2pr.app.vpr_names import dataset_folders
+
+        return dataset_folders(args.dataset, args.split or "test")
+    if args.split is not None:
+        raise Bev2prError("--split names a split of --dataset ROOT (ROOT/images/<split>/…); give --dataset too, or "
+                          "drop --split")
+    missing = [flag for flag, v in (("--database DIR", args.database), ("--queries DIR", args.queries)) if v is None]
+    if missing:
+        raise Bev2prError(f"give {' and '.join(missing)} (or --dataset ROOT, a VPR-datasets-downloader dataset)")
+    return args.database, args.queries

@@ -1,15 +1,19 @@
 """``bev2pr eval``: recall@k of a Stage II model on your own database and query folders.
 
 Each folder holds images and a ``poses.csv`` (:mod:`bev2pr.app.poses`: ``x,y`` metres or ``lat,lon`` degrees,
-projected to one UTM zone). Every image is described with the checkpoint (:class:`~bev2pr.app.describe
-.ImageDescriber`; a structural model takes cameras from ``--camera``, each folder's ``camera.json`` or a ``camera``
-column), and each query ranks the database by L2 (:func:`bev2pr.eval.radius.evaluate_by_radius`). A query never
-retrieves its own image file, and with ``--exclude-same-sequence COLUMN`` no database image of its own sequence.
+projected to one UTM zone), or images whose names give their position, as VPR-datasets-downloader formats public test
+sets (:mod:`bev2pr.app.vpr_names`: UTM east/north of one zone). Every image is described with the checkpoint
+(:class:`~bev2pr.app.describe.ImageDescriber`; a structural model takes cameras from ``--camera``, each folder's
+``camera.json`` or a ``camera`` column), and each query ranks the database by L2
+(:func:`bev2pr.eval.radius.evaluate_by_radius`). A query never retrieves its own image file, and with
+``--exclude-same-sequence COLUMN`` no database image of its own sequence.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +22,8 @@ import numpy as np
 from bev2pr import __version__
 from bev2pr.app.describe import ImageDescriber
 from bev2pr.app.images import CAMERA_JSON, folder_cameras, model_items, read_rgb
-from bev2pr.app.poses import PosesError, PoseTable, read_poses, to_metres
+from bev2pr.app.poses import PosesError, PoseTable
+from bev2pr.app.vpr_names import NamedPoseTable, check_headings, read_folder, to_metres_any
 from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.radius import (
     RadiusProtocol,
@@ -47,20 +52,32 @@ class FolderEvaluation:
     exclude_same_sequence: str | None
     subsets: str | None
     describer: ImageDescriber
+    #: Seconds spent describing the images of both folders (reading, transforming, the forward passes).
+    describe_seconds: float = math.nan
+
+    @property
+    def images_per_second(self) -> float:
+        """Images described per second (both folders)."""
+        return (len(self.database) + len(self.queries)) / self.describe_seconds if self.describe_seconds > 0 \
+            else math.nan
 
     def table(self) -> str:
         """The recall table (:func:`bev2pr.eval.radius.recall_table`)."""
         return recall_table(self.results, self.protocol)
 
     def summary(self) -> str:
-        """One line on what was evaluated, then the table."""
-        where = "UTM zone {zone}{hemisphere}".format(**self.frame) if self.frame["frame"] == "UTM" else "metres"
+        """One line on what was evaluated, the table, and a line on the images described per second."""
+        where = self.frame.get("name") or ("UTM zone {zone}{hemisphere}".format(**self.frame)
+                                           if self.frame["frame"] == "UTM" else "metres")
         excluded = f"; same-{self.exclude_same_sequence} images excluded" if self.exclude_same_sequence else ""
         head = (f"{len(self.queries)} queries of {self.queries.folder} against {len(self.database)} database images "
                 f"of {self.database.folder}; positives within {self.protocol.radius_m:g} m ({where})"
                 + (f" and {self.protocol.max_heading_deg:g}°" if self.protocol.max_heading_deg is not None else "")
                 + excluded)
-        return head + "\n" + self.table() + "\n"
+        speed = (f"described {len(self.database) + len(self.queries)} images in {self.describe_seconds:.1f} s: "
+                 f"{self.images_per_second:.1f} images/s on {self.describer.device} (batch "
+                 f"{self.describer.batch_size})")
+        return head + "\n" + self.table() + "\n" + speed + "\n"
 
     def to_json(self) -> dict:
         """``results.json``: the protocol, the counts, recall, the subsets, each query's outcome and the
@@ -80,15 +97,18 @@ class FolderEvaluation:
                          "exclude_same_sequence": self.exclude_same_sequence,
                          "excluded": f"the database images of the query's own {self.exclude_same_sequence!r}"
                                      if self.exclude_same_sequence else "the query's own image file"},
-            "database": {"folder": str(self.database.folder.absolute()), "images": len(self.database)},
-            "queries": {"folder": str(self.queries.folder.absolute()), "images": len(self.queries),
-                        "counted": r.queries, "left_out": r.left_out},
+            "database": {"folder": str(self.database.folder.absolute()), "format": self.database.format,
+                         "images": len(self.database)},
+            "queries": {"folder": str(self.queries.folder.absolute()), "format": self.queries.format,
+                        "images": len(self.queries), "counted": r.queries, "left_out": r.left_out},
             "recall": {f"recall@{k}": v for k, v in r.recall.items()},
             "subsets": None if self.subsets is None else {
                 "column": self.subsets,
                 "values": {name: {"queries": s["queries"], "left_out": s["left_out"],
                                   **{f"recall@{k}": v for k, v in s["recall"].items()}}
                            for name, s in r.subsets.items()}},
+            "describing": {"seconds": self.describe_seconds, "images_per_second": self.images_per_second,
+                           "device": self.describer.device, "batch_size": self.describer.batch_size},
             "per_query": per_query,
         }
 
@@ -123,8 +143,8 @@ def _sequences(db: PoseTable, q: PoseTable, column: str | None) -> tuple[np.ndar
         values = t.column(column, f"--exclude-same-sequence of {flag}")
         empty = [i for i, v in enumerate(values) if not v]
         if empty:
-            raise PosesError(f"{t.path}: line {empty[0] + 2}: {column} is empty; --exclude-same-sequence {column} "
-                             f"needs every image's {column}")
+            raise PosesError(f"{t.where(empty[0])}: {column} is empty; --exclude-same-sequence {column} needs "
+                             f"every image's {column}")
         out.append(np.array(values))
     return out[0], out[1]
 
@@ -134,33 +154,29 @@ def evaluate_folders(checkpoint: str | os.PathLike, database: str | os.PathLike,
                      subsets: str | None = None, camera: str | os.PathLike | None = None, batch_size: int = 16,
                      device: str | None = None, progress: bool = True) -> FolderEvaluation:
     """``bev2pr eval`` (module doc); every input is checked before any image is described. ``protocol`` defaults to
-    :class:`~bev2pr.eval.radius.RadiusProtocol` () (25 m, any heading, recall@1/5/10/25).
+    :class:`~bev2pr.eval.radius.RadiusProtocol` () (25 m, any heading, recall@1/5/10/25). Each folder is read by
+    :func:`~bev2pr.app.vpr_names.read_folder` (its ``poses.csv``, else its file names).
 
     Raises:
-        PosesError: a folder or ``poses.csv`` that cannot be read, mixed units, a column the options name that is
-            missing, a missing heading with ``max_heading_deg``.
+        PosesError: a folder, ``poses.csv`` or file name that cannot be read, mixed units, formats or UTM zones, a
+            column the options name that is missing, a missing heading with ``max_heading_deg``.
         ImageInputError: a camera that cannot be read or does not fit its images.
         CheckpointError: a checkpoint that is not a Stage II one.
         Bev2prError: no query with a positive.
     """
     protocol = protocol if protocol is not None else RadiusProtocol()
-    db = read_poses(database, "--database", every_image=True)
-    q = read_poses(queries, "--queries", every_image=True)
-    (db_xy, q_xy), frame = to_metres([db, q])
+    db = read_folder(database, "--database", every_image=True)
+    q = read_folder(queries, "--queries", every_image=True)
+    (db_xy, q_xy), frame = to_metres_any([db, q])
     if protocol.max_heading_deg is not None:
-        for t, flag in ((db, "--database"), (q, "--queries")):
-            unknown = np.nonzero(~np.isfinite(t.heading_deg))[0]
-            if len(unknown):
-                raise PosesError(f"--max-heading-deg needs every image's heading_deg, but {t.path} line "
-                                 f"{unknown[0] + 2} ({t.image[unknown[0]]}) has none ({len(unknown)} of {len(t)} "
-                                 f"images of {flag}); fill the column, or drop --max-heading-deg")
+        check_headings([db, q], ["--database", "--queries"])
     seq_db, seq_q = _sequences(db, q, exclude_same_sequence)
     labels = None
     if subsets is not None:
         labels = q.column(subsets, "--subsets")
         empty = [i for i, v in enumerate(labels) if not v]
         if empty:
-            raise PosesError(f"{q.path}: line {empty[0] + 2}: {subsets} is empty; --subsets {subsets} needs every "
+            raise PosesError(f"{q.where(empty[0])}: {subsets} is empty; --subsets {subsets} needs every "
                              f"query's {subsets}")
     if not len(radius_positives(db_xy, q_xy, protocol, db.heading_deg, q.heading_deg, seq_db, seq_q)):
         raise no_positive_error(protocol, exclude_same_sequence is not None)  # before minutes of describing
@@ -170,19 +186,23 @@ def evaluate_folders(checkpoint: str | os.PathLike, database: str | os.PathLike,
         for t, flag in ((db, "--database"), (q, "--queries")):
             cams[flag] = folder_cameras(t, camera)
             if cams[flag] is None:
+                column = "" if isinstance(t, NamedPoseTable) else ", or a camera column in its poses.csv"
                 raise PosesError(f"{describer.checkpoint} has the structural (BEV) stream, which needs each image's "
                                  f"camera, and {flag} {t.folder} has none: give --camera camera.json (for both "
-                                 f"folders), put a camera.json in the folder, or a camera column in its poses.csv "
-                                 f"({CAMERA_JSON})")
+                                 f"folders), put a camera.json in the folder{column}; a camera.json holds the "
+                                 f"camera's intrinsics and its pose above the ground: {CAMERA_JSON}. A visual-only "
+                                 f"model needs no camera")
     desc = {}
+    start = time.perf_counter()
     for t, flag in ((db, "--database"), (q, "--queries")):
         names = [str(t.folder / p) for p in t.image]
         desc[flag] = describer.embed(model_items(names, cams.get(flag), describer.transform, names), len(t),
                                      progress=progress, desc=f"bev2pr eval: describing {flag[2:]}")
+    seconds = time.perf_counter() - start
     results = evaluate_by_radius(desc["--database"], desc["--queries"], db_xy, q_xy, protocol, db.heading_deg,
                                  q.heading_deg, seq_db, seq_q, labels)
     return FolderEvaluation(db, q, desc["--database"], desc["--queries"], results, protocol, frame,
-                            exclude_same_sequence, subsets, describer)
+                            exclude_same_sequence, subsets, describer, seconds)
 
 
 def write_results(evaluation: FolderEvaluation, path: str | os.PathLike) -> Path:

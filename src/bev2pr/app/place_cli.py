@@ -23,7 +23,9 @@ def _add_place_source(p) -> None:
                                                         "(descriptors.npy + tokens.csv of that index)")
     g.add_argument("--images", metavar="DIR", help="instead, a folder of images with poses.csv: header "
                                                    "image,x,y in metres (optional heading_deg, token, scene, "
-                                                   "location, timestamp, camera); image paths relative to DIR")
+                                                   "location, timestamp, camera); image paths relative to DIR; or, "
+                                                   "without poses.csv, images named by VPR-datasets-downloader "
+                                                   "(@UTM_east@UTM_north@…@.jpg: x,y = UTM east, north)")
     g.add_argument("--camera", metavar="JSON", help="camera.json of the --images (needed by a model with the "
                                                     "structural stream; default: DIR/camera.json, or a camera "
                                                     "column of poses.csv): {\"width\", \"height\", "

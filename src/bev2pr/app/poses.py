@@ -20,6 +20,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -60,6 +61,9 @@ class PoseTable:
     heading_deg: np.ndarray
     units: str
     columns: dict[str, list[str]]
+    #: Where the positions come from: ``"poses.csv"`` here; ``"vpr-datasets-downloader"`` (the file names) for a
+    #: :class:`bev2pr.app.vpr_names.NamedPoseTable`.
+    format: ClassVar[str] = POSES_CSV
 
     def __len__(self) -> int:
         return len(self.image)
@@ -68,6 +72,10 @@ class PoseTable:
     def path(self) -> Path:
         """The ``poses.csv`` file."""
         return self.folder / POSES_CSV
+
+    def where(self, i: int) -> str:
+        """Row ``i`` in a message: ``…/poses.csv line 5 (a.jpg)``."""
+        return f"{self.path} line {i + 2} ({self.image[i]})"
 
     def column(self, name: str, what: str) -> list[str]:
         """The text column ``name``; :class:`PosesError` naming the columns there are when it is absent."""

@@ -11,7 +11,8 @@ import numpy as np
 from bev2pr.app.describe import embed, embed_loader, load_model, model_record, transform_of
 from bev2pr.app.images import CAMERA_JSON, folder_cameras, model_items
 from bev2pr.app.place.errors import PlaceBuildError
-from bev2pr.app.poses import METRES, read_poses
+from bev2pr.app.poses import METRES
+from bev2pr.app.vpr_names import read_folder
 from bev2pr.data.datamodules import VPRDataModule
 from bev2pr.data.errors import DatasetError
 from bev2pr.data.index import VPRIndex, carve_validation
@@ -35,7 +36,9 @@ class PlaceSource:
         dataroot, index_dir, version, split: the index source (and the index of a predictions source);
             ``None`` takes the checkpoint's ``data.dataroot`` / ``data.index_dir``.
         predictions: a ``bev2pr vpr predict`` output folder (``descriptors.npy``, ``tokens.csv``).
-        images: a folder of images with ``poses.csv``. camera: ``camera.json`` for it (structural models).
+        images: a folder of images with ``poses.csv``, or with positions in their names (VPR-datasets-downloader:
+            UTM east/north, :func:`bev2pr.app.vpr_names.read_folder`). camera: ``camera.json`` for it (structural
+            models).
     """
 
     kind: str = "index"
@@ -152,7 +155,7 @@ def _from_predictions(model: BEV2PRModule, ck: Stage2Checkpoint, source: PlaceSo
 
 def _from_images(model: BEV2PRModule, ck: Stage2Checkpoint, source: PlaceSource, batch_size: int,
                  progress: bool, skip: set[str]) -> tuple[np.ndarray, dict, dict]:
-    table = read_poses(source.images, "--images")
+    table = read_folder(source.images, "--images")
     if table.units != METRES:
         raise PlaceBuildError(f"{table.path} gives lat,lon: a place database keeps x,y in metres of one frame, so "
                               f"that every folder added to it agrees; project them first (e.g. to UTM), or evaluate "
@@ -188,7 +191,7 @@ def _from_images(model: BEV2PRModule, ck: Stage2Checkpoint, source: PlaceSource,
           "location": [cols.get("location", blank)[i] for i in keep],
           "timestamp": np.asarray(timestamps, np.int64)[sel], "image": [table.image[i] for i in keep]}
     distinct = {id(c): c for c in cameras or []}
-    record = {"kind": "images", "root": str(table.folder.absolute()),
+    record = {"kind": "images", "root": str(table.folder.absolute()), "format": table.format,
               "camera": next(iter(distinct.values())).to_json() if len(distinct) == 1 else None}
     return desc, kw, record
 
