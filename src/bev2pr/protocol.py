@@ -27,6 +27,11 @@ DIFFICULTIES = ("easy", "semi_hard", "hard")
 SPLITS = ("train", "test", "bev_only")
 #: The share of the training scenes both stages validate on (``data.val_fraction``), carved from train.
 DEFAULT_VAL_FRACTION = 0.15
+#: The format of a ``bev2pr synth`` town, in its output marker (``"format"``; none before format 2). Bumped when
+#: the town's files change; the dataset readers refuse a town of another format. 2: the map records use
+#: nuScenes' map token and file name of the location, ``maps/basemap/<location>.png`` exists, and lanes have edge
+#: lines across their start and end and arcline paths, in their direction of travel.
+SYNTH_FORMAT = 2
 #: The 13 tables of a nuScenes version folder, all of which nuscenes-devkit needs.
 NUSCENES_TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
                    "log", "scene", "sample", "sample_data", "sample_annotation", "map")

@@ -17,7 +17,8 @@ from pyquaternion import Quaternion
 
 from bev2pr.data.errors import DatasetError
 from bev2pr.data.tables import INT, STR, TableReader, load_nuscenes, load_table, vector
-from bev2pr.protocol import NUSCENES_TABLES, condition_from_description, names_condition
+from bev2pr.protocol import NUSCENES_TABLES, SYNTH_FORMAT, condition_from_description, names_condition
+from bev2pr.utils.io import read_output_marker
 from bev2pr.utils.warn import warn
 
 CHANNEL = "CAM_FRONT"
@@ -52,6 +53,7 @@ def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
     if not root.is_dir():
         raise DatasetError(f"nuScenes dataroot {root} does not exist; expected a folder holding '{version}/' "
                            f"(the tables), 'samples/' and 'maps/'")
+    check_synth_format(root)
     tdir = root / version
     if not tdir.is_dir():
         found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
@@ -68,6 +70,22 @@ def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
             raise DatasetError(f"map raster {png} (named in {tdir / 'map.json'}) is missing; nuScenes ships it "
                                f"under <dataroot>/maps/ and nuscenes-devkit needs it to load")
     return root
+
+
+def check_synth_format(root: Path) -> None:
+    """Raise a :class:`DatasetError` if ``root`` is a ``bev2pr synth`` town of another format than this bev2pr's.
+
+    A dataroot that ``bev2pr synth`` did not write (real nuScenes) has no output marker and passes.
+    """
+    marker = read_output_marker(root)
+    if marker is None or marker.get("command") != "synth":
+        return
+    got = marker.get("format", 1)  # towns before format 2 recorded none
+    if got != SYNTH_FORMAT:
+        raise DatasetError(f"{root} is a synthetic town of format {got} (bev2pr synth {marker.get('bev2pr', '?')}); "
+                           f"this bev2pr reads town format {SYNTH_FORMAT}, whose map records use nuScenes' own map "
+                           f"token and file name and whose lanes run in the ego's direction of travel: generate it "
+                           f"again, `bev2pr synth --out {root} --overwrite` with the options it was made with")
 
 
 @dataclass

@@ -14,16 +14,19 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from bev2pr.errors import Bev2prError
-from bev2pr.protocol import CONDITIONS, NUSCENES_TABLES
+from bev2pr.protocol import CONDITIONS, NUSCENES_TABLES, SYNTH_FORMAT
 from bev2pr.synth.config import (
     MAX_IMAGE_SIDE,
     WorldConfig,
     _is_int,
 )
 from bev2pr.synth.drive import KEYFRAME_DT_US, ScenePlan, plan_scenes
+from bev2pr.synth.ground import GROUND_RES
 from bev2pr.synth.nuscenes_format import (
     CAM_MOUNT,
+    NUSCENES_MAP_TOKENS,
     TokenFactory,
+    basemap_png,
     camera_mount_rotation,
     map_expansion,
     map_png,
@@ -84,9 +87,10 @@ def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), 
                    workers: int | None = None, progress: bool = True) -> Path:
     """Generate the synthetic town as a nuScenes dataroot at ``out``.
 
-    The dataroot holds ``<version>/*.json`` (all 13 tables), ``maps/<token>.png``,
-    ``maps/expansion/<location>.json`` and ``samples/CAM_FRONT/*.jpg``, and loads unchanged with
-    ``nuscenes.nuscenes.NuScenes(version, dataroot)`` and ``NuScenesMap(dataroot, location)``.
+    The dataroot holds ``<version>/*.json`` (all 13 tables), ``maps/<token>.png`` (the semantic prior, under
+    nuScenes' own map token of the location), ``maps/basemap/<location>.png``, ``maps/expansion/<location>.json``
+    and ``samples/CAM_FRONT/*.jpg``, and loads unchanged with ``nuscenes.nuscenes.NuScenes(version, dataroot)``,
+    ``NuScenesMap(dataroot, location)`` and ``BitMap(dataroot, location, 'semantic_prior' | 'basemap')``.
     It is written into a hidden sibling folder and renamed into place when complete
     (:func:`bev2pr.utils.io.atomic_output_dir`): an existing ``out`` is replaced only with
     ``overwrite`` and only if it is an earlier ``bev2pr synth`` output; an interrupted run leaves
@@ -102,15 +106,17 @@ def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), 
     if workers is not None and (not _is_int(workers) or not 1 <= workers <= MAX_WORKERS):
         raise Bev2prError(f"workers must be an integer from 1 to {MAX_WORKERS} (or None for all cores), "
                           f"got {workers!r}")
-    with atomic_output_dir(out, "synth", overwrite) as tmp:
+    with atomic_output_dir(out, "synth", overwrite, meta={"format": SYNTH_FORMAT}) as tmp:
         _write(tmp, config, workers, progress)
     return Path(out).absolute()
 
 
 def _town_and_drives(cfg: WorldConfig) -> tuple[Town, list[ScenePlan], bool]:
     """The town of a config, its scene drives, and whether it drives on the left (Singapore)."""
+    # Singapore drives on the left, Boston on the right: the lanes' direction of travel and the ego's drives both
+    # keep to that side, so the ego drives along its lanes.
     drive_left = cfg.location.startswith("singapore")
-    town = build_town(cfg.seed, *cfg.grid)
+    town = build_town(cfg.seed, *cfg.grid, drive_left=drive_left)
     return town, plan_scenes(town, cfg.scenes, cfg.seed, drive_left=drive_left, frames=cfg.frames_per_scene), drive_left
 
 
@@ -183,17 +189,24 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
             t_us += (len(plan.positions) + 50) * KEYFRAME_DT_US
     # Scenes in index order, like nuScenes.
     tables["scene"].sort(key=lambda r: r["name"])
-    map_token = tok("map", cfg.location)
+    # The map: nuScenes' own token and file name for the location, the semantic prior (drivable area) and the
+    # basemap (the ground at 10 px/m) as nuscenes-devkit's BitMap opens them, and the map expansion.
+    map_token = NUSCENES_MAP_TOKENS[cfg.location]
     tables["map"].append({"token": map_token, "log_tokens": [r["token"] for r in tables["log"]],
                           "category": "semantic_prior", "filename": f"maps/{map_token}.png"})
     (root / "maps" / "expansion").mkdir(parents=True)
-    cv2.imwrite(str(root / "maps" / f"{map_token}.png"), map_png(town))
+    (root / "maps" / "basemap").mkdir()
+    prior = map_png(town)
+    cv2.imwrite(str(root / "maps" / f"{map_token}.png"), prior)
+    renderer = Renderer(town)
+    cv2.imwrite(str(root / "maps" / "basemap" / f"{cfg.location}.png"),
+                basemap_png(renderer.ground.levels[int(round(np.log2(0.1 / GROUND_RES)))], prior.shape))
     write_json(root / "maps" / "expansion" / f"{cfg.location}.json", map_expansion(town, tok))
     for name in NUSCENES_TABLES:
         write_json(root / cfg.version / f"{name}.json", tables[name])
 
     # Render.
-    _RENDERER = Renderer(town)
+    _RENDERER = renderer
     n_workers = min(workers if workers is not None else min(os.cpu_count() or 1, 8), len(jobs))
     bar = tqdm(total=len(jobs), desc="bev2pr synth: rendering", unit="img", disable=not progress)
     try:

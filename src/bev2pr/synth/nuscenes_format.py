@@ -1,4 +1,4 @@
-"""Writing the town as a genuine nuScenes dataroot: the 13 tables, the map PNG and the map expansion."""
+"""Writing the town as a genuine nuScenes dataroot: the 13 tables, the map rasters and the map expansion."""
 from __future__ import annotations
 
 import hashlib
@@ -18,6 +18,14 @@ NUSCENES_CAM_FRONT_K = np.array([[1266.417203046554, 0.0, 816.2670197447984],
                                  [0.0, 1266.417203046554, 491.50706579294757],
                                  [0.0, 0.0, 1.0]])
 NUSCENES_CAM_SIZE = (1600, 900)
+#: nuScenes' own ``map`` token of each location: its semantic prior is ``maps/<token>.png``, the name
+#: nuscenes-devkit's ``BitMap(dataroot, location, 'semantic_prior')`` opens.
+NUSCENES_MAP_TOKENS = {
+    "singapore-onenorth": "53992ee3023e5494b90c316c183be829",
+    "singapore-hollandvillage": "37819e65e09e5547b8a3ceaefba56bb2",
+    "singapore-queenstown": "93406b464a165eaba6d9de76ca09f5da",
+    "boston-seaport": "36092f0b03a857c6a3403e25b4b7aab3",
+}
 CAM_MOUNT = np.array([1.70, 0.016, 1.51])  # ego frame: ahead, left, up (m)
 
 # Camera axes (OpenCV: x right, y down, z forward) expressed in the ego frame (x forward, y left, z up).
@@ -123,14 +131,23 @@ def map_expansion(town: Town, tok: TokenFactory) -> dict:
         layers["road_segment"].append({"token": t, "polygon_token": add_polygon(e.key, e.geom),
                                        "is_intersection": bool(e.attrs["is_intersection"]),
                                        "drivable_area_token": da_token})
+    arclines: dict[str, list[dict]] = {}
     for e in town.layer("lane"):
-        g = e.geom
+        token = tok("lane", e.key)
+        polygon_token = add_polygon(e.key, e.geom)
+        ext = polygons[-1]["exterior_node_tokens"]
+        # The edge lines are the polygon's own nodes across its start and its end: the devkit's get_next_roads
+        # looks for a lane's to-edge nodes among the exterior nodes of the records that follow it.
+        edge_lines = {}
+        for end in ("from", "to"):
+            edge_lines[end] = tok("line", f"{e.key}/{end}")
+            lines.append({"token": edge_lines[end], "node_tokens": [ext[k] for k in e.attrs[f"{end}_edge"]]})
         layers["lane"].append({
-            "token": tok("lane", e.key), "polygon_token": add_polygon(e.key, g), "lane_type": "CAR",
-            "from_edge_line_token": add_line(f"{e.key}/from", g[[0, -1]]),
-            "to_edge_line_token": add_line(f"{e.key}/to", g[[len(g) // 2 - 1, len(g) // 2]]),
+            "token": token, "polygon_token": polygon_token, "lane_type": "CAR",
+            "from_edge_line_token": edge_lines["from"], "to_edge_line_token": edge_lines["to"],
             "left_lane_divider_segments": [], "right_lane_divider_segments": [],
         })
+        arclines[token] = arcline_paths(e.attrs["centre"])
     for e in town.layer("ped_crossing"):
         layers["ped_crossing"].append({"token": tok("ped_crossing", e.key), "polygon_token": add_polygon(e.key, e.geom),
                                        "road_segment_token": seg_token[e.attrs["road_segment"]]})
@@ -152,8 +169,41 @@ def map_expansion(town: Town, tok: TokenFactory) -> dict:
         "canvas_edge": [float(town.extent[0]), float(town.extent[1])],
         "polygon": polygons, "line": lines, "node": nodes,
         **layers,
-        "arcline_path_3": {}, "connectivity": {},
+        "arcline_path_3": arclines, "connectivity": {},
     }
+
+
+ARCLINE_PIECE = 5.0  # m of a lane's centre line per arcline path
+
+
+def arcline_paths(centre: np.ndarray) -> list[dict]:
+    """A centre line ``(N, 2)`` (start to end, points ~0.5 m apart) as nuScenes arcline paths, ~5 m each.
+
+    Each path is one circular arc (shape ``LSL`` or ``RSR``, all of its length in the first segment) from a point of
+    the line, tangent to it there, to the path's last point: nuscenes-devkit's ``discretize_lane`` and
+    ``pose_at_length`` retrace the line to a few millimetres on the town's gentle curves.
+    """
+    centre = np.asarray(centre, dtype=np.float64)
+    step = np.gradient(centre, axis=0)
+    yaw = np.arctan2(step[:, 1], step[:, 0])
+    length = float(np.linalg.norm(np.diff(centre, axis=0), axis=1).sum())
+    n = max(1, int(round(length / ARCLINE_PIECE)))
+    cuts = np.unique(np.round(np.linspace(0, len(centre) - 1, n + 1)).astype(int))
+    paths = []
+    for i, j in zip(cuts[:-1], cuts[1:]):
+        chord = centre[j] - centre[i]
+        dist = float(np.linalg.norm(chord))
+        half_turn = float(np.angle(np.exp(1j * (np.arctan2(chord[1], chord[0]) - yaw[i]))))  # chord vs tangent
+        if abs(half_turn) < 1e-9:
+            shape, radius, arc = "LSR", 999.999, [0.0, dist, 0.0]  # straight (nuScenes' radius of a straight path)
+        else:
+            radius = dist / (2 * abs(np.sin(half_turn)))
+            shape, arc = ("LSL" if half_turn > 0 else "RSR"), [2 * abs(half_turn) * radius, 0.0, 0.0]
+        end_yaw = float(np.angle(np.exp(1j * (yaw[i] + 2 * half_turn))))
+        paths.append({"start_pose": [float(centre[i, 0]), float(centre[i, 1]), float(yaw[i])],
+                      "end_pose": [float(centre[j, 0]), float(centre[j, 1]), end_yaw],
+                      "shape": shape, "radius": float(radius), "segment_length": [float(v) for v in arc]})
+    return paths
 
 
 def map_png(town: Town) -> np.ndarray:
@@ -164,3 +214,16 @@ def map_png(town: Town) -> np.ndarray:
     polys = [np.round((e.geom / res - 0.5) * 16).astype(np.int32) for e in town.layer("road_segment")]
     cv2.fillPoly(img, polys, 255, shift=4)
     return img[::-1].copy()
+
+
+def basemap_png(ground_10px_per_m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The basemap raster (``maps/basemap/<location>.png``): the ground's brightness at 10 px/m, row 0 = max y.
+
+    nuScenes' basemap is a lidar intensity map, where paint is bright on dark asphalt; the town's stand-in is the
+    luminance of its ground texture (``ground_10px_per_m``: RGB, row 0 = min y), cut or padded to ``shape``, the
+    semantic prior's (height, width).
+    """
+    gray = cv2.cvtColor(np.ascontiguousarray(ground_10px_per_m[: shape[0], : shape[1]]), cv2.COLOR_RGB2GRAY)
+    out = np.zeros(shape, np.uint8)
+    out[: gray.shape[0], : gray.shape[1]] = gray
+    return out[::-1].copy()

@@ -151,10 +151,11 @@ def _block_sizes(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(rng.uniform(70.0, 100.0, size=n - 1))])
 
 
-def build_town(seed: int = 0, nx: int = 4, ny: int = 3) -> Town:
+def build_town(seed: int = 0, nx: int = 4, ny: int = 3, drive_left: bool = False) -> Town:
     """Build the town for ``seed``: ``nx`` column streets × ``ny`` row streets.
 
-    Deterministic: the same arguments give the same town.
+    ``drive_left``: its lanes keep left (Singapore) instead of right (Boston); only their direction of travel
+    changes, not the town. Deterministic: the same arguments give the same town.
     """
     if nx < 2 or ny < 2:
         raise Bev2prError(f"a town needs at least 2x2 streets, got nx={nx}, ny={ny}")
@@ -175,12 +176,34 @@ def build_town(seed: int = 0, nx: int = 4, ny: int = 3) -> Town:
     crossings_at = {(i, j) for i in range(nx) for j in range(ny) if rng.random() < 0.8}
 
     elements: list[MapElement] = []
-    _road_elements(elements, warp, xs, ys, rows, cols, crossings_at)
+    _road_elements(elements, warp, xs, ys, rows, cols, crossings_at, drive_left)
     boxes, poles, lamps = _roadside(elements, warp, xs, ys, rows, cols, size, rng)
     return Town(warp, xs, ys, rows, cols, elements, boxes, poles, lamps, extent, crossings_at, seed)
 
 
-def _road_elements(elements, warp, xs, ys, rows, cols, crossings_at) -> None:
+def _lane(warp: Warp, start: np.ndarray, end: np.ndarray, attrs: dict, key: str) -> MapElement:
+    """A lane from plan point ``start`` to ``end`` (its centre line, in its direction of travel), LANE_WIDTH wide.
+
+    Its polygon runs start-right → end-right → end-left → start-left (counter-clockwise), and ``attrs`` gets
+    ``from_edge`` and ``to_edge``, the indices of the polygon's nodes across its start and its end (right to left),
+    and ``centre``, its centre line in the global frame every 0.5 m, start to end.
+    """
+    t = (end - start) / np.linalg.norm(end - start)
+    r = 0.5 * LANE_WIDTH * np.array([t[1], -t[0]])  # to the right of the direction of travel
+    corners = np.array([start + r, end + r, end - r, start - r])
+    sides = np.linalg.norm(np.diff(np.vstack([corners, corners[:1]]), axis=0), axis=1)
+    # Node index of each corner in the polygon densified every 1 m (as densify splits each side).
+    first = np.concatenate([[0], np.cumsum(np.maximum(1, np.ceil(sides / 1.0)).astype(int))])
+    n = int(first[4])
+    attrs = {**attrs, "from_edge": [0, *range(n - 1, int(first[3]) - 1, -1)],
+             "to_edge": list(range(int(first[1]), int(first[2]) + 1)),
+             "centre": warp(densify(np.array([start, end]), 0.5))}
+    geom = warp(densify(corners, 1.0, closed=True))
+    assert len(geom) == n
+    return MapElement("lane", geom, attrs=attrs, key=key)
+
+
+def _road_elements(elements, warp, xs, ys, rows, cols, crossings_at, drive_left=False) -> None:
     """Road segments, lanes, dividers and crossings of every intersection and street edge."""
     nx, ny = len(xs), len(ys)
 
@@ -213,13 +236,16 @@ def _road_elements(elements, warp, xs, ys, rows, cols, crossings_at) -> None:
 
             elements.append(MapElement("road_segment", W(P(a, c - hw, b, c + hw)),
                                        attrs={"is_intersection": False}, key=key))
-            # Lanes: "pos" travels +u; right of +u is -v on rows (x, y) and +v on columns (v = x, u = y).
+            # Lanes: "pos" travels +u, "neg" -u, each on its traffic side of the centre line. The right of +u is
+            # -v on rows (x, y) and +v on columns (v = x, u = y); left-hand traffic keeps to the other side.
             right = -1.0 if street.axis == 0 else 1.0
-            for d, sign in (("pos", right), ("neg", -right)):
+            keep = -right if drive_left else right
+            for d, sign, (u_from, u_to) in (("pos", keep, (a, b)), ("neg", -keep, (b, a))):
                 for lane in range(street.lanes_per_dir):
-                    v0, v1 = sorted((c + sign * lane * LANE_WIDTH, c + sign * (lane + 1) * LANE_WIDTH))
-                    elements.append(MapElement("lane", W(P(a, v0, b, v1)),
-                                               attrs={"direction": d, "lane": lane}, key=f"{key}:lane:{d}:{lane}"))
+                    v = c + sign * (lane + 0.5) * LANE_WIDTH
+                    start, end = (np.array([u, v]) if street.axis == 0 else np.array([v, u]) for u in (u_from, u_to))
+                    elements.append(_lane(warp, start, end, attrs={"direction": d, "lane": lane},
+                                          key=f"{key}:lane:{d}:{lane}"))
             u0, u1 = a + DIVIDER_STOP, b - DIVIDER_STOP
             if u1 > u0:
                 elements.append(MapElement("road_divider", L(u0, u1, c), key=f"{key}:road_divider"))

@@ -37,7 +37,7 @@ import numpy as np
 from bev2pr.errors import Bev2prError
 from bev2pr.utils.warn import warn
 
-#: Written last into every output folder: ``{"command", "entries", "bev2pr"}``.
+#: Written last into every output folder: ``{"command", "entries", "bev2pr"}`` and the command's own keys.
 OUTPUT_MARKER = ".bev2pr-output.json"
 #: Written first into a partial folder: ``{"command", "pid", "host"}``; lets a later run recognise it.
 PARTIAL_MARKER = ".bev2pr-partial.json"
@@ -55,6 +55,11 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:  # another user's live process
         return True
     return True
+
+
+def read_output_marker(folder: str | os.PathLike) -> dict | None:
+    """The :data:`OUTPUT_MARKER` of ``folder`` (``None`` if it has none or it is not a JSON object)."""
+    return _read_json(Path(folder) / OUTPUT_MARKER)
 
 
 def _read_json(path: Path) -> dict | None:
@@ -225,9 +230,10 @@ def _signals_blocked() -> Iterator[None]:
 
 @contextmanager
 def atomic_output_dir(out: str | os.PathLike, command: str, overwrite: bool = False,
-                      flag: str = "--out") -> Iterator[Path]:
+                      flag: str = "--out", meta: dict | None = None) -> Iterator[Path]:
     """Yield a partial folder to fill; on success it replaces ``out`` in one rename (see the module doc).
 
+    ``meta``: more keys for the folder's :data:`OUTPUT_MARKER` (e.g. ``{"format": 2}``, the output's format).
     On any exception, SIGINT and SIGTERM included, the partial folder is removed and ``out`` is untouched.
     Raises :class:`OutputExistsError` before any work when ``out`` may not be written.
     """
@@ -246,7 +252,8 @@ def atomic_output_dir(out: str | os.PathLike, command: str, overwrite: bool = Fa
             entries = sorted(p.name for p in tmp.iterdir())
             # No time stamp: outputs of the same inputs stay byte-identical.
             write_text_atomic(tmp / OUTPUT_MARKER, json.dumps({"command": command, "entries": entries,
-                                                               "bev2pr": _version()}, indent=1) + "\n")
+                                                               "bev2pr": _version(), **(meta or {})},
+                                                              indent=1) + "\n")
             check_output_dir(out, command, overwrite, flag)  # nothing appeared there meanwhile
             trash = _new_sibling(out, "old", command) if out.exists() else None
             with _signals_blocked():
