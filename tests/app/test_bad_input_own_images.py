@@ -1,13 +1,23 @@
 """Bad input to ``bev2pr eval`` and ``bev2pr.load(...).describe`` (the contract: tests/conftest.py): one line each,
 naming what is wrong and what would do, and no results file left behind."""
+import json
+import os
 import re
+import shutil
+import subprocess
+import sys
+import warnings
 
+import cv2
 import numpy as np
 import pytest
 from PIL import Image
 
 import bev2pr
-from bev2pr.app.images import ImageInputError
+from bev2pr.app.describe import DeviceError
+from bev2pr.app.images import ImageInputError, VehicleCamera
+from bev2pr.app.poses import PosesError, read_poses
+from bev2pr.errors import Bev2prError
 from helpers import listing, run_cli, write_tiny_stage2
 
 
@@ -15,6 +25,16 @@ from helpers import listing, run_cli, write_tiny_stage2
 def bev_ckpt(stage1_ckpt, tmp_path_factory):
     path = tmp_path_factory.mktemp("bad_eval") / "bev.ckpt"
     write_tiny_stage2(path, stage1_ckpt, structural=True)
+    return path
+
+
+#: A camera of the 96×54 images of :func:`_folder`.
+CAMERA = {"width": 96, "height": 54, "camera_intrinsic": [[50, 0, 48], [0, 50, 27], [0, 0, 1]],
+          "rotation": [0.5, -0.5, 0.5, -0.5], "translation": [0, 0, 1.5]}
+
+
+def _camera(path, **changes):
+    path.write_text(json.dumps({**CAMERA, **changes}))
     return path
 
 
@@ -69,6 +89,19 @@ CASES = {
                                  r"no query has a database image within 25 m: recall is undefined; check that both "
                                  r"folders' poses are in one frame and units"),
     "a bad radius": ({}, {}, ["--radius", "-5"], r"argument --radius: must be > 0, got -5"),
+    "one image listed twice in two spellings": (dict(rows=["0.png,0,0,90", "1.png,2,0,90", "2.png,4,0,90",
+                                                           "./0.png,6,0,90"]), {}, [],
+                                                r"q/poses.csv: line 5 repeats the image './0.png' of line 2 \(as "
+                                                r"'0.png': the same file\); give each image one line"),
+    "a poses.csv separated by ;": (dict(header="image;x;y;heading_deg", rows=[f"{i}.png;{i}.0;0;90"
+                                                                              for i in range(3)]), {}, [],
+                                   r"q/poses.csv lacks the column image \(its header 'image;x;y;heading_deg' is "
+                                   r"separated by ';'; poses.csv is comma-separated"),
+    "a device torch does not know": ({}, {}, ["--device", "gpu"],
+                                     r"device 'gpu' is not a torch device; give cpu, cuda, cuda:N or mps"),
+    "a GPU the machine lacks": ({}, {}, ["--device", "cuda:99"],
+                                r"device 'cuda:99': this machine has (no CUDA GPU; give cpu|\d+ CUDA GPU\(s\), "
+                                r"cuda:0 … cuda:\d+)"),
 }
 
 
@@ -100,8 +133,7 @@ def test_describe_refuses(bev_ckpt):
     with pytest.raises(ImageInputError, match=r"bev.ckpt has the structural \(BEV\) stream, which needs each image's "
                                               r"camera: describe\(images, cameras=...\)"):
         model.describe([image])
-    camera = {"width": 96, "height": 54, "camera_intrinsic": [[50, 0, 48], [0, 50, 27], [0, 0, 1]],
-              "rotation": [0.5, -0.5, 0.5, -0.5], "translation": [0, 0, 1.5]}
+    camera = CAMERA
     with pytest.raises(ImageInputError, match=r"image 0 is a float32 array of shape \(54, 96, 3\); give RGB "
                                               r"\(H, W, 3\) uint8 \(multiply floats in \[0, 1\] by 255"):
         model.describe([image.astype(np.float32)], camera)
@@ -114,3 +146,219 @@ def test_describe_refuses(bev_ckpt):
     with pytest.raises(ImageInputError, match=r"image 0 is a list; give an RGB"):
         model.describe([[1, 2, 3]], camera)
     assert model.describe(image, camera).shape == (1, 48)
+
+
+def test_eval_refuses_an_empty_poses_csv(bev_ckpt, tmp_path, capsys):
+    _folder(tmp_path / "db")
+    _folder(tmp_path / "q")
+    (tmp_path / "q" / "poses.csv").write_bytes(b"")
+    msg = _eval(bev_ckpt, tmp_path, capsys)
+    assert re.search(r"q/poses.csv is empty \(0 bytes\); it needs a header image,x,y", msg), msg
+
+
+def test_image_paths_are_compared_normalised(tmp_path):
+    folder = _folder(tmp_path / "f", rows=["0.png,0,0,90", "1.png,2,0,90", "2.png,4,0,90", "sub/../1.png,6,0,90"])
+    (folder / "sub").mkdir()
+    with pytest.raises(PosesError, match=r"line 5 repeats the image 'sub/../1.png' of line 3 \(as '1.png'"):
+        read_poses(folder)
+    (folder / "poses.csv").write_text("image,x,y\n./0.png,0,0\n1.png,2,0\nsub/../2.png,4,0\n")
+    table = read_poses(folder, every_image=True)  # no image left "unlisted" by its spelling
+    assert table.image == ["0.png", "1.png", "2.png"]
+
+
+BAD_CAMERAS = {  # what --camera (or the folder's camera.json) holds → the message
+    "negative focal lengths": (dict(camera_intrinsic=[[-50, 0, 48], [0, -50, 27], [0, 0, 1]]),
+                               r"'camera_intrinsic' has focal lengths fx = -50, fy = -50; both must be positive"),
+    "zero focal lengths": (dict(camera_intrinsic=[[0, 0, 48], [0, 0, 27], [0, 0, 1]]),
+                           r"'camera_intrinsic' has focal lengths fx = 0, fy = 0; both must be positive pixels"),
+    "a transposed matrix": (dict(camera_intrinsic=[[50, 0, 0], [0, 50, 0], [48, 27, 1]]),
+                            r"'camera_intrinsic' is \[\[50.0, .*\]\], not a pinhole matrix \[\[fx, 0, cx\], "
+                            r"\[0, fy, cy\], \[0, 0, 1\]\] .*\(transposed\?"),
+}
+
+
+@pytest.mark.parametrize("where", ["--camera", "the folder's camera.json"])
+@pytest.mark.parametrize("case", list(BAD_CAMERAS))
+def test_eval_refuses_a_bad_camera(case, where, bev_ckpt, tmp_path, capsys):
+    changes, message = BAD_CAMERAS[case]
+    _folder(tmp_path / "db")
+    _folder(tmp_path / "q")
+    cam = _camera(tmp_path / "db" / "camera.json", **changes)
+    flags = ["--camera", str(cam)] if where == "--camera" else []
+    msg = _eval(bev_ckpt, tmp_path, capsys, *flags)
+    assert re.search(rf"camera file .*db/camera.json: {message}", msg), msg
+    assert "a camera.json holds {\"width\": W" in msg  # what would be right
+
+
+def test_eval_refuses_camera_and_a_camera_column(bev_ckpt, tmp_path, capsys):
+    """--camera beside a camera column: refused whatever --camera holds (here: a key missing), never ignored."""
+    for name in ("db", "q"):
+        _folder(tmp_path / name, header="image,x,y,heading_deg,camera",
+                rows=[f"{i}.png,{i * 2.0},0,90,rig.json" for i in range(3)])
+        _camera(tmp_path / name / "rig.json")
+    broken = tmp_path / "db" / "camera.json"
+    broken.write_text(json.dumps({k: v for k, v in CAMERA.items() if k != "rotation"}))
+    msg = _eval(bev_ckpt, tmp_path, capsys, "--camera", str(broken))
+    assert re.search(r"--camera .*db/camera.json was given, and .*db/poses.csv has a camera column too .*give one "
+                     r"of the two: drop --camera to use the column, or drop the column", msg), msg
+
+
+def _cut_jpeg(path):
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(path), cv2.resize(rng.integers(0, 256, (9, 16, 3), dtype=np.uint8), (96, 54)))
+    whole = path.read_bytes()
+    path.write_bytes(whole[:len(whole) // 2])
+    return path
+
+
+def test_a_jpeg_cut_short_is_refused_by_name(bev_ckpt, tmp_path, capsys):
+    _folder(tmp_path / "db")
+    _folder(tmp_path / "q", rows=["0.png,0,0,90", "1.png,2,0,90", "2.png,4,0,90", "cut.jpg,6,0,90"])
+    cut = _cut_jpeg(tmp_path / "q" / "cut.jpg")
+    _camera(tmp_path / "db" / "camera.json")
+    msg = _eval(bev_ckpt, tmp_path, capsys, "--camera", str(tmp_path / "db" / "camera.json"))
+    assert re.search(rf"^bev2pr eval: {re.escape(str(cut))} is a JPEG cut short \(\d+ bytes, no end-of-image "
+                     rf"marker: an interrupted copy or download\?\)", msg), msg
+    model = bev2pr.load(bev_ckpt, device="cpu")
+    with pytest.raises(ImageInputError, match=rf"image 0 {re.escape(str(cut))} is a JPEG cut short"):
+        model.describe(cut, CAMERA)
+    with pytest.raises(ImageInputError, match=r"image 0: the PIL image \(mode 'RGB'\) cannot be read as RGB \(image "
+                                              r"file is truncated"):
+        model.describe(Image.open(cut), CAMERA)
+    whole = tmp_path / "whole.jpg"
+    whole.write_bytes(cut.read_bytes() + b"")  # a whole JPEG with bytes after its end marker is read
+    cv2.imwrite(str(whole), np.zeros((54, 96, 3), np.uint8))
+    whole.write_bytes(whole.read_bytes() + b"\0" * 64)
+    assert model.describe(whole, CAMERA).shape == (1, 48)
+
+
+def test_describe_refuses_a_bad_camera(bev_ckpt):
+    model = bev2pr.load(bev_ckpt, device="cpu")
+    image = np.zeros((54, 96, 3), np.uint8)
+    for changes, message in BAD_CAMERAS.values():
+        with pytest.raises(ImageInputError, match=rf"^camera: {message}"):
+            model.describe(image, {**CAMERA, **changes})
+    with pytest.raises(ImageInputError, match=r"^camera 1: 'camera_intrinsic' has focal lengths fx = -50"):
+        model.describe([image, image], [CAMERA, {**CAMERA, **BAD_CAMERAS["negative focal lengths"][0]}])
+    with pytest.raises(ImageInputError, match=r"^VehicleCamera: 'camera_intrinsic' has focal lengths fx = 0"):
+        VehicleCamera(96, 54, np.array([[0, 0, 48], [0, 0, 27], [0, 0, 1.0]]), np.eye(3), np.zeros(3))
+
+
+def test_describe_reads_16_bit_pil_images_as_cv2_reads_the_file(bev_ckpt, tmp_path):
+    model = bev2pr.load(bev_ckpt, device="cpu")
+    grey = (np.linspace(0, 65535, 96)[None, :] * np.linspace(0.2, 1, 54)[:, None]).astype(np.uint16)
+    png = tmp_path / "g16.png"
+    cv2.imwrite(str(png), grey)
+    pil = Image.open(png)
+    assert pil.mode == "I;16"
+    from_file = model.describe(png, CAMERA)
+    assert np.array_equal(model.describe(pil, CAMERA), from_file)
+    assert not np.allclose(model.describe(pil.convert("RGB"), CAMERA), from_file, atol=1e-3)  # PIL clips to white
+    for mode in ("I", "F"):
+        with pytest.raises(ImageInputError, match=rf"image 0 is a PIL image of mode '{mode}' .*no one range to scale "
+                                                  rf"to 8 bits; give mode RGB or L \(8 bits\) or I;16"):
+            model.describe(pil.convert(mode), CAMERA)
+    with pytest.raises(ImageInputError, match=r"image 0 is a uint16 array of shape \(54, 96, 3\); give RGB .*divide "
+                                              r"by 256"):
+        model.describe(np.repeat(grey[..., None], 3, axis=2), CAMERA)
+
+
+def test_describe_warns_of_tiny_images_and_refuses_slivers(bev_ckpt):
+    model = bev2pr.load(bev_ckpt, device="cpu")  # its input: 176×64
+    one = {**CAMERA, "width": 1, "height": 1, "camera_intrinsic": [[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]]}
+    with pytest.warns(UserWarning, match=r"image 0 is 1×1 pixels: a side under 32 px holds too little of a place \("
+                                         r"it is resized to the checkpoint's 176×64 input\)"):
+        assert model.describe(np.zeros((1, 1, 3), np.uint8), one).shape == (1, 48)
+    tall = {**CAMERA, "height": 2000, "camera_intrinsic": [[50, 0, 48], [0, 50, 1000], [0, 0, 1]]}
+    with pytest.warns(UserWarning, match=r"image 0 is 96×2000 pixels: the checkpoint's 176×64 input keeps 1/57 of "
+                                         r"its height"):
+        model.describe(np.zeros((2000, 96, 3), np.uint8), tall)
+    strip = {**CAMERA, "width": 1, "height": 5000, "camera_intrinsic": [[1, 0, 0.5], [0, 1, 2500], [0, 0, 1]]}
+    with pytest.raises(ImageInputError, match=r"image 0 is 1×5000 pixels: the checkpoint's 176×64 input would keep "
+                                              r"1/13750 of its height .*crop it to an aspect ratio nearer 176:64"):
+        model.describe(np.zeros((5000, 1, 3), np.uint8), strip)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.describe([np.zeros((1, 1, 3), np.uint8)] * 5, one)
+    lines = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+    assert len(lines) == 4 and lines[-1].startswith("5 images in all are too small or too narrow"), lines
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model.describe(np.zeros((54, 96, 3), np.uint8), CAMERA)  # an ordinary image: no warning
+
+
+def test_load_refuses_a_device_the_machine_lacks(bev_ckpt):
+    with pytest.raises(DeviceError, match=r"^device 'gpu' is not a torch device; give cpu, cuda, cuda:N or mps$"):
+        bev2pr.load(bev_ckpt, device="gpu")
+    with pytest.raises(Bev2prError, match=r"^device 'cuda:99': this machine has"):
+        bev2pr.load(bev_ckpt, device="cuda:99")
+
+
+@pytest.mark.parametrize("kind", ["text", "truncated"])
+def test_eval_refuses_a_checkpoint_torch_cannot_read(kind, bev_ckpt, tmp_path, capsys):
+    _folder(tmp_path / "db")
+    _folder(tmp_path / "q")
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint\n" if kind == "text" else bev_ckpt.read_bytes()[:4096])
+    msg = _eval(bad, tmp_path, capsys)
+    reason = "Unsupported operand" if kind == "text" else "PytorchStreamReader failed reading zip archive"
+    assert re.search(rf"^bev2pr eval: .*bad.ckpt is not a readable torch checkpoint \(truncated, or not a \.ckpt: "
+                     rf"{reason}[^()]*\); give a Stage II checkpoint", msg), msg
+    assert "weights_only" not in msg and "arbitrary code" not in msg and "\n" not in msg.strip()
+    with pytest.raises(Bev2prError, match=r"bad.ckpt is not a readable torch checkpoint \(truncated") as err:
+        bev2pr.load(bad)
+    assert "weights_only" not in str(err.value)
+
+
+OUTPUTS = {  # the flags → the message; each refused before the checkpoint is read (it does not exist here)
+    "--out and --picture one file": (["--out", "{tmp}/x.png", "--picture", "{tmp}/x.png"],
+                                     r"--out .*x.png and --picture .*x.png are the same file: the picture would "
+                                     r"replace the results; give two names"),
+    "--picture of a suffix cv2 does not write": (["--picture", "{tmp}/pic.txt"],
+                                                 r"--picture .*pic.txt: cv2 writes no image as .txt; give a .png"),
+    "--picture without a suffix": (["--picture", "{tmp}/pic"], r"--picture .*pic: cv2 writes no image without a "
+                                                                 r"suffix"),
+    "--out a folder": (["--out", "{tmp}/afolder"], r"--out .*afolder is a folder; give a file name \(e.g. --out "
+                                                   r".*afolder/results.json\)"),
+    "--out a folder, --overwrite": (["--out", "{tmp}/afolder", "--overwrite"], r"--out .*afolder is a folder"),
+    "--picture a folder": (["--picture", "{tmp}/afolder"], r"--picture .*afolder is a folder; give a file name"),
+}
+
+
+@pytest.mark.parametrize("case", list(OUTPUTS))
+def test_eval_checks_its_outputs_before_any_work(case, tmp_path, capsys):
+    flags, message = OUTPUTS[case]
+    _folder(tmp_path / "db")
+    _folder(tmp_path / "q")
+    (tmp_path / "afolder").mkdir()
+    msg = _eval(tmp_path / "no.ckpt", tmp_path, capsys, *[f.format(tmp=tmp_path) for f in flags])
+    assert re.search(message, msg), msg
+    assert listing(tmp_path / "afolder") == []
+
+
+@pytest.mark.parametrize("flag", ["--out", "--picture"])
+def test_eval_checks_its_outputs_are_writable_first(flag, tmp_path):
+    """Run as an ordinary user would (root drops the capabilities that bypass permission bits)."""
+    prefix = []
+    if os.geteuid() == 0:
+        if shutil.which("setpriv") is None:
+            pytest.skip("root without setpriv writes into read-only folders")
+        caps = "-dac_override,-dac_read_search,-fowner"
+        prefix = ["setpriv", f"--inh-caps={caps}", f"--bounding-set={caps}"]
+    _folder(tmp_path / "db")
+    _folder(tmp_path / "q")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    target = ro / ("results.json" if flag == "--out" else "pic.png")
+    others = ["--out", str(tmp_path / "results.json")] if flag == "--picture" else []
+    ro.chmod(0o555)
+    try:  # no.ckpt does not exist: the output is checked before the checkpoint is read
+        out = subprocess.run([*prefix, sys.executable, "-m", "bev2pr", "eval", "--ckpt", str(tmp_path / "no.ckpt"),
+                              "--database", str(tmp_path / "db"), "--queries", str(tmp_path / "q"), *others, flag,
+                              str(target), "--no-progress"], capture_output=True, text=True, timeout=120)
+    finally:
+        ro.chmod(0o755)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    assert f"cannot write {flag} {target}: its folder {ro} does not let bev2pr create entries (Permission " \
+           f"denied)" in out.stderr, out.stderr
+    assert listing(ro) == [] and not (tmp_path / "results.json").exists()

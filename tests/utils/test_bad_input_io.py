@@ -133,6 +133,20 @@ def test_preview_file_is_not_overwritten(tmp_path, capsys):
     assert dangling.is_symlink()
 
 
+def test_an_image_suffix_cv2_cannot_write_is_one_error(tmp_path):
+    """cv2.imencode raises for an unknown suffix (it does not return False): one Bev2prError, nothing written."""
+    import numpy as np
+
+    from bev2pr.errors import Bev2prError
+    from bev2pr.utils.io import write_image_atomic
+
+    for name in ("pic.txt", "pic"):
+        with pytest.raises(Bev2prError, match=rf"cannot write .*{name}: cv2 cannot encode an image of shape "
+                                              rf"\(4, 4, 3\) as (.txt|a file without a suffix); give a .png"):
+            write_image_atomic(tmp_path / name, np.zeros((4, 4, 3), np.uint8), strict=True)
+    assert listing(tmp_path) == []
+
+
 def test_out_below_a_file(tmp_path, capsys):
     (tmp_path / "afile").write_text("x")
     msg = run_cli(["synth", "--out", str(tmp_path / "afile" / "w"), "--no-progress"], capsys)

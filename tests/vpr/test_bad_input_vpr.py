@@ -36,8 +36,23 @@ def test_stage1_checkpoint_errors(tmp_path):
     with pytest.raises(CheckpointError, match=r"tensor.ckpt is not a Lightning checkpoint \(no state_dict\)"):
         BEV2PRModule(str(tmp_path / "tensor.ckpt"))
     (tmp_path / "text.ckpt").write_text("not a checkpoint")
-    with pytest.raises(CheckpointError, match=r"text.ckpt is not a readable torch checkpoint"):
+    with pytest.raises(CheckpointError, match=r"text.ckpt is not a readable torch checkpoint \(truncated, or not a "
+                                              r"\.ckpt: Unsupported operand \d+\); give a checkpoint of") as err:
         BEV2PRModule(str(tmp_path / "text.ckpt"))
+    assert "weights_only" not in str(err.value)  # torch's advice to unpickle anything is not passed on
+    (tmp_path / "empty.ckpt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match=r"empty.ckpt is not a readable torch checkpoint \(it is empty: 0 "
+                                              r"bytes\)"):
+        BEV2PRModule(str(tmp_path / "empty.ckpt"))
+    import pathlib
+
+    torch.save({"state_dict": {}, "path": pathlib.PurePosixPath("/x")}, tmp_path / "objects.ckpt")
+    with pytest.raises(CheckpointError, match=r"objects.ckpt is not a readable torch checkpoint \(it holds a Python "
+                                              r"object that bev2pr does not unpickle: Unsupported global: GLOBAL "
+                                              r"pathlib.PurePosixPath[^;]*; bev2pr reads checkpoints with "
+                                              r"weights_only, tensors and plain values only\)") as err:
+        BEV2PRModule(str(tmp_path / "objects.ckpt"))
+    assert "weights_only=False" not in str(err.value) and "add_safe_globals" not in str(err.value)
     with pytest.raises(CheckpointError, match="needs stage1_checkpoint .*; for a single-stream baseline set both"):
         BEV2PRModule(None)
 

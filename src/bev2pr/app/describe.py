@@ -181,15 +181,25 @@ class ImageDescriber:
 
         Args:
             images: one image or a sequence of images (:data:`ImageLike`), or an ``(N, H, W, 3)`` uint8 array; any
-                size: each goes through the checkpoint's ``ResizeCrop``. Read one batch at a time.
+                size: each goes through the checkpoint's ``ResizeCrop`` (scaled to cover its input, the rest cropped).
+                Read one batch at a time. A file is read as ``cv2.imread`` reads it (16 bits scaled by 1/256). A PIL
+                image may be of any mode PIL converts to RGB, or 16-bit grey (``I;16``), scaled by 1/256 as cv2
+                reads the same file; modes ``I`` and ``F`` are refused (no one range to scale from).
             cameras: required only when :attr:`structural`: one camera for all images or one per image
                 (:data:`CameraLike`; the ``camera.json`` form of ``bev2pr place build``, intrinsics in pixels of
-                the image as given). Ignored by a visual-only model.
+                the image as given, ``fx, fy > 0``). Ignored by a visual-only model.
             batch_size: images per forward pass (default: the one given to :func:`load`).
             progress: show a bar.
 
         Raises:
-            ImageInputError: an image that is not RGB uint8, a missing or mismatched camera, a wrong count of cameras.
+            ImageInputError: an image that is not RGB uint8, an image file that is missing, unreadable or a JPEG
+                cut short, a PIL image of mode ``I`` or ``F``, an aspect ratio 64 times the checkpoint input's or
+                more, a missing, malformed or mismatched camera (focal lengths not positive, a last row not
+                ``[0, 0, 1]``), a wrong count of cameras.
+
+        Warns:
+            UserWarning: an image with a side under 32 pixels, or an aspect ratio 8 times the input's or more (the
+                crop keeps 1/8 of it or less): its descriptor says little (:func:`bev2pr.app.images.check_size`).
         """
         single = isinstance(images, (str, os.PathLike)) or hasattr(images, "convert") or (
             isinstance(images, np.ndarray) and images.ndim in (2, 3))

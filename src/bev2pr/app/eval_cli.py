@@ -3,9 +3,11 @@ command runs: ``bev2pr --help`` loads no torch)."""
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from bev2pr.app.arguments import float_in, int_in, one_line_errors
+from bev2pr.errors import Bev2prError
 
 
 def add_eval(sub) -> None:
@@ -37,9 +39,11 @@ def add_eval(sub) -> None:
                    help="recall@K to report (default 1 5 10 25)")
     p.add_argument("--camera", metavar="JSON", help="camera.json of both folders (needed by a model with the "
                                                     "structural stream; default: each folder's camera.json, or a "
-                                                    "camera column in its poses.csv)")
+                                                    "camera column in its poses.csv; refused with such a column, "
+                                                    "which would be ambiguous)")
     p.add_argument("--out", default="results.json", help="results file to write (default results.json)")
-    p.add_argument("--picture", metavar="PNG", help="also draw eight queries beside their top five matches")
+    p.add_argument("--picture", metavar="PNG", help="also draw eight queries beside their top five matches (a .png, "
+                                                     "or another suffix cv2 writes; not the --out file)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out (and --picture)")
     p.add_argument("--batch-size", type=int_in(1, 4096), default=16, help="images per batch (default 16)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
@@ -49,11 +53,7 @@ def add_eval(sub) -> None:
 
 def _run_eval(args: argparse.Namespace) -> int:
     with one_line_errors("eval"):
-        for flag, path in (("--out", args.out), ("--picture", args.picture)):
-            if path and Path(path).exists() and not args.overwrite:
-                raise FileExistsError(f"{flag} {path} exists; pass --overwrite to replace it")
-            if path and Path(path).is_dir():
-                raise FileExistsError(f"{flag} {path} is a folder; give a file name")
+        check_outputs(args.out, args.picture, args.overwrite)
         from bev2pr.app.evaluate import evaluate_folders, write_results
         from bev2pr.eval.radius import RadiusProtocol
 
@@ -66,3 +66,30 @@ def _run_eval(args: argparse.Namespace) -> int:
             ev.picture(args.picture)
             print(f"wrote {args.picture}")
     return 0
+
+
+def check_outputs(out: str, picture: str | None, overwrite: bool) -> None:
+    """Refuse, before any work, an ``--out`` or ``--picture`` that could not be written: one path for both, a
+    folder, an existing file without ``--overwrite``, a folder that does not let bev2pr create entries, and a
+    ``--picture`` suffix cv2 writes no image as (all checked without writing anything)."""
+    import cv2
+
+    from bev2pr.utils.io import check_writable_parent
+
+    if picture and (os.path.abspath(out) == os.path.abspath(picture) or (
+            os.path.exists(out) and os.path.exists(picture) and os.path.samefile(out, picture))):
+        raise Bev2prError(f"--out {out} and --picture {picture} are the same file: the picture would replace the "
+                          f"results; give two names (e.g. --out results.json --picture eval.png)")
+    for flag, path in (("--out", out), ("--picture", picture)):
+        if not path:
+            continue
+        if Path(path).is_dir():
+            example = Path(path) / ("results.json" if flag == "--out" else "eval.png")
+            raise FileExistsError(f"{flag} {path} is a folder; give a file name (e.g. {flag} {example})")
+        if Path(path).exists() and not overwrite:
+            raise FileExistsError(f"{flag} {path} exists; pass --overwrite to replace it")
+        check_writable_parent(Path(path), f"{flag} {path}")
+    if picture and not cv2.haveImageWriter(picture):
+        suffix = f"as {Path(picture).suffix}" if Path(picture).suffix else "without a suffix"
+        raise Bev2prError(f"--picture {picture}: cv2 writes no image {suffix}; give a .png (or .jpg, .webp, .bmp, "
+                          f".tif)")

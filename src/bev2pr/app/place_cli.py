@@ -26,7 +26,8 @@ def _add_place_source(p) -> None:
                                                    "location, timestamp, camera); image paths relative to DIR")
     g.add_argument("--camera", metavar="JSON", help="camera.json of the --images (needed by a model with the "
                                                     "structural stream; default: DIR/camera.json, or a camera "
-                                                    "column of poses.csv): {\"width\", \"height\", "
+                                                    "column of poses.csv, not with --camera): {\"width\", "
+                                                    "\"height\", "
                                                     "\"camera_intrinsic\" 3x3, \"rotation\" [w,x,y,z] camera → "
                                                     "vehicle, \"translation\" [x,y,z] m, z = 0 on the ground}")
     p.add_argument("--batch-size", type=int_in(1, 4096), default=16, help="images per batch (default 16)")

@@ -3,7 +3,8 @@ reader, and latitude/longitude → UTM metres.
 
 The file: a header, then one image a line. Columns:
 
-* ``image`` — the image's path relative to the folder (required);
+* ``image`` — the image's path relative to the folder (required), one line per image: paths are normalised
+  (``./a.jpg`` and ``sub/../a.jpg`` are ``a.jpg``), so one file cannot be listed twice in two spellings;
 * its position — ``x,y`` in metres of any one planar frame (a local ENU frame, UTM, a SLAM map), **or**
   ``lat,lon`` in degrees (WGS84), which :func:`to_metres` projects to UTM; never both;
 * ``heading_deg`` — optional: the view direction in degrees in the frame of ``x, y`` (counter-clockwise from the
@@ -16,6 +17,7 @@ The file: a header, then one image a line. Columns:
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 from dataclasses import dataclass
@@ -47,7 +49,7 @@ class PoseTable:
     """The ``poses.csv`` of one folder, as columns (one row per image, in file order).
 
     Attributes:
-        folder: the folder. image: ``(N,)`` paths relative to it.
+        folder: the folder. image: ``(N,)`` paths relative to it, normalised (``os.path.normpath``).
         position: ``(N, 2)`` float64: ``x, y`` metres (``units == "metres"``) or ``lat, lon`` degrees
             (``units == "degrees"``).
         heading_deg: ``(N,)`` float64, NaN where unknown.
@@ -87,6 +89,16 @@ def _number(text: str, path: Path, line: int, name: str, expected: str) -> float
     return v
 
 
+def _separator_hint(header: list[str]) -> str:
+    """`` (it is separated by ';' …)`` when a one-column header holds another separator, else empty."""
+    if len(header) == 1:
+        for sep, name in ((";", "';'"), ("\t", "tabs"), ("|", "'|'")):
+            if sep in header[0] and "image" in (h.strip() for h in header[0].split(sep)):
+                return (f" (its header {header[0]!r} is separated by {name}; {POSES_CSV} is comma-separated: "
+                        f"save it as CSV with ',')")
+    return ""
+
+
 def read_poses(folder: str | os.PathLike, what: str = "image folder", every_image: bool = False) -> PoseTable:
     """Read ``folder/poses.csv`` (module doc).
 
@@ -96,8 +108,10 @@ def read_poses(folder: str | os.PathLike, what: str = "image folder", every_imag
             ``poses.csv`` does not list: an evaluation over a folder should not silently skip part of it.
 
     Raises:
-        PosesError: a missing folder or file, an empty table, a missing or mixed column, a bad number, a latitude or
-            longitude out of range, a missing image, an unlisted image (``every_image``) — with the line.
+        PosesError: a missing folder or file, an empty file or table, a missing or mixed column (a file separated
+            by ``;`` or tabs is named so), a bad number, a latitude or longitude out of range, a missing image, an
+            image listed twice (paths are compared normalised: ``./a.jpg`` is ``a.jpg``), an unlisted image
+            (``every_image``) — with the line.
     """
     folder = Path(folder)
     path = folder / POSES_CSV
@@ -108,13 +122,16 @@ def read_poses(folder: str | os.PathLike, what: str = "image folder", every_imag
         raise PosesError(f"{what} {folder} {'is empty' if empty else f'holds no {POSES_CSV}'}; it needs images and "
                          f"a {POSES_CSV}: {POSES_FORM}")
     with open(path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-        header = [h.strip() for h in (reader.fieldnames or [])]
+        text = f.read()
+    if not text.strip():
+        raise PosesError(f"{path} is empty{' (0 bytes)' if not text else ''}; it needs a {POSES_FORM}")
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    rows = list(reader)
+    header = [h.strip() for h in (reader.fieldnames or [])]
     rows = [{(k or "").strip(): (v or "").strip() if isinstance(v, str) else "" for k, v in r.items()} for r in rows]
     metres, degrees = {"x", "y"} & set(header), {"lat", "lon"} & set(header)
     if "image" not in header:
-        raise PosesError(f"{path} lacks the column image; {POSES_FORM}")
+        raise PosesError(f"{path} lacks the column image{_separator_hint(header)}; {POSES_FORM}")
     if metres and degrees:
         raise PosesError(f"{path} has both x,y (metres) and lat,lon (degrees) columns: mixed units; keep one pair")
     pair = ("x", "y") if metres or not degrees else ("lat", "lon")
@@ -128,15 +145,19 @@ def read_poses(folder: str | os.PathLike, what: str = "image folder", every_imag
     position = np.zeros((len(rows), 2))
     heading = np.full(len(rows), np.nan)
     images: list[str] = []
-    seen: dict[str, int] = {}
+    seen: dict[str, tuple[int, str]] = {}
     for i, rec in enumerate(rows):
         line = i + 2
-        image = rec.get("image", "")
-        if not image or not (folder / image).is_file():
-            raise PosesError(f"{path}: line {line}: image {image!r} is not a file under {folder}")
+        given = rec.get("image", "")
+        if not given or not (folder / given).is_file():
+            raise PosesError(f"{path}: line {line}: image {given!r} is not a file under {folder}")
+        image = os.path.normpath(given)  # ./a.jpg and sub/../a.jpg are a.jpg: one image, one line
         if image in seen:
-            raise PosesError(f"{path}: line {line} repeats the image {image!r} of line {seen[image]}")
-        seen[image] = line
+            first, spelt = seen[image]
+            same = "" if spelt == given else f" (as {spelt!r}: the same file)"
+            raise PosesError(f"{path}: line {line} repeats the image {given!r} of line {first}{same}; give each "
+                             f"image one line")
+        seen[image] = line, given
         images.append(image)
         if units == METRES:
             position[i] = [_number(rec.get(c, ""), path, line, c, expected) for c in pair]
@@ -154,7 +175,7 @@ def read_poses(folder: str | os.PathLike, what: str = "image folder", every_imag
         if text:
             heading[i] = _number(text, path, line, "heading_deg", "degrees, or empty where unknown")
     if every_image:
-        listed = {str(Path(p)) for p in images}
+        listed = set(images)
         unlisted = sorted(p.name for p in folder.iterdir()
                           if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.name not in listed)
         if unlisted:

@@ -297,12 +297,16 @@ def _temporary_sibling(path: Path) -> Iterator[Path]:
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary sibling of ``path`` and rename it into place."""
+    """Write ``text`` to a temporary sibling of ``path`` and rename it into place; an ``OSError`` names ``path``,
+    not the temporary file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with _temporary_sibling(path) as tmp:
-        tmp.write_text(text)
-        os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with _temporary_sibling(path) as tmp:
+            tmp.write_text(text)
+            os.replace(tmp, path)
+    except OSError as err:
+        raise type(err)(err.errno, f"cannot write {path}: {err.strerror or err}") from None
 
 
 _UNWRITABLE: set[Path] = set()  # cache folders already warned about
@@ -336,9 +340,13 @@ def write_image_atomic(path: Path, image: np.ndarray, params: list[int] | None =
     path = Path(path)
     import cv2  # here: the CLI's parser imports this module and must start fast
 
-    ok, buf = cv2.imencode(path.suffix, image, params or [])
+    try:  # an unknown suffix raises cv2.error (it does not return False)
+        ok, buf = cv2.imencode(path.suffix, image, params or [])
+    except cv2.error:
+        ok = False
     if not ok:
-        raise Bev2prError(f"cannot encode an image of shape {image.shape} as {path.suffix}")
+        raise Bev2prError(f"cannot write {path}: cv2 cannot encode an image of shape {image.shape} as "
+                          f"{path.suffix or 'a file without a suffix'}; give a .png (or .jpg)")
     return write_bytes_atomic(path, buf.tobytes(), strict)
 
 

@@ -171,6 +171,25 @@ def load_weights(model: nn.Module, state: dict, path: Path) -> None:
                               f"describe ({what[:300] + ' …' if len(what) > 300 else what})") from None
 
 
+def load_failure(err: BaseException) -> str:
+    """What ``torch.load(..., weights_only=True)``'s error says is wrong, in a few words, without torch's advice
+    to load with ``weights_only=False`` (which runs any code an untrusted file holds): ``truncated, or not a
+    .ckpt: <torch's reason>``, or for a file that holds Python objects, which of them ``weights_only`` refused."""
+    text = " ".join(str(err).split())
+    reason = text.split("WeightsUnpickler error:", 1)[1].strip() if "WeightsUnpickler error:" in text else text
+    for end in (" Please use ", " Check the documentation", ". This is an internal", " If you are seeing"):
+        reason = reason.split(end, 1)[0]
+    reason = reason.strip().rstrip(".")
+    if "weights_only" in reason or "arbitrary code" in reason:  # advice we must not pass on
+        reason = ""
+    if reason.startswith("Unsupported global"):
+        return (f"it holds a Python object that bev2pr does not unpickle: {reason}; bev2pr reads checkpoints with "
+                f"weights_only, tensors and plain values only")
+    if not reason:
+        reason = type(err).__name__ if not isinstance(err, EOFError) else "it ends early"
+    return f"truncated, or not a .ckpt: {reason[:200]}"
+
+
 def _torch_load(p: Path, fix: str) -> dict:
     """The Lightning checkpoint dict of ``p`` (``weights_only``), or one :class:`CheckpointError`."""
     if not p.exists():
@@ -178,10 +197,12 @@ def _torch_load(p: Path, fix: str) -> dict:
     if not p.is_file():
         raise CheckpointError(f"checkpoint {p} is a folder; {fix}, e.g. "
                               f"{p / 'checkpoints' / 'last.ckpt'}")
+    if p.stat().st_size == 0:
+        raise CheckpointError(f"{p} is not a readable torch checkpoint (it is empty: 0 bytes); {fix}")
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - unpickling, zip and weights_only errors all mean "not ours"
-        raise CheckpointError(f"{p} is not a readable torch checkpoint ({first_line(err)}); {fix}") from None
+        raise CheckpointError(f"{p} is not a readable torch checkpoint ({load_failure(err)}); {fix}") from None
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
         raise CheckpointError(f"{p} is not a Lightning checkpoint (no state_dict); {fix}")
     return ckpt
