@@ -130,3 +130,17 @@ def re_search(pattern: str, text: str) -> bool:
     import re
 
     return re.search(pattern, text) is not None
+
+
+def unprivileged(args: list[str]) -> list[str]:
+    """``args`` run as an ordinary user would: root drops the capabilities that bypass permission bits (skips the
+    test where root has no ``setpriv``)."""
+    import os
+    import shutil
+
+    if os.geteuid() != 0:
+        return list(args)
+    if shutil.which("setpriv") is None:
+        pytest.skip("root without setpriv writes into read-only folders")
+    caps = "-dac_override,-dac_read_search,-fowner"
+    return ["setpriv", f"--inh-caps={caps}", f"--bounding-set={caps}", *args]

@@ -1,9 +1,7 @@
 """Bad input to ``bev2pr eval`` and ``bev2pr.load(...).describe`` (the contract: tests/conftest.py): one line each,
 naming what is wrong and what would do, and no results file left behind."""
 import json
-import os
 import re
-import shutil
 import subprocess
 import sys
 import warnings
@@ -18,7 +16,7 @@ from bev2pr.app.describe import DeviceError
 from bev2pr.app.images import ImageInputError, VehicleCamera
 from bev2pr.app.poses import PosesError, read_poses
 from bev2pr.errors import Bev2prError
-from helpers import listing, run_cli, write_tiny_stage2
+from helpers import listing, run_cli, unprivileged, write_tiny_stage2
 
 
 @pytest.fixture(scope="module")
@@ -338,13 +336,8 @@ def test_eval_checks_its_outputs_before_any_work(case, tmp_path, capsys):
 
 @pytest.mark.parametrize("flag", ["--out", "--picture"])
 def test_eval_checks_its_outputs_are_writable_first(flag, tmp_path):
-    """Run as an ordinary user would (root drops the capabilities that bypass permission bits)."""
-    prefix = []
-    if os.geteuid() == 0:
-        if shutil.which("setpriv") is None:
-            pytest.skip("root without setpriv writes into read-only folders")
-        caps = "-dac_override,-dac_read_search,-fowner"
-        prefix = ["setpriv", f"--inh-caps={caps}", f"--bounding-set={caps}"]
+    """Run as an ordinary user would (:func:`helpers.unprivileged`)."""
+    prefix = unprivileged([])
     _folder(tmp_path / "db")
     _folder(tmp_path / "q")
     ro = tmp_path / "ro"

@@ -6,7 +6,6 @@ what is left on disk. Every new command adds its cases to the test_bad_input_*.p
 """
 import json
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -20,7 +19,7 @@ import pytest
 from bev2pr.app.cli import main as cli_main
 from bev2pr.synth import generate_world
 from bev2pr.utils.io import OUTPUT_MARKER, PARTIAL_MARKER, clean_leftovers
-from helpers import SMALL, VERSION, listing, run_cli
+from helpers import SMALL, VERSION, listing, run_cli, unprivileged
 
 # --- output folders ------------------------------------------------------------------------------------
 
@@ -100,13 +99,8 @@ def test_output_folders_follow_the_umask(umask, tmp_path, tiny_root):
 
 
 def test_read_only_parent(tmp_path):
-    """Run as an ordinary user would (root drops the capabilities that bypass permission bits)."""
-    prefix = []
-    if os.geteuid() == 0:
-        if shutil.which("setpriv") is None:
-            pytest.skip("root without setpriv writes into read-only folders")
-        caps = "-dac_override,-dac_read_search,-fowner"
-        prefix = ["setpriv", f"--inh-caps={caps}", f"--bounding-set={caps}"]
+    """Run as an ordinary user would (:func:`helpers.unprivileged`)."""
+    prefix = unprivileged([])
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o555)

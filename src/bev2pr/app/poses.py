@@ -87,13 +87,14 @@ class PoseTable:
         return self.columns[name]
 
 
-def _number(text: str, path: Path, line: int, name: str, expected: str) -> float:
+def finite_number(text: str, where: str, name: str, expected: str) -> float:
+    """``text`` as a finite float; else :class:`PosesError` ``"{where}: {name} is '…', expected {expected}"``."""
     try:
         v = float(text)
     except ValueError:
         v = math.nan
     if not math.isfinite(v):
-        raise PosesError(f"{path}: line {line}: {name} is {text!r}, expected {expected}")
+        raise PosesError(f"{where}: {name} is {text!r}, expected {expected}")
     return v
 
 
@@ -168,10 +169,11 @@ def read_poses(folder: str | os.PathLike, what: str = "image folder", every_imag
         seen[image] = line, given
         images.append(image)
         if units == METRES:
-            position[i] = [_number(rec.get(c, ""), path, line, c, expected) for c in pair]
+            position[i] = [finite_number(rec.get(c, ""), f"{path}: line {line}", c, expected) for c in pair]
         else:
-            lat = _number(rec.get("lat", ""), path, line, "lat", "a latitude in degrees, −80 to 84 (UTM)")
-            lon = _number(rec.get("lon", ""), path, line, "lon", "a longitude in degrees, −180 to 180")
+            at = f"{path}: line {line}"
+            lat = finite_number(rec.get("lat", ""), at, "lat", "a latitude in degrees, −80 to 84 (UTM)")
+            lon = finite_number(rec.get("lon", ""), at, "lon", "a longitude in degrees, −180 to 180")
             if not -80.0 <= lat <= 84.0:
                 raise PosesError(f"{path}: line {line}: lat is {lat:g}, out of range: a latitude lies in −90…90 "
                                  f"degrees, and UTM covers −80…84 (nearer the poles give x,y in metres)")
@@ -181,7 +183,7 @@ def read_poses(folder: str | os.PathLike, what: str = "image folder", every_imag
             position[i] = lat, lon
         text = rec.get("heading_deg", "")
         if text:
-            heading[i] = _number(text, path, line, "heading_deg", "degrees, or empty where unknown")
+            heading[i] = finite_number(text, f"{path}: line {line}", "heading_deg", "degrees, or empty where unknown")
     if every_image:
         listed = set(images)
         unlisted = sorted(p.name for p in folder.iterdir()

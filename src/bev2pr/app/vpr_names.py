@@ -30,7 +30,17 @@ from typing import ClassVar
 
 import numpy as np
 
-from bev2pr.app.poses import IMAGE_SUFFIXES, METRES, POSES_CSV, POSES_FORM, PosesError, PoseTable, read_poses, to_metres
+from bev2pr.app.poses import (
+    IMAGE_SUFFIXES,
+    METRES,
+    POSES_CSV,
+    POSES_FORM,
+    PosesError,
+    PoseTable,
+    finite_number,
+    read_poses,
+    to_metres,
+)
 
 #: ``PoseTable.format`` of a folder read from its file names.
 DOWNLOADER = "vpr-datasets-downloader"
@@ -100,13 +110,7 @@ def compass_to_heading_deg(compass: float | np.ndarray) -> float | np.ndarray:
 
 
 def _number(text: str, where: str, field: str, expected: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = math.nan
-    if not math.isfinite(v):
-        raise PosesError(f"{where}: {field} is {text!r}, expected {expected} ({NAME_FORM})")
-    return v
+    return finite_number(text, where, field, f"{expected} ({NAME_FORM})")
 
 
 def parse_name(name: str, where: str | os.PathLike | None = None) -> VPRName:

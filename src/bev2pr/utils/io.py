@@ -306,14 +306,7 @@ def _temporary_sibling(path: Path) -> Iterator[Path]:
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to a temporary sibling of ``path`` and rename it into place; an ``OSError`` names ``path``,
     not the temporary file."""
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with _temporary_sibling(path) as tmp:
-            tmp.write_text(text)
-            os.replace(tmp, path)
-    except OSError as err:
-        raise type(err)(err.errno, f"cannot write {path}: {err.strerror or err}") from None
+    write_bytes_atomic(path, text.encode("utf-8"), strict=True)
 
 
 _UNWRITABLE: set[Path] = set()  # cache folders already warned about
@@ -333,7 +326,7 @@ def write_bytes_atomic(path: Path, data: bytes, strict: bool = False) -> bool:
             os.replace(tmp, path)
     except OSError as err:
         if strict:  # name the file asked for, not its temporary sibling
-            raise type(err)(err.errno, f"cannot write {path}: {err.strerror}") from None
+            raise type(err)(err.errno, f"cannot write {path}: {err.strerror or err}") from None
         if path.parent not in _UNWRITABLE:
             _UNWRITABLE.add(path.parent)
             warn(f"could not write the cache file {path}: {err.strerror or err}; continuing without "
