@@ -55,6 +55,37 @@ def timed(fn: Callable[[], Any], device: Any = "cpu", warmup: int = 1, repeats: 
     return (time.perf_counter() - t) / repeats
 
 
+def timed_interleaved(fns: dict[str, Callable[[], Any]], device: Any = "cpu", warmup: int = 1,
+                      rounds: int = 7) -> dict[str, list[float]]:
+    """Seconds of every call of each of ``fns``, called in turn, round after round (``warmup`` rounds first,
+    not kept): on a shared machine a change of load then falls on all of them alike, and the median of
+    per-round ratios (:func:`median_ratio`) is steadier than a ratio of two separate means."""
+    out: dict[str, list[float]] = {name: [] for name in fns}
+    for r in range(warmup + rounds):
+        for name, fn in fns.items():
+            t = timed(fn, device, warmup=0, repeats=1)
+            if r >= warmup:
+                out[name].append(t)
+    return out
+
+
+def median(values: Sequence[float]) -> float:
+    """The median of ``values``."""
+    v = sorted(values)
+    n = len(v)
+    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2
+
+
+def median_ratio(num: Sequence[float], den: Sequence[float]) -> float:
+    """The median over rounds of ``num[i] / den[i]`` (:func:`timed_interleaved`)."""
+    return median([a / b for a, b in zip(num, den)])
+
+
+def spread(values: Sequence[float]) -> float:
+    """How noisy a timing was: (max − min) / median, e.g. 0.3 for ±15 %."""
+    return (max(values) - min(values)) / median(values)
+
+
 def timed_result(fn: Callable[[], T], device: Any = "cpu", warmup: int = 0, repeats: int = 1) -> tuple[T, float]:
     """:func:`timed`, and what the last call returned; by default one call and no warm-up: for work that is too
     long to repeat or whose result the benchmark goes on with."""
@@ -68,11 +99,21 @@ def timed_result(fn: Callable[[], T], device: Any = "cpu", warmup: int = 0, repe
 
 
 def macs(fn: Callable[[], Any]) -> float:
-    """Multiply-accumulates of one call of ``fn``: ``torch.utils.flop_counter.FlopCounterMode``'s FLOPs / 2."""
+    """Multiply-accumulates of one call of ``fn``: ``torch.utils.flop_counter.FlopCounterMode``'s FLOPs / 2.
+
+    Stage I's splat runs as the straightforward one meanwhile (``CameraToBEV.fast_splat = False``: a scatter,
+    which counts no multiply-adds): the counter would take the default splat's sparse product for the dense
+    ``(B·H·W) × (B·h·w)`` matrix product it is not."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as fc:
-        fn()
+    from bev2pr.bev import CameraToBEV
+
+    CameraToBEV.fast_splat = False
+    try:
+        with FlopCounterMode(display=False) as fc:
+            fn()
+    finally:
+        CameraToBEV.fast_splat = True
     return fc.get_total_flops() / 2
 
 

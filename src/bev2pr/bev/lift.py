@@ -9,6 +9,7 @@ camera's ground point).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -113,3 +114,84 @@ class VoxelPooling(nn.Module):
         out = features.new_zeros(B * H * W, C)
         out.index_add_(0, flat, features.reshape(B * N, C)[keep])
         return out.view(B, H, W, C).permute(0, 3, 1, 2).contiguous()
+
+    def plan(self, points: Tensor, hw: tuple[int, int]) -> list[SplatPlan]:
+        """For ``(B, D·h·w, 3)`` frustum points over an ``h × w`` feature map (depth-major, as :func:`frustum`
+        orders them): one :class:`SplatPlan` per camera, for :meth:`pool_outer`."""
+        B, N, _ = points.shape
+        h, w = hw
+        HW, n_pix = self.grid.shape[0] * self.grid.shape[1], h * w
+        if N % n_pix:
+            raise Bev2prError(f"{N} frustum points are not a whole number of {h} × {w} feature maps")
+        flat, keep = self.cells(points)
+        kept = keep.nonzero().squeeze(1)
+        batch, src = kept // N, kept % N
+        cell = flat - batch * HW
+        plans = []
+        for b in range(B):
+            sel = batch == b
+            c, s = cell[sel], src[sel]
+            p = s % n_pix
+            key = c * n_pix + p
+            order = torch.argsort(key, stable=True)
+            key = key[order]
+            distinct = bool((key[1:] != key[:-1]).all()) if len(key) > 1 else True
+            plans.append(SplatPlan(c[order], p[order], s[order], distinct))
+        return plans
+
+    def pool_outer(self, plans: list[SplatPlan], prob: Tensor, context: Tensor) -> Tensor:
+        """The splat of ``prob ⊗ context`` without forming it: ``prob`` ``(B, D, h, w)`` weights of the frustum
+        points, ``context`` ``(B, C, h, w)`` the features of their pixels, ``plans`` (one per camera,
+        :meth:`plan`) where the points land → ``(B, C, H, W)``, the same sums as :meth:`forward` of the
+        points and ``prob[:, d, i, j] · context[:, :, i, j]`` (to float rounding: the order of the additions
+        differs).
+
+        Without autograd (the frozen Stage I of Stage II) it is one sparse ``(B·H·W) × (B·h·w)`` matrix of
+        the depth weights times the ``(B·h·w) × C`` context rows; with autograd, a gather of each kept point's
+        weight and context row and one ``index_add_`` (whose gradients are gathers, as :meth:`forward`'s)."""
+        B, D, h, w = prob.shape
+        C = context.shape[1]
+        H, W = self.grid.shape
+        n_pix = h * w
+        dev = prob.device
+        with torch.autocast(dev.type, enabled=False):
+            prob, context = prob.float(), context.float()
+            rows = context.permute(0, 2, 3, 1).reshape(B * n_pix, C)
+            cell = torch.cat([p.cell + b * H * W for b, p in enumerate(plans)])
+            pix = torch.cat([p.pix + b * n_pix for b, p in enumerate(plans)])
+            vals = prob.reshape(-1)[torch.cat([p.src + b * D * n_pix for b, p in enumerate(plans)])]
+            if (torch.is_grad_enabled() and (prob.requires_grad or context.requires_grad)) or not _use_sparse(dev):
+                out = rows.new_zeros(B * H * W, C).index_add_(0, cell, vals.unsqueeze(1) * rows[pix])
+            else:
+                if not all(p.distinct for p in plans):  # sum the points of one cell on one pixel first
+                    key, inverse = torch.unique_consecutive(cell * (B * n_pix) + pix, return_inverse=True)
+                    vals = vals.new_zeros(len(key)).index_add_(0, inverse, vals)
+                    cell, pix = key // (B * n_pix), key % (B * n_pix)
+                crow = torch.zeros(B * H * W + 1, dtype=torch.long, device=dev)
+                crow[1:] = torch.bincount(cell, minlength=B * H * W).cumsum(0)
+                with warnings.catch_warnings():  # "sparse CSR support is in beta"
+                    warnings.simplefilter("ignore", UserWarning)
+                    matrix = torch.sparse_csr_tensor(crow, pix, vals, (B * H * W, B * n_pix), check_invariants=False)
+                    out = matrix @ rows
+        return out.view(B, H, W, C).permute(0, 3, 1, 2).contiguous()
+
+
+@dataclass(frozen=True)
+class SplatPlan:
+    """Where the frustum points of one camera land (:meth:`VoxelPooling.plan`): what the splat of a depth
+    distribution ⊗ context needs of the geometry, which depends on the camera only.
+
+    ``cell`` ``(K,)``: flat cell index ``row·W + col`` of each of the ``K`` kept points, sorted (and by ``pix``
+    within a cell); ``pix`` ``(K,)``: the feature-map pixel ``i·w + j`` it lies on; ``src`` ``(K,)``: its
+    frustum index ``d·h·w + i·w + j``; ``distinct``: no two kept points share both cell and pixel (then the
+    points are the entries of a sparse cells × pixels matrix as they are).
+    """
+
+    cell: Tensor
+    pix: Tensor
+    src: Tensor
+    distinct: bool
+
+
+def _use_sparse(device: torch.device) -> bool:
+    return device.type in ("cpu", "cuda")

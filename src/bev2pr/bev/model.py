@@ -24,6 +24,7 @@ resolution, see its docstring.
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -32,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bev2pr.backbone import BOTTOM_CHANNELS, BOTTOM_STRIDE, TOP_CHANNELS, EfficientNetTrunk
-from bev2pr.bev.lift import DepthBins, VoxelPooling, frustum, lift
+from bev2pr.bev.lift import DepthBins, SplatPlan, VoxelPooling, frustum, lift
 from bev2pr.errors import Bev2prError
 from bev2pr.geometry import CLASSES, BEVGrid, check_classes
 from bev2pr.utils.config import as_config, init_args
@@ -214,6 +215,59 @@ class CameraToBEV(nn.Module):
         meets = (z.amin(dim=1, keepdim=True) < 0) & (z.amax(dim=1, keepdim=True) > 0)
         return torch.where(meets, -0.5 * (z / GROUND_SIGMA_M) ** 2, torch.zeros_like(z)).clamp(min=-30.0)
 
+    #: Cameras whose frustum geometry :meth:`frustum_geometry` keeps (least recently used dropped first).
+    GEOMETRY_CACHE_SIZE = 16
+
+    def frustum_geometry(self, feat_hw: tuple[int, int], intrinsics: Tensor, post_rot: Tensor, post_tran: Tensor,
+                         bev_from_camera: Tensor) -> tuple[Tensor, list[SplatPlan]]:
+        """What the splat needs of each camera's frustum, which depends on nothing but the camera: the ground
+        prior ``(B, D, h, w)`` (:meth:`depth_prior`) and one :class:`~bev2pr.bev.lift.SplatPlan` per sample.
+
+        Computed once per distinct camera of the batch (a batch of one rig repeats one camera) and kept for the
+        :data:`GEOMETRY_CACHE_SIZE` cameras last seen, keyed by the float32 values the lift reads, the feature
+        size and the device; the same numbers as :meth:`lift_points`, :meth:`depth_prior` and
+        :meth:`VoxelPooling.cells <bev2pr.bev.lift.VoxelPooling.cells>` computed every call."""
+        B = intrinsics.shape[0]
+        cams = (intrinsics, post_rot, post_tran, bev_from_camera)
+        rows = torch.cat([c.detach().reshape(B, -1).to(torch.float32) for c in cams], dim=1).cpu().numpy()
+        tag = (tuple(feat_hw), str(intrinsics.device))
+        keys = [(tag, row.tobytes()) for row in rows]
+        cache = self.__dict__.setdefault("_geometry_cache", OrderedDict())
+        todo = list(dict.fromkeys(k for k in keys if k not in cache))
+        if todo:
+            first = [keys.index(k) for k in todo]
+            sel = torch.tensor(first, device=intrinsics.device)
+            points = self.lift_points(feat_hw, *(c.index_select(0, sel) for c in cams))
+            prior = self.depth_prior(points)
+            plans = self.splat.plan(points.reshape(len(todo), -1, 3), feat_hw)
+            for i, k in enumerate(todo):
+                cache[k] = (prior[i].clone(), plans[i])  # each its own storage, dropped on its own
+        for k in keys:
+            cache.move_to_end(k)
+        while len(cache) > max(self.GEOMETRY_CACHE_SIZE, len(set(keys))):
+            cache.popitem(last=False)
+        return torch.stack([cache[k][0] for k in keys]), [cache[k][1] for k in keys]
+
+    def _apply(self, fn, *args, **kwargs):
+        self.__dict__.pop("_geometry_cache", None)  # .to(), .cuda(), .double(): start the geometry afresh
+        return super()._apply(fn, *args, **kwargs)
+
+    def _geometry_cacheable(self) -> bool:
+        """Whether :meth:`splat_features` may use :meth:`frustum_geometry` and the sparse splat: not while
+        tracing or exporting (a cache lookup would be baked into the graph), nor with ``fast_splat = False``."""
+        if not self.fast_splat or torch.jit.is_tracing() or torch.jit.is_scripting():
+            return False
+        for name in ("is_compiling", "is_exporting"):  # torch.compile, torch.export (torch ≥ 2.3)
+            check = getattr(getattr(torch, "compiler", None), name, None)
+            if check is not None and check():
+                return False
+        return not torch.onnx.is_in_onnx_export()
+
+    #: Set to ``False`` for the straightforward splat (lift, prior and cells every call, the full ``(B, D, h, w, C)``
+    #: product, :meth:`VoxelPooling.forward <bev2pr.bev.lift.VoxelPooling.forward>`): the reference of the tests,
+    #: and what tracing and export always use.
+    fast_splat = True
+
     def splat_features(self, block11: Tensor, block16: Tensor, intrinsics: Tensor, post_rot: Tensor,
                        post_tran: Tensor, bev_from_camera: Tensor) -> Tensor:
         """Trunk features → the splatted BEV map ``(B, C, h_s, w_s)`` on the coarse grid."""
@@ -223,6 +277,11 @@ class CameraToBEV(nn.Module):
         if self.frustum_upsample > 1:
             out = F.interpolate(out, scale_factor=self.frustum_upsample, mode="bilinear", align_corners=False)
         logits, context = out[:, :D], out[:, D:]
+        if self._geometry_cacheable():
+            prior, plans = self.frustum_geometry(out.shape[-2:], intrinsics, post_rot, post_tran, bev_from_camera)
+            if self.ground_prior:
+                logits = logits + self.prior_scale * prior
+            return self.splat.pool_outer(plans, logits.softmax(dim=1), context)
         points = self.lift_points(out.shape[-2:], intrinsics, post_rot, post_tran, bev_from_camera)
         if self.ground_prior:
             logits = logits + self.prior_scale * self.depth_prior(points)
