@@ -231,17 +231,17 @@ def main() -> None:
             "frozen Stage I to the tap": (lambda: two.stage1.bev_features(f11, *b["cams"]), bev),
             "feature refinement": (lambda: two.refinement(bev), ref),
             "GeM": (lambda: two.structural_pool(ref), f_s),
-            "fusion": (lambda: two.from_frozen(fro), None),
+            "trainable parts and fusion (from_frozen)": (lambda: two.from_frozen(fro), None),
         }
-        print(f"\n{'part':<34}{'GMAC/img':>10}{'ms/batch':>10}{'out KiB/img':>13}")
+        print(f"\n{'part':<42}{'GMAC/img':>10}{'ms/batch':>10}{'out KiB/img':>13}")
         for name, (fn, out) in parts.items():
             size = f"{out[0].numel() * 4 / 1024:>13.1f}" if out is not None else f"{'':>13}"
             gmac, ms = _common.macs(fn) / B / 1e9, 1e3 * _common.timed(fn, dev, repeats=3)
-            print(f"{name:<34}{gmac:>10.3f}{ms:>10.1f}{size}")
+            print(f"{name:<42}{gmac:>10.3f}{ms:>10.1f}{size}")
         for name, net in nets.items():
             gmac = _common.macs(lambda net=net: net.embed(b["image"], *b["cams"])) / B / 1e9
-            print(f"{'whole ' + name:<34}{gmac:>10.3f}")
-        print(f"{'timm forward_features':<34}{_common.macs(lambda: plain.forward_features(x_float)) / B / 1e9:>10.3f}")
+            print(f"{'whole ' + name:<42}{gmac:>10.3f}")
+        print(f"{'timm forward_features':<42}{_common.macs(lambda: plain.forward_features(x_float)) / B / 1e9:>10.3f}")
         print(f"(the feature cache holds block 11 and the tap: {(f11[0].numel() + bev[0].numel()) * 2 / 1024:.0f} KiB "
               f"per image in float16)")
 

@@ -387,7 +387,7 @@ def test_eval_dataset_layout_and_cameras(visual_ckpt, fitted, tmp_path, capsys):
     msg = run_cli(["eval", "--ckpt", str(ckpt), "--dataset", str(root), "--out", str(tmp_path / "b.json"),
                    "--no-progress"], capsys)
     assert re.search(r"has the structural \(BEV\) stream, which needs each image's camera, and --database .*database "
-                     r"has none: give --camera camera.json \(for both folders\), put a camera.json in the folder; a "
+                     r"has none: give --camera camera.json \(for both folders\), or put a camera.json in the folder; a "
                      r"camera.json holds the camera's intrinsics and its pose above the ground: \{\"width\": W, "
                      r"\"height\": H, \"camera_intrinsic\"", msg), msg
     assert "poses.csv" not in msg

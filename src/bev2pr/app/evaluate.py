@@ -186,10 +186,10 @@ def evaluate_folders(checkpoint: str | os.PathLike, database: str | os.PathLike,
         for t, flag in ((db, "--database"), (q, "--queries")):
             cams[flag] = folder_cameras(t, camera)
             if cams[flag] is None:
-                column = "" if isinstance(t, NamedPoseTable) else ", or a camera column in its poses.csv"
+                column = "" if isinstance(t, NamedPoseTable) else " or a camera column in its poses.csv"
                 raise PosesError(f"{describer.checkpoint} has the structural (BEV) stream, which needs each image's "
                                  f"camera, and {flag} {t.folder} has none: give --camera camera.json (for both "
-                                 f"folders), put a camera.json in the folder{column}; a camera.json holds the "
+                                 f"folders), or put a camera.json in the folder{column}; a camera.json holds the "
                                  f"camera's intrinsics and its pose above the ground: {CAMERA_JSON}. A visual-only "
                                  f"model needs no camera")
     desc = {}
