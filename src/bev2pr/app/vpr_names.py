@@ -190,11 +190,6 @@ class NamedPoseTable(PoseTable):
         """Row ``i`` in a message: its file."""
         return str(self.folder / self.image[i])
 
-    def frame(self) -> dict:
-        """The record of its frame (``results.json``): ``{"frame": "UTM", "zone": 17, "hemisphere": "N",
-        "zone_letter": "T", "name": "UTM zone 17T", …}``, or a frame without a zone."""
-        return _frame(self.zone, self.hemisphere, self.zone_letters)
-
 
 def _frame(zone: int | None, hemisphere: str | None, letters: tuple[str, ...]) -> dict:
     read = {"units": METRES, "read_from": "VPR-datasets-downloader file names (UTM_east, UTM_north)"}
