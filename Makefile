@@ -57,13 +57,20 @@ test-floors: $(FLOORS_VENV)/.installed
 
 # --- make demo: the synthetic town end to end, with the configs' own recipe and the `bev2pr` commands a user runs --
 # Town and index go to data/ (the configs' paths), runs to runs/demo/. The recipe: the default 800×450 town, its
-# index, Stage I from configs/synthetic/bev_pretrain.yaml (8 epochs), its BEV maps of the test split, then
-# Conv-AP without BEV (configs/synthetic/vpr_convap.yaml, the paper's Table 4 ②) and with BEV
+# index, Stage I from configs/synthetic/bev_pretrain.yaml (8 epochs) with seed DEMO_STAGE1_SEED, its BEV maps of the
+# test split, then Conv-AP without BEV (configs/synthetic/vpr_convap.yaml, the paper's Table 4 ②) and with BEV
 # (vpr_convap_bev.yaml, ④) for each Stage II seed of DEMO_SEEDS, their test descriptors, and the report: each
-# seed's row, mean ± std, Δ per seed, and the training-free references. Every step leaves a stamp when it
+# seed's row, mean ± std, Δ per seed, the training-free references and the verdict against CLAIM. The demo is the
+# first Stage I of make reproduce's 3 × 3 (same seeds, same folders' layout). Every step leaves a stamp when it
 # finishes, so a second `make demo` redoes nothing; an interrupted training resumes from its last.ckpt.
 DEMO ?= runs/demo
-DEMO_SEEDS ?= 0 1 2
+DEMO_STAGE1_SEED ?= 31
+DEMO_SEEDS ?= 41 42 43
+# The README's claim, the Δ (w/ − w/o BEV) as SUBSET@K=MEAN:STD over the held-out runs measured so far (docs/results.md):
+# Stage I 31 × Stage II 41–43 in two float-rounding draws. On another CPU float rounding makes each Stage I another
+# draw, so a run is checked against the spread of such draws, not against one machine's digits. The report says
+# whether the measured mean lies within the claim's std.
+CLAIM ?= hard@1=-1.0:2.0 whole@1=1.2:1.5
 BEV2PR := $(VENV)/bin/bev2pr
 SYNTH := configs/synthetic
 STAGE2_CONFIGS := vpr_convap vpr_convap_bev
@@ -100,13 +107,15 @@ another folder (make $(if $(findstring demo,$(1)),demo DEMO,reproduce REPRODUCE)
 endef
 $(eval $(call recipe_guard,$(DEMO)))
 
-# $(call stage1,FOLDER,SEED): Stage I of seed SEED (its config's own when empty) in FOLDER/bev_synthetic/version_N
+# $(call stage1,FOLDER,SEED): Stage I of seed SEED (the weights' and the data's draws; its config's own when empty) in
+# FOLDER/bev_synthetic/version_N
 # (N = SEED, else 0), then its BEV maps of the whole test split (the report pools them, untrained).
 define stage1
 $(1)/.done/stage1-$(or $(2),0): $(MADE)/index $(1)/.done/recipe
 	@echo "== Stage I, camera to BEV ($(SYNTH)/bev_pretrain.yaml$(if $(2),$(comma) seed $(2))), then its BEV maps of the test split"
 	@$$(call timed,$(1),Stage I $(or $(2),0) (bev2pr bev fit),$(BEV2PR) bev fit --config $(SYNTH)/bev_pretrain.yaml \
-		--trainer.logger.init_args.save_dir=$(1) --trainer.logger.init_args.version=$(or $(2),0) $(if $(2),--seed_everything=$(2)) \
+		--trainer.logger.init_args.save_dir=$(1) --trainer.logger.init_args.version=$(or $(2),0) \
+		$(if $(2),--seed_everything=$(2) --data.seed=$(2)) \
 		$$$$(test -f $(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt && \
 		     echo --ckpt_path=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt))
 	@$$(call timed,$(1),Stage I $(or $(2),0) maps of the test split (bev2pr bev predict),$(BEV2PR) bev predict \
@@ -116,15 +125,16 @@ $(1)/.done/stage1-$(or $(2),0): $(MADE)/index $(1)/.done/recipe
 endef
 comma := ,
 
-# $(call stage2,FOLDER,STAGE I SEED,CONFIG,SEED): fit CONFIG on that Stage I with seed SEED into
-# FOLDER/CONFIG[-stage1_S]/version_SEED, then the test split's descriptors from its best checkpoint (vpr predict).
+# $(call stage2,FOLDER,STAGE I SEED,CONFIG,SEED): fit CONFIG on that Stage I with seed SEED (the weights' and the
+# tuples' draws) into FOLDER/CONFIG[-stage1_S]/version_SEED, then the test split's descriptors from its best
+# checkpoint (vpr predict).
 # The report computes their recall@k, the numbers `vpr test` prints, so `vpr test` is not run (0.7 minutes a row).
 define stage2
 $(1)/.done/$(3)-$(or $(2),0)-$(4): $(1)/.done/stage1-$(or $(2),0)
 	@echo "== Stage II, $(3), seed $(4)"
 	@$$(call timed,$(1),$(3) seed $(4)$(if $(2), on Stage I $(2)) (bev2pr vpr fit),$(BEV2PR) vpr fit --config $(SYNTH)/$(3).yaml \
 		--trainer.logger.init_args.save_dir=$(1) --trainer.logger.init_args.name=$(3)$(if $(2),-stage1_$(2)) \
-		--trainer.logger.init_args.version=$(4) --seed_everything=$(4) \
+		--trainer.logger.init_args.version=$(4) --seed_everything=$(4) --data.seed=$(4) \
 		--model.stage1_checkpoint=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt --checkpoint.filename=best \
 		$$$$(test -f $(1)/$(3)$(if $(2),-stage1_$(2))/version_$(4)/checkpoints/last.ckpt && \
 		     echo --ckpt_path=$(1)/$(3)$(if $(2),-stage1_$(2))/version_$(4)/checkpoints/last.ckpt))
@@ -136,14 +146,15 @@ $(1)/.done/$(3)-$(or $(2),0)-$(4): $(1)/.done/stage1-$(or $(2),0)
 	@touch $$@
 endef
 
-$(eval $(call stage1,$(DEMO),))
-$(foreach seed,$(DEMO_SEEDS),$(foreach c,$(STAGE2_CONFIGS),$(eval $(call stage2,$(DEMO),,$(c),$(seed)))))
-DEMO_ROWS := $(foreach c,$(STAGE2_CONFIGS),$(foreach seed,$(DEMO_SEEDS),$(DEMO)/$(c)/version_$(seed)))
+$(eval $(call stage1,$(DEMO),$(DEMO_STAGE1_SEED)))
+$(foreach seed,$(DEMO_SEEDS),$(foreach c,$(STAGE2_CONFIGS),$(eval $(call stage2,$(DEMO),$(DEMO_STAGE1_SEED),$(c),$(seed)))))
+DEMO_ROWS := $(foreach c,$(STAGE2_CONFIGS),$(foreach seed,$(DEMO_SEEDS),$(DEMO)/$(c)-stage1_$(DEMO_STAGE1_SEED)/version_$(seed)))
 
-$(DEMO)/report/results.md: $(foreach c,$(STAGE2_CONFIGS),$(foreach s,$(DEMO_SEEDS),$(DEMO)/.done/$(c)-0-$(s)))
-	@echo "== the report: mean ± std, Δ per seed, the training-free references, pictures (bev2pr report)"
-	@$(call timed,$(DEMO),report (bev2pr report),$(BEV2PR) report $(DEMO_ROWS) --stage1 $(DEMO)/bev_synthetic/version_0 \
-		--out $(DEMO)/report --overwrite > /dev/null)
+$(DEMO)/report/results.md: $(foreach c,$(STAGE2_CONFIGS),$(foreach s,$(DEMO_SEEDS),$(DEMO)/.done/$(c)-$(DEMO_STAGE1_SEED)-$(s)))
+	@echo "== the report: mean ± std, Δ per seed, the training-free references, the verdict (bev2pr report)"
+	@$(call timed,$(DEMO),report (bev2pr report),$(BEV2PR) report $(DEMO_ROWS) \
+		--stage1 $(DEMO)/bev_synthetic/version_$(DEMO_STAGE1_SEED) \
+		--claim $(CLAIM) --out $(DEMO)/report --overwrite > /dev/null)
 
 demo: $(DEMO)/report/results.md
 	@echo "Synthetic town, test split. Both rows of a seed share one frozen Stage I bottom: w/o BEV is the paper's"
@@ -153,13 +164,12 @@ demo: $(DEMO)/report/results.md
 	@$(call minutes,$(DEMO))
 	@echo "everything is in $(DEMO)/: report/results.md (every run, pictures), tensorboard --logdir $(DEMO)"
 
-# --- make reproduce: the README's headline, 2 Stage I seeds × 3 Stage II seeds of the same recipe -------------
-# Same steps as make demo, in runs/reproduce/; the report checks the README's claim (CLAIM: the Δ, w/ − w/o BEV,
-# of its Stage II table, as SUBSET@K=MEAN:STD) and says whether the measured mean lies within the claim's std.
+# --- make reproduce: the README's headline, 3 Stage I seeds × 3 Stage II seeds of the same recipe -------------
+# Same steps as make demo, in runs/reproduce/; the report checks CLAIM and says whether the measured mean lies
+# within the claim's std. None of these seeds was used while the recipe was tuned (docs/experiments.md).
 REPRODUCE ?= runs/reproduce
-REPRODUCE_STAGE1_SEEDS ?= 11 12
-REPRODUCE_SEEDS ?= 21 22 23
-CLAIM ?= hard@1=23.5:6.0 whole@1=19.4:5.6
+REPRODUCE_STAGE1_SEEDS ?= 31 32 33
+REPRODUCE_SEEDS ?= 41 42 43
 $(eval $(call recipe_guard,$(REPRODUCE)))
 $(foreach s1,$(REPRODUCE_STAGE1_SEEDS),$(eval $(call stage1,$(REPRODUCE),$(s1))))
 $(foreach s1,$(REPRODUCE_STAGE1_SEEDS),$(foreach seed,$(REPRODUCE_SEEDS),$(foreach c,$(STAGE2_CONFIGS),\

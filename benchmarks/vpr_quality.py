@@ -8,7 +8,8 @@ untrained pooling of Stage I's own maps, over one or several Stage I models.
         [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
         [--structural-head 512] [--refinement-strides 2 2 2 2] [--gamma 1] [--w-s-init 1] [--warmup 0]
         [--normalize-bev] [--bev-augment JSON]
-        [--hard-positives 0.5] [--json out.json]
+        [--hard-positives 0.5] [--augment '{"brightness": 0.8}' --augment-views 4 --augment-p 0.5]
+        [--json out.json]
 
 Trains, for each seed, each asked row of the paper's Table 4 — ② the visual stream on the frozen Stage I
 bottom without the structural stream, ④ BEV²PR; ① and ③ on a trunk Stage I never trained (random init
@@ -136,7 +137,8 @@ def train_and_test(args, stage1: str, variant: str, seed: int, workdir: Path,
     L.seed_everything(seed, verbose=False)
     dm = VPRDataModule(args.dataroot, index_dir=args.index, transform=ResizeCrop(args.size), batch_size=args.batch,
                        n_negatives=6, val_fraction=args.val_fraction, load_images=False, num_workers=0,
-                       pin_memory=False, cache_dir=args.cache, seed=seed, hard_positive_fraction=args.hard_positives)
+                       pin_memory=False, cache_dir=args.cache, seed=seed, hard_positive_fraction=args.hard_positives,
+                       augment=args.augment, augment_views=args.augment_views, augment_p=args.augment_p)
     bev_only = dict(structural_layout=args.layout, structural_dim=args.structural_dim,
                     fusion_weights=args.fusion_weights, bev_tap=args.bev_tap,
                     structural_aggregator=args.structural_aggregator,
@@ -220,7 +222,14 @@ def main() -> None:
     ap.add_argument("--aggregator-kwargs", type=json.loads, default=None,
                     help="its options as JSON (default: configs/vpr/'s 640-d setting at --size)")
     ap.add_argument("--lr", type=float, default=1e-4)
-    ap.add_argument("--new-lr", type=float, default=1e-3, help="learning rate of the randomly initialised parts")
+    ap.add_argument("--new-lr", type=float, default=None,
+                    help="learning rate of the randomly initialised parts (default: --lr for every part, as the "
+                         "synthetic configs; 1e-3 unlearns Stage I's features in the first epoch)")
+    ap.add_argument("--augment", type=json.loads, default=None,
+                    help='photometric views of the training images, e.g. \'{"brightness": 0.8, "contrast": 0.5, '
+                         '"saturation": 0.5}\' (VPRDataModule augment)')
+    ap.add_argument("--augment-views", type=int, default=4, help="augmented views of each training image")
+    ap.add_argument("--augment-p", type=float, default=0.5, help="chance a tuple image is one of its views")
     ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
     _common.add_common_arguments(ap, "threads")
     ap.add_argument("--visual-head", action=argparse.BooleanOptionalAction, default=True,
@@ -382,29 +391,36 @@ def pair_deltas(without: list[list[dict]], with_: list[list[dict]], key: str) ->
 
 
 def target_lines(results: dict, refs: list[dict], shared: dict) -> list[str]:
-    """Which runs of ④ meet issue 35's targets: (a) ≥ its Stage I's untrained pooling, whole and hard R@1;
-    (b) ≥ each of its streams alone; (c) ④ − ② hard ≥ +10 on the mean and > 0 in every run, whole ≥ +3 on the
-    mean; (d) easy R@1 within 5 of the thumbnail."""
+    """Issue 42's targets for ④: (a) ≥ its Stage I's untrained pooling +3 whole and +3 hard R@1 on the mean, and ≥
+    it in every run; (b) ② ≥ the thumbnail on easy R@1 and ≥ 55 whole on the mean; (c) ≥ each of its streams
+    alone +1 whole R@1 in every run; (d) ④ − ② hard ≥ +5 on the mean and > 0 in every run; (e) ≥ the
+    ground-truth-map ceiling on whole R@1, on the mean."""
     keys = ("recall@1", "hard/recall@1")
     runs = [(j, r) for j, per in enumerate(results["t4-4"]) for r in per]
+
+    def mean(rs: list[dict], k: str) -> float:
+        return float(np.mean([r.get(k, np.nan) for r in rs]))
+
     lines = []
     if all(POOLED in d for d in refs):
-        ok = [all(r.get(k, np.nan) >= refs[j][POOLED].get(k, np.nan) for k in keys) for j, r in runs]
-        lines.append(f"target a, ④ ≥ its Stage I's untrained pooling (whole and hard R@1): {sum(ok)}/{len(ok)} runs")
+        gain = {k: [r.get(k, np.nan) - refs[j][POOLED].get(k, np.nan) for j, r in runs] for k in keys}
+        every = sum(all(gain[k][i] >= 0 for k in keys) for i in range(len(runs)))
+        lines.append(f"target a, ④ − its Stage I's untrained pooling ≥ +3 whole / +3 hard on the mean, ≥ 0 in every "
+                     f"run: {np.mean(gain['recall@1']):+.1f} / {np.mean(gain['hard/recall@1']):+.1f}, "
+                     f"{every}/{len(runs)} runs")
+    if "t4-2" in results and FLOOR in shared:
+        vis = sum(results["t4-2"], [])
+        lines.append(f"target b, ② easy R@1 ≥ the thumbnail's {shared[FLOOR].get('easy/recall@1', np.nan):.1f} and "
+                     f"whole ≥ 55 on the mean: {mean(vis, 'easy/recall@1'):.1f} / {mean(vis, 'recall@1'):.1f}")
     if "visual:recall@1" in runs[0][1]:
-        ok = [all(r.get(k, np.nan) >= r.get(f"{s}:{k}", np.nan) for k in keys for s in ("visual", "structural"))
+        ok = [all(r["recall@1"] >= r.get(f"{s}:recall@1", np.nan) + 1 for s in ("visual", "structural"))
               for _, r in runs]
-        lines.append(f"target b, ④ ≥ each of its streams alone (whole and hard R@1): {sum(ok)}/{len(ok)} runs")
+        lines.append(f"target c, ④ ≥ each of its streams alone +1 whole R@1: {sum(ok)}/{len(ok)} runs")
     if "t4-2" in results:
-        hard, whole = (pair_deltas(results["t4-2"], results["t4-4"], k) for k in ("hard/recall@1", "recall@1"))
-        lines.append(f"target c, ④ − ② hard ≥ +10 mean / > 0 every run / whole ≥ +3 mean: {np.mean(hard):+.1f} / "
-                     f"{sum(d > 0 for d in hard)}/{len(hard)} / {np.mean(whole):+.1f}")
-    if FLOOR in shared:
-        easy = np.mean([r.get("easy/recall@1", np.nan) for _, r in runs])
-        lines.append(f"target d, ④ easy R@1 within 5 of the thumbnail: {easy:.1f} against "
-                     f"{shared[FLOOR].get('easy/recall@1', np.nan):.1f}")
+        hard = pair_deltas(results["t4-2"], results["t4-4"], "hard/recall@1")
+        lines.append(f"target d, ④ − ② hard ≥ +5 on the mean / > 0 in every run: {np.mean(hard):+.1f} / "
+                     f"{sum(d > 0 for d in hard)}/{len(hard)}")
+    if CEILING in shared:
+        lines.append(f"target e, ④ whole R@1 ≥ the ground-truth-map ceiling's "
+                     f"{shared[CEILING].get('recall@1', np.nan):.1f}: {mean([r for _, r in runs], 'recall@1'):.1f}")
     return lines
-
-
-if __name__ == "__main__":
-    main()

@@ -55,7 +55,7 @@ def workdir(default_poses_root, tmp_path_factory):
     # A tiny Stage II run where the README's export command reads it, and its export where its snippet does.
     from bev2pr.export import export_descriptor_model
 
-    stage2 = work / "runs" / "demo" / "vpr_convap_bev" / "version_0" / "checkpoints" / "last.ckpt"
+    stage2 = work / "runs" / "demo" / "vpr_convap_bev-stage1_31" / "version_41" / "checkpoints" / "last.ckpt"
     write_tiny_stage2(stage2, ckpt)
     saved = torch.load(stage2, weights_only=True)  # the data it was trained on, as Lightning records it
     saved["datamodule_hyper_parameters"] = {
@@ -69,8 +69,8 @@ def workdir(default_poses_root, tmp_path_factory):
               "data/town-folders"], work)
     _example(["examples/town_folders.py", "--dataroot", "data/synth", "--index-dir", "data/synth-index", "--layout",
               "vpr-datasets-downloader", "--out", "data/town-vpr"], work)
-    write_tiny_stage2(work / "runs" / "demo" / "vpr_convap" / "version_0" / "checkpoints" / "last.ckpt", ckpt,
-                      structural=False)
+    visual = work / "runs" / "demo" / "vpr_convap-stage1_31" / "version_41" / "checkpoints" / "last.ckpt"
+    write_tiny_stage2(visual, ckpt, structural=False)
     return work
 
 
@@ -206,21 +206,22 @@ def _bev2pr_commands(lines: list[str]) -> list[list[str]]:
     return out
 
 
-@pytest.mark.parametrize("target, stage1_seeds, seeds", [("demo", [None], [0, 1, 2]),
-                                                         ("reproduce", [11, 12], [21, 22, 23])])
+@pytest.mark.parametrize("target, stage1_seeds, seeds", [("demo", [31], [41, 42, 43]),
+                                                         ("reproduce", [31, 32, 33], [41, 42, 43])])
 def test_demo_and_reproduce_run_the_configs_recipe(target, stage1_seeds, seeds):
     """``make demo`` (issue 36): the configs with no other layer, Stage I then ② and ④ for each Stage II seed, then
-    the report of every row with the Stage I run (the references); ``make reproduce``: the same for 2 Stage I seeds
-    × 3, and the README's claim."""
+    the report of every row with the Stage I run (the references) and the README's claim; ``make reproduce``: the
+    same for 3 Stage I seeds × 3 (issue 42), the demo's Stage I first."""
     cmds = _bev2pr_commands(_make_n(target))
     assert all(c[c.index("--config") + 1].startswith("configs/synthetic/") for c in cmds if "--config" in c)
     assert all(c.count("--config") <= 1 for c in cmds), "no layer over the configs"
     synth = [c for c in cmds if c[0] == "synth"]
     assert synth and not any("--image-size" in c for c in synth)  # the default town
     fits = [c for c in cmds if c[:2] == ["bev", "fit"]]
-    assert [next((a for a in c if a.startswith("--seed_everything")), None) for c in fits] == \
-        [None if s is None else f"--seed_everything={s}" for s in stage1_seeds]
-    allowed = ("--config", "--trainer.logger.init_args.", "--seed_everything=", "--model.stage1_checkpoint=",
+    assert [[a for a in c if a.startswith(("--seed_everything", "--data.seed"))] for c in fits] == \
+        [[f"--seed_everything={s}", f"--data.seed={s}"] for s in stage1_seeds]
+    allowed = ("--config", "--trainer.logger.init_args.", "--seed_everything=", "--data.seed=",
+               "--model.stage1_checkpoint=",
                "--checkpoint.filename=", "--ckpt_path=", "--data.predict_split=test")
     overrides = [a for c in cmds if c[0] in ("bev", "vpr") for a in c[2:] if a.startswith("--")]
     assert all(a.startswith(allowed) for a in overrides), [a for a in overrides if not a.startswith(allowed)]
@@ -233,13 +234,14 @@ def test_demo_and_reproduce_run_the_configs_recipe(target, stage1_seeds, seeds):
     folders = [a for a in report[1:report.index("--stage1")]]
     assert len(folders) == len(rows) == len(set(folders))
     stage1 = report[report.index("--stage1") + 1:report.index("--stage1") + 1 + len(stage1_seeds)]
-    assert all(p.endswith(f"bev_synthetic/version_{s or 0}") for p, s in zip(stage1, stage1_seeds))
-    if target == "reproduce":
-        claims = report[report.index("--claim") + 1:report.index("--out")]
-        section = PAGES["docs/results.md"].split("Synthetic-town numbers: the configs' recipe", 1)[1]
-        for claim in claims:
-            subset, mean, std = re.fullmatch(r"(\w+)@1=([\d.]+):([\d.]+)", claim).groups()
-            assert f"+{mean} ± {std} {subset}" in section, f"--claim {claim} is not the README's"
+    assert all(p.endswith(f"bev_synthetic/version_{s}") for p, s in zip(stage1, stage1_seeds))
+    claims = report[report.index("--claim") + 1:report.index("--out")]
+    section = PAGES["docs/results.md"].split("Synthetic-town numbers: the configs' recipe", 1)[1]
+    assert claims
+    for claim in claims:
+        subset, mean, std = re.fullmatch(r"(\w+)@1=([-+]?[\d.]+):([\d.]+)", claim).groups()
+        signed = mean if mean[0] in "+-" else f"+{mean}"
+        assert f"{signed} ± {std} {subset}" in section, f"--claim {claim} is not the README's"
 
 
 def test_the_demo_refuses_runs_of_another_recipe(tmp_path):

@@ -130,9 +130,16 @@ def test_fast_dev_run_fits_both_stages(tiny_root, vpr_data, stage1_ckpt, tmp_pat
            "--data.num_workers=0", "--data.batch_size=2", "--data.cache_dir=null", "--model.context_channels=8",
            "--model.encoder_channels=[8, 8, 16]", "--model.pictures=2", "--trainer.fast_dev_run=true"]
     vpr = [*_cli_args(tiny_root, vpr_data, stage1_ckpt), "--trainer.fast_dev_run=true"]
-    for logger in ([], ["--trainer.logger=false"]):
-        cli_main(["bev", "fit", *bev, *logger])
-        cli_main(["vpr", "fit", *vpr, *logger])
+    torch.use_deterministic_algorithms(False)
+    try:
+        for logger in ([], ["--trainer.logger=false"]):
+            cli_main(["bev", "fit", *bev, *logger])
+            assert torch.are_deterministic_algorithms_enabled()  # the configs' trainer.deterministic reaches torch
+            torch.use_deterministic_algorithms(False)
+            cli_main(["vpr", "fit", *vpr, *logger])
+            assert torch.are_deterministic_algorithms_enabled()
+    finally:
+        torch.use_deterministic_algorithms(False)
     assert not (tmp_path / "runs").exists()  # fast_dev_run writes no run folder, checkpoint or picture
 
 

@@ -399,3 +399,46 @@ def test_run_summary_reads_the_checkpoint_and_the_run_folders_times(tmp_path):
     assert info["seconds_per_step"] == pytest.approx(0.75)
     with pytest.raises(RunFolderError, match="holds no checkpoint"):
         run_summary(_make_run(tmp_path / "runs" / "bev" / "version_1", {"model": {}}))
+
+
+def test_each_stream_alone_beside_the_fused_rows(vpr_data, index, index_dir, tmp_path):
+    """A two-stream run's fused descriptor is [w_v·f_v, w_s·f_s], normalised: the summary gives each stream's recall
+    alone, the brute force of its own columns, beside the fused rows; a config whose dimensions do not fit the
+    descriptors is one error naming the file."""
+    from bev2pr.report import summary_table
+
+    rng = np.random.default_rng(3)
+    test = index.rows("test")
+    root = tmp_path / "runs"
+    paths, parts = [], []
+    for seed in (0, 1):
+        visual = rng.standard_normal((len(test), 4))
+        structural = _position_descriptors(index, test, rng, 0.5 + seed)
+        unit = [x / np.linalg.norm(x, axis=1, keepdims=True) for x in (visual, structural)]
+        fused = np.concatenate([unit[0], 3.0 * unit[1]], 1)
+        cfg = _config(vpr_data, index_dir, "convap", True, "bev")
+        cfg["seed_everything"] = seed
+        cfg["model"] |= {"descriptor_dim": 8, "structural_dim": 4}
+        paths.append(_make_run(root / "bev" / f"version_{seed}", cfg, index.tokens[test],
+                               fused / np.linalg.norm(fused, axis=1, keepdims=True)))
+        parts.append(unit)
+    runs = load_runs(paths)
+    table = summary_table(runs)
+    for j, stream in enumerate(("visual", "structural")):
+        want = []
+        for seed, unit in enumerate(parts):
+            alone = _make_run(tmp_path / "alone" / f"{stream}{seed}", _config(vpr_data, index_dir, "gem", False, "a"),
+                              index.tokens[test], unit[j])
+            want.append([brute_force(alone, index)[s, k] for s, k in (("whole", 1), ("hard", 1))])
+        want = np.array(want)
+        line = next(t for t in table.splitlines() if t.startswith(f"| Conv-AP w/ BEV: its {stream} stream alone"))
+        cells = [c.strip() for c in line.split("|")]
+        assert cells[2] == "2"
+        assert cells[3] == f"{want[:, 0].mean():.1f} ± {want[:, 0].std():.1f}"  # Whole R@1
+        assert cells[8] == f"{want[:, 1].mean():.1f} ± {want[:, 1].std():.1f}"  # H R@1
+    bad = _config(vpr_data, index_dir, "convap", True, "bad")
+    bad["model"] |= {"descriptor_dim": 640, "structural_dim": 300}
+    run = _make_run(root / "bad" / "version_0", bad, index.tokens[test], rng.standard_normal((len(test), 8)))
+    with pytest.raises(ValueError, match=r"descriptors.npy: descriptors of 8 columns, but the run's config gives "
+                                         r"descriptor_dim 640 and structural_dim 300"):
+        load_run(run)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from bev2pr.data import BEVGroundTruth, BEVPretrainDataModule, IndexConfig, ResizeCrop, VPRDataModule
+from bev2pr.data import BEVGroundTruth, BEVPretrainDataModule, ImageAugment, IndexConfig, ResizeCrop, VPRDataModule
 from bev2pr.eval import RecallAtK, RetrievalGroundTruth
 
 
@@ -241,3 +241,40 @@ def test_hard_positive_fraction_draws_other_light_positives(vpr_dm):
 def test_crop_bottom_checked():
     with pytest.raises(ValueError, match=r"crop_bottom=500 does not fit.*0 ≤ crop_bottom ≤ 140"):
         ResizeCrop((704, 256), crop_bottom=500).matrices(1600, 900)
+
+
+def test_augmented_views_are_fixed_draws_of_the_augmentation(vpr_dm):
+    """A training tuple's images are views: view 0 the image, view v ≥ 1 the augmentation drawn from
+    (seed, v, row) whatever the epoch; the rows drawn are those without views, and a view's cameras without the
+    image are those with it (the augmentation's geometry is in post_rot / post_tran)."""
+    from bev2pr.data.datasets import ImageViews, VPRTupleDataset, view_rng
+
+    dm = vpr_dm
+    aug = ImageAugment(scale=(0.9, 1.1), shift=0.05, brightness=0.8, contrast=0.5)
+    views = ImageViews(aug, views=3, p=0.7)
+    ds = VPRTupleDataset(dm.index, dm.images, n_negatives=3, views=views)
+    seen = set()
+    for k in range(len(ds)):
+        for epoch in range(2):
+            rows, shown = ds.draw_views(k, epoch)
+            assert np.array_equal(rows, dm.train_set.draw(k, epoch))  # views do not change the tuples
+            item = ds[(k, epoch)]
+            assert torch.equal(item["views"], torch.from_numpy(shown))
+            for j, (r, v) in enumerate(zip(rows, shown)):
+                seen.add(int(v))
+                plain = dm.images.item(int(r))
+                if v == 0:
+                    assert torch.equal(item["images"][j], plain["image"])
+                    continue
+                img, post_rot, post_tran = aug(dm.images.load(int(r))[0], plain["post_rot"].double().numpy(),
+                                               plain["post_tran"].double().numpy(), view_rng(0, int(v), int(r)))
+                assert torch.equal(item["images"][j], torch.from_numpy(img).permute(2, 0, 1))
+                np.testing.assert_allclose(item["post_rot"][j].numpy(), post_rot, atol=1e-5)
+                cams = views.item(dm.images, int(r), int(v), image=False)
+                assert "image" not in cams
+                np.testing.assert_allclose(cams["post_tran"].numpy(), post_tran, atol=1e-4)
+    assert seen == {0, 1, 2, 3}
+    with pytest.raises(ValueError, match=r"augment_views must be an integer ≥ 1 .* got 0"):
+        VPRDataModule(str(dm.dataroot), augment={"brightness": 0.5}, augment_views=0)
+    with pytest.raises(ValueError, match=r"augment_p must lie in \[0, 1\] .* got 2"):
+        VPRDataModule(str(dm.dataroot), augment={"brightness": 0.5}, augment_p=2)

@@ -65,4 +65,7 @@ def test_two_stage1_models_on_the_tiny_town(quality, tiny_root, vpr_data, stage1
               for a, b in zip(wo, wi)]
     assert f"whole R@1: mean {np.mean(deltas):+.1f} ± {np.std(deltas):.1f}; per run {deltas[0]:+.1f} {deltas[1]:+.1f}" \
         in printed
-    assert "target a, ④ ≥ its Stage I's untrained pooling" in printed and "Stage I 1:" in printed
+    pooled = [next(iter(r.values()))["recall@1"] for r in res["stage1_references"]]  # issue 42's target a
+    gain = np.mean([r["recall@1"] - pooled[j] for j, per in enumerate(res["results"]["t4-4"]) for r in per])
+    assert (f"target a, ④ − its Stage I's untrained pooling ≥ +3 whole / +3 hard on the mean, ≥ 0 in every run: "
+            f"{gain:+.1f} / ") in printed and "Stage I 1:" in printed

@@ -537,3 +537,36 @@ def test_two_process_ddp_fit_with_the_feature_cache_logs_what_one_process_valida
     value = re.search(r"val/balanced/recall@1\s*│?\s*([0-9.]+)", one.stdout)
     assert value is not None, one.stdout[-2000:]
     assert float(value.group(1)) == pytest.approx(logged, abs=1e-4)
+
+
+def test_cli_fit_with_augmented_views_caches_each_view(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):
+    """``--data.augment`` through the CLI: each augmented view of the training rows gets a feature cache of its own,
+    beside the images' one, and holds what the frozen parts compute from that view's pixels and cameras."""
+    from bev2pr.data import ResizeCrop, VPRDataModule
+    from bev2pr.geometry import CAMERA_KEYS
+    from bev2pr.vpr import FrozenFeatureCache
+
+    monkeypatch.chdir(tmp_path)
+    cache = tmp_path / "cache"
+    cli_main(["vpr", "fit", *_cli_args(tiny_root, vpr_data, stage1_ckpt, True, cache=cache),
+              "--data.augment={brightness: 0.8, contrast: 0.5, shift: 0.05}", "--data.augment_views=2",
+              "--data.augment_p=1", "--trainer.max_epochs=1", "--trainer.limit_val_batches=0"])
+    features = cache / "features"
+    assert len(list(features.glob("frozen-*"))) == 1
+    views = sorted(features.glob("view*"))
+    assert [f.name[:6] for f in views] == ["view1-", "view2-"]
+    dm = VPRDataModule(str(tiny_root), index_dir=vpr_data.index_dir, transform=ResizeCrop(SIZE), num_workers=0,
+                       val_fraction=0.0, augment={"brightness": 0.8, "contrast": 0.5, "shift": 0.05},
+                       augment_views=2)
+    dm.setup("fit")
+    module = BEV2PRModule(str(stage1_ckpt), descriptor_dim=48, structural_dim=16, aggregator_kwargs={"s1": 1, "s2": 2})
+    rows = dm.rows("train")[:3]
+    for v, folder in enumerate(views, start=1):
+        cached = FrozenFeatureCache(folder).lookup(torch.from_numpy(rows))
+        batch = torch.utils.data.default_collate([dm.views.item(dm.images, int(r), v) for r in rows])
+        with torch.no_grad():
+            want = module.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS))
+        for name in ("block11", "bev"):
+            scale = want[name].abs().max()
+            assert (cached[name] - want[name]).abs().max() <= 2e-3 * scale + 1e-6, (v, name)
+    assert not (FrozenFeatureCache(views[0]).filled[dm.rows("test")]).any()  # views of the training rows only

@@ -24,6 +24,7 @@ from bev2pr.data.datasets import (
     EpochSampler,
     EvalImages,
     FrontCameraImages,
+    ImageViews,
     VPRTupleDataset,
 )
 from bev2pr.data.errors import DatasetError
@@ -236,8 +237,9 @@ class VPRDataModule(_NuScenesData):
 
     Training batches: ``images`` (B, 1 + P + N, 3, H, W) uint8 (query, positives, negatives), their
     cameras (``intrinsics``, ``post_rot``, ``post_tran``, ``bev_from_camera``, each (B, 1 + P + N, …))
-    and ``ids``; tuples are drawn anew each epoch (:class:`~bev2pr.data.datasets.EpochSampler`) and the
-    training loader starts fresh workers every epoch, so a negative sampler installed between epochs
+    and ``ids`` (with ``augment``, also ``views``: which augmented view each image is, 0 for the image itself);
+    tuples are drawn anew each epoch (:class:`~bev2pr.data.datasets.EpochSampler`) and the training loader starts
+    fresh workers every epoch, so a negative sampler installed between epochs
     (hard-negative mining) is used from the next epoch on. Validation and test batches: ``image``
     (B, 3, H, W) uint8, the cameras, ``id`` (index rows) and ``token``, of the ``val`` and ``test``
     samples. VPR-NuScenes has no validation split, so :attr:`splits` moves whole training scenes to
@@ -272,6 +274,13 @@ class VPRDataModule(_NuScenesData):
         val_against_train: validation queries (the ``val`` samples) search the ``train`` samples too, as a
             database of mapped runs (``False``: the ``val`` samples alone, which on a small world hold few
             queries); see :meth:`retrieval_ground_truth`.
+        augment: random augmentation of the training tuples' images (``None``: none, the paper's reading), e.g.
+            ``{brightness: 0.8, contrast: 0.5, saturation: 0.5}`` for other light; validation, test and prediction
+            images are never augmented. Each training image has ``augment_views`` fixed augmented views
+            (:class:`~bev2pr.data.datasets.ImageViews`), so that a model training from cached features caches
+            each view once.
+        augment_views: augmented views of each training image.
+        augment_p: chance that a tuple's image is shown as one of its augmented views.
     """
 
     PREDICT_SPLITS = ("train", "val", "test", "bev_only", "all")
@@ -282,9 +291,12 @@ class VPRDataModule(_NuScenesData):
                  strict_conditions: bool = False, n_positives: int = 1, n_negatives: int = 6,
                  eval_batch_size: int | None = None, seed: int = 0, negative_min_dist_m: float = 0.0,
                  val_fraction: float = DEFAULT_VAL_FRACTION, load_images: bool = True, predict_split: str = "test",
-                 hard_positive_fraction: float = 0.0, val_against_train: bool = True) -> None:
+                 hard_positive_fraction: float = 0.0, val_against_train: bool = True,
+                 augment: ImageAugment | None = None, augment_views: int = 4, augment_p: float = 0.5) -> None:
         super().__init__(dataroot, version, index_dir, index, transform, batch_size, num_workers, pin_memory,
                          cache_dir, strict_conditions, val_fraction)
+        self.views = ImageViews(as_config(ImageAugment, augment, "augment"), augment_views, augment_p) \
+            if augment is not None else None
         _check_int("n_positives", n_positives, 1)
         _check_int("n_negatives", n_negatives, 1)
         if eval_batch_size is not None:
@@ -308,7 +320,7 @@ class VPRDataModule(_NuScenesData):
         train_rows = np.nonzero(self.splits == "train")[0]
         self.train_set = VPRTupleDataset(self.index, self.images, train_rows, self.n_positives, self.n_negatives,
                                          self.seed, self.negative_min_dist_m, self.load_images, split_name="train",
-                                         hard_positive_fraction=self.hard_positive_fraction)
+                                         hard_positive_fraction=self.hard_positive_fraction, views=self.views)
         if self.val_fraction == 0:
             val_rows = self.rows("test")
         elif self.val_against_train:
@@ -327,9 +339,10 @@ class VPRDataModule(_NuScenesData):
             split[split == "val"] = "train"  # one pool; only the val samples ask
         return RetrievalGroundTruth.from_index(self.index, split=split, queries=self.splits != "train")
 
-    def image_loader(self, rows: np.ndarray, batch_size: int | None = None) -> DataLoader:
-        """Images and cameras of any index rows (e.g. to precompute a model's frozen features)."""
-        return self._loader(EvalImages(rows, self.images), shuffle=False,
+    def image_loader(self, rows: np.ndarray, batch_size: int | None = None, view: int = 0) -> DataLoader:
+        """Images and cameras of any index rows (e.g. to precompute a model's frozen features); with ``view`` ≥ 1,
+        that augmented view of each (``augment``)."""
+        return self._loader(EvalImages(rows, self.images, views=self.views, view=view), shuffle=False,
                             batch_size=batch_size or self.eval_batch_size)
 
     def train_dataloader(self) -> DataLoader:

@@ -28,6 +28,16 @@ def random_negatives(query: int, candidates: np.ndarray, count: int, rng: np.ran
     return rng.choice(candidates, size=count, replace=len(candidates) < count)
 
 
+#: Mixed into the seed of a view's draw, so that views never share a stream with the tuple draws.
+_VIEW_STREAM = 0x5649455
+
+
+def view_rng(seed: int, view: int, row: int) -> np.random.Generator:
+    """The generator of view ``view`` (≥ 1) of index row ``row``: a view is the same pixels in every epoch, every
+    worker and every run with this ``seed``, so a feature cache can hold it (:class:`ImageViews`)."""
+    return np.random.default_rng([int(seed), _VIEW_STREAM, int(view), int(row)])
+
+
 #: Bumped whenever the cached image would differ (resize interpolation, encoding): old entries are not reused.
 #: Version 1 cached JPEGs (quality 95), which changed pixels; version 2 caches lossless PNGs.
 IMAGE_CACHE_VERSION = 2
@@ -106,8 +116,51 @@ class FrontCameraImages:
                 img, post_rot, post_tran = augment(img, post_rot, post_tran, rng)
         else:
             post_rot, post_tran = self.transform.matrices(int(s.width[i]), int(s.height[i]))
+            if augment is not None:
+                post_rot, post_tran = augment.cameras(self.transform.size, post_rot, post_tran, rng)
         out = {"image": to_tensor(img)} if image else {}
         return out | camera_tensors(s.intrinsics[i], s.rotation[i], s.translation[i], post_rot, post_tran)
+
+
+class ImageViews:
+    """Augmented views of the training images of Stage II: view 0 of a sample is its image, views 1 … ``views``
+    are :class:`~bev2pr.data.transforms.ImageAugment` draws of it fixed by ``(seed, view, row)``
+    (:func:`view_rng`).
+
+    A training tuple shows each of its images as view 0 or, with probability ``p``, as one of the augmented views
+    (uniformly). Fixed views, rather than a new draw every epoch, let a model that trains from cached frozen
+    features (``BEV2PRModule(feature_cache_dir=…)``) compute each view once: it sees exactly the pixels that a
+    model reading the images sees.
+
+    Args:
+        augment: the augmentation (photometric for the light, geometric changes the cameras too).
+        views: augmented views per sample (≥ 1).
+        p: chance that a tuple's image is an augmented view.
+        seed: seed of the views' draws.
+    """
+
+    def __init__(self, augment: ImageAugment, views: int = 4, p: float = 0.5, seed: int = 0) -> None:
+        if isinstance(views, bool) or not isinstance(views, (int, np.integer)) or views < 1:
+            raise DatasetError(f"augment_views must be an integer ≥ 1 (augmented views of each training image), "
+                               f"got {views!r}")
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p <= 1:
+            raise DatasetError(f"augment_p must lie in [0, 1] (the chance that a tuple's image is augmented), "
+                               f"got {p!r}")
+        self.augment, self.views, self.p, self.seed = augment, int(views), float(p), int(seed)
+
+    def draw(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``(n,)`` views of a tuple's ``n`` images: 0 (the image) or 1 … ``views``."""
+        return np.where(rng.random(n) < self.p, rng.integers(1, self.views + 1, n), 0).astype(np.int64)
+
+    def item(self, images: FrontCameraImages, row: int, view: int, image: bool = True) -> dict[str, torch.Tensor]:
+        """:meth:`FrontCameraImages.item` of ``row`` as view ``view``."""
+        if view == 0:
+            return images.item(row, image=image)
+        return images.item(row, image=image, augment=self.augment, rng=view_rng(self.seed, view, row))
+
+    def key(self) -> dict:
+        """What the views' pixels depend on beyond the image: to key caches of model outputs of them."""
+        return {"augment": repr(self.augment), "seed": self.seed, "stream": _VIEW_STREAM}
 
 
 def _read_whole_png(path: Path) -> np.ndarray | None:
@@ -190,6 +243,8 @@ class VPRTupleDataset(Dataset):
     ``hard_positive_fraction`` is the chance that a tuple's positives come from the query's *hard* pairs
     (other light, paper Table 1: night against day) when it has any, instead of from all its positives
     (0: the paper's uniform draw); the hard set asks for exactly those matches.
+    With ``views`` (:class:`ImageViews`) each image of a tuple is shown as the image or one of its augmented
+    views, and the item holds ``views`` (1 + P + N,) too; the rows drawn are the same as without.
     Draws depend on ``(seed, epoch, item)`` only; index with ``(item, epoch)`` (see :class:`EpochSampler`)
     or with ``item`` and :meth:`set_epoch`.
 
@@ -202,12 +257,13 @@ class VPRTupleDataset(Dataset):
     def __init__(self, index: VPRIndex, images: FrontCameraImages, rows: np.ndarray | None = None,
                  n_positives: int = 1, n_negatives: int = 6, seed: int = 0, negative_min_dist_m: float = 0.0,
                  load_images: bool = True, split_name: str | None = None,
-                 hard_positive_fraction: float = 0.0) -> None:
+                 hard_positive_fraction: float = 0.0, views: ImageViews | None = None) -> None:
         if n_positives < 1 or n_negatives < 1:
             raise DatasetError(f"need n_positives ≥ 1 and n_negatives ≥ 1, got {n_positives}, {n_negatives}")
         if not 0 <= hard_positive_fraction <= 1:
             raise DatasetError(f"hard_positive_fraction must lie in [0, 1], got {hard_positive_fraction!r}")
         self.hard_positive_fraction = float(hard_positive_fraction)
+        self.views = views
         self.night = is_night(index["condition"])
         self.index, self.images, self.load_images = index, images, load_images
         self.n_positives, self.n_negatives, self.seed = n_positives, n_negatives, seed
@@ -255,6 +311,15 @@ class VPRTupleDataset(Dataset):
 
     def draw(self, k: int, epoch: int | None = None) -> np.ndarray:
         """Rows of the tuple of query ``k``: query, positives, negatives."""
+        return self._draw(k, epoch)[0]
+
+    def draw_views(self, k: int, epoch: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of the tuple of query ``k`` and the view each is shown as (0: the image; all 0 without
+        ``views``): the draw of :meth:`__getitem__`."""
+        rows, rng = self._draw(k, epoch)
+        return rows, (self.views.draw(len(rows), rng) if self.views is not None else np.zeros(len(rows), np.int64))
+
+    def _draw(self, k: int, epoch: int | None) -> tuple[np.ndarray, np.random.Generator]:
         rng = np.random.default_rng([self.seed, self.epoch if epoch is None else int(epoch), int(k)])
         pos = self._pos[k]
         if self.hard_positive_fraction > 0:  # an extra draw only then: the paper's tuples stay as they were
@@ -269,30 +334,42 @@ class VPRTupleDataset(Dataset):
                                + (f" and at least negative_min_dist_m = {self.negative_min_dist_m:g} m away"
                                   if self.negative_min_dist_m > 0 else ""))
         n = np.asarray(self.negative_sampler(int(self.queries[k]), cand, self.n_negatives, rng))
-        return np.concatenate([[self.queries[k]], p, n]).astype(np.int64)
+        return np.concatenate([[self.queries[k]], p, n]).astype(np.int64), rng
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
         k, epoch = key if isinstance(key, tuple) else (key, None)
-        rows = self.draw(k, epoch)
-        items = [self.images.item(int(r), image=self.load_images) for r in rows]
+        rows, views = self.draw_views(k, epoch)
+        if self.views is None:
+            items = [self.images.item(int(r), image=self.load_images) for r in rows]
+        else:
+            items = [self.views.item(self.images, int(r), int(v), image=self.load_images) for r, v in zip(rows, views)]
         out = {key: torch.stack([it[key] for it in items]) for key in items[0]}
         if "image" in out:
             out["images"] = out.pop("image")
-        return {**out, "ids": torch.from_numpy(rows)}
+        out["ids"] = torch.from_numpy(rows)
+        if self.views is not None:
+            out["views"] = torch.from_numpy(views)
+        return out
 
 
 class EvalImages(Dataset):
     """Images of some index rows for retrieval: :meth:`FrontCameraImages.item` (``image`` left out with
-    ``load_images=False``), ``id`` (the index row) and ``token`` (the sample_data token)."""
+    ``load_images=False``), ``id`` (the index row) and ``token`` (the sample_data token); with ``views`` and
+    ``view`` ≥ 1, that augmented view of each (:class:`ImageViews`, e.g. to cache a model's features of it)."""
 
-    def __init__(self, rows: np.ndarray, images: FrontCameraImages, load_images: bool = True) -> None:
+    def __init__(self, rows: np.ndarray, images: FrontCameraImages, load_images: bool = True,
+                 views: ImageViews | None = None, view: int = 0) -> None:
+        if view and views is None:
+            raise DatasetError(f"view {view} of the images needs their views (augment)")
         self.rows, self.images, self.load_images = np.asarray(rows), images, load_images
+        self.views, self.view = views, int(view)
 
     def __len__(self) -> int:
         return len(self.rows)
 
     def __getitem__(self, k: int) -> dict:
         row = int(self.rows[k])
-        return {**self.images.item(row, image=self.load_images), "id": torch.tensor(row),
-                "token": str(self.images.samples.token[row])}
+        item = (self.views.item(self.images, row, self.view, image=self.load_images) if self.view
+                else self.images.item(row, image=self.load_images))
+        return {**item, "id": torch.tensor(row), "token": str(self.images.samples.token[row])}
 

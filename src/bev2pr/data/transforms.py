@@ -144,14 +144,31 @@ class ImageAugment:
         """``(H, W, 3)`` uint8 RGB image and its ``post_rot`` (3, 3), ``post_tran`` (3,) → the augmented three."""
         h, w = image.shape[:2]
         m, factors = self.draw(w, h, rng)
-        if not np.allclose(m, [[1, 0, 0], [0, 1, 0]]):
+        if not _is_identity(m):
             image = cv2.warpAffine(image, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            lin = np.eye(3)
-            lin[:2, :2] = m[:, :2]
-            post_rot, post_tran = lin @ post_rot, lin @ post_tran + np.array([m[0, 2], m[1, 2], 0.0])
         if (factors != 1).any():
             image = _jitter(image, *factors)
-        return np.ascontiguousarray(image), post_rot, post_tran
+        return (np.ascontiguousarray(image), *_compose(m, post_rot, post_tran))
+
+    def cameras(self, size: tuple[int, int], post_rot: np.ndarray, post_tran: np.ndarray,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """``post_rot``, ``post_tran`` of the draw that :meth:`__call__` would make from ``rng`` for an image of
+        ``size = (W, H)``, without the image (the draw consumes ``rng`` alike)."""
+        m, _ = self.draw(size[0], size[1], rng)
+        return _compose(m, post_rot, post_tran)
+
+
+def _is_identity(m: np.ndarray) -> bool:
+    return bool(np.allclose(m, [[1, 0, 0], [0, 1, 0]]))
+
+
+def _compose(m: np.ndarray, post_rot: np.ndarray, post_tran: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``post_rot``, ``post_tran`` followed by the pixel map ``m`` ``(2, 3)``."""
+    if _is_identity(m):
+        return post_rot, post_tran
+    lin = np.eye(3)
+    lin[:2, :2] = m[:, :2]
+    return lin @ post_rot, lin @ post_tran + np.array([m[0, 2], m[1, 2], 0.0])
 
 
 def _jitter(image: np.ndarray, brightness: float, contrast: float, saturation: float) -> np.ndarray:

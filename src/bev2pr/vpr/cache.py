@@ -7,13 +7,17 @@ read memory-mapped. The folder is named by a sha256 of everything the features d
 weights themselves, the index's tables and settings, the image transform, the image files' sizes and
 modification times, and :data:`CACHE_VERSION` — and written into a partial folder that is renamed into
 place when complete, so an interrupted build leaves nothing a later run would read.
+
+With augmented training images (``VPRDataModule(augment=…)``) each augmented view of the training rows has a
+folder of its own beside the images' (:func:`view_folder`, keyed by the augmentation too), and
+:class:`ViewedFeatureCache` looks every row up in the view a batch asks for.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -108,3 +112,49 @@ class FrozenFeatureCache:
                            f"for other samples; delete it to rebuild")
         return {n: torch.from_numpy(np.ascontiguousarray(a[flat])).to(device=device, dtype=dtype)
                 .reshape(*ids.shape, *a.shape[1:]) for n, a in self.arrays.items() if names is None or n in names}
+
+
+class ViewedFeatureCache:
+    """The frozen features of the images (:attr:`base`) and of their augmented views 1 … V (:attr:`views`,
+    training rows only): :meth:`lookup` reads each row in the view asked for."""
+
+    def __init__(self, base: FrozenFeatureCache, views: Sequence[FrozenFeatureCache] = ()) -> None:
+        self.base, self.views = base, list(views)
+        self.folder = base.folder
+
+    def lookup(self, ids: Tensor, device=None, dtype=torch.float32, names=None,
+               views: Tensor | None = None) -> dict[str, Tensor]:
+        """:meth:`FrozenFeatureCache.lookup` of ``ids``, each row in its view of ``views`` (same shape; 0: the
+        image, the default)."""
+        out = self.base.lookup(ids, device, dtype, names)
+        if views is None or not bool((views > 0).any()):
+            return out
+        views = views.reshape(ids.shape).cpu()
+        if int(views.max()) > len(self.views):
+            raise KeyError(f"the feature cache {self.folder} holds {len(self.views)} augmented views, a batch asks "
+                           f"for view {int(views.max())}")
+        for v in views.unique().tolist():
+            if v == 0:
+                continue
+            mask = views == v
+            for name, t in self.views[v - 1].lookup(ids.cpu()[mask], device, dtype, names).items():
+                out[name][mask.to(out[name].device)] = t
+        return out
+
+
+def view_folder(folder: Path, view: int, parts: dict) -> Path:
+    """The folder of augmented view ``view`` beside the images' cache ``folder`` (``frozen-<key>``), keyed by
+    ``parts``: what the images' key holds, the augmentation and the rows it holds."""
+    return folder.with_name(f"view{view}-{cache_key(parts)}")
+
+
+def build_viewed_cache(folder: Path, compute: Callable[[dict], dict[str, Tensor]], loader: Callable[[int], Iterable],
+                       n_rows: int, views: Sequence[Path] = (), dtype: str = "float16", progress: bool = True,
+                       totals: Callable[[Iterable], int | None] = lambda batches: None) -> None:
+    """Build what is missing of the images' cache ``folder`` (view 0: ``loader(0)``'s batches) and of the view
+    caches ``views`` (view ``v``: ``loader(v)``), each atomically (:meth:`FrozenFeatureCache.build`)."""
+    for v, path in enumerate([folder, *views]):
+        if not FrozenFeatureCache.exists(path):
+            batches = loader(v)
+            FrozenFeatureCache.build(path, compute, batches, n_rows, dtype=dtype, total=totals(batches),
+                                     progress=progress)

@@ -18,6 +18,7 @@ to the run folder's ``test_recall.md``.
 """
 from __future__ import annotations
 
+import hashlib
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -41,7 +42,15 @@ from bev2pr.utils.io import exclusive_lock, write_image_atomic, write_text_atomi
 from bev2pr.utils.schedule import LRSchedule, lr_scheduler_config
 from bev2pr.utils.trainer import run_folder
 from bev2pr.vpr.augment import BEVAugment
-from bev2pr.vpr.cache import CACHE_VERSION, FrozenFeatureCache, cache_key, tensors_sha256
+from bev2pr.vpr.cache import (
+    CACHE_VERSION,
+    FrozenFeatureCache,
+    ViewedFeatureCache,
+    build_viewed_cache,
+    cache_key,
+    tensors_sha256,
+    view_folder,
+)
 from bev2pr.vpr.checkpoint import CheckpointError, Stage2Checkpoint, load_weights, read_stage1_checkpoint, rebuilding
 from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
 from bev2pr.vpr.mining import HardNegativeSampler, mining_options
@@ -180,7 +189,7 @@ class BEV2PRModule(L.LightningModule):
         self.loss = MultiHeadTripletLoss(margin, (alpha, beta, gamma), reducer)
         self.miner = self._make_miner(miner, miner_kwargs or {})
         self.register_buffer("clusters_initialised", torch.zeros((), dtype=torch.bool))
-        self.cache: FrozenFeatureCache | None = None
+        self.cache: ViewedFeatureCache | None = None
         self.triplet_filter: TripletFilter | None = None
 
     @classmethod
@@ -334,23 +343,26 @@ class BEV2PRModule(L.LightningModule):
         # With a Stage I model the cache always holds its BEV features too: one cache for the with / without
         # BEV pair of the same Stage I (Table 3's rows), whichever trains first.
         bev = self.net.stage1 is not None
-        key = cache_key({"frozen": tensors_sha256(frozen), "data": dm.content_key(), "tap": self.net.bev_tap,
-                         "share": self.net.share_bottom, "bev": bev,
-                         "dtype": self.hparams.feature_cache_dtype, "version": CACHE_VERSION})
-        folder = Path(self.hparams.feature_cache_dir) / f"frozen-{key}"
+        parts = {"frozen": tensors_sha256(frozen), "data": dm.content_key(), "tap": self.net.bev_tap,
+                 "share": self.net.share_bottom, "bev": bev, "dtype": self.hparams.feature_cache_dtype,
+                 "version": CACHE_VERSION}
+        folder = Path(self.hparams.feature_cache_dir) / f"frozen-{cache_key(parts)}"
+        views = getattr(dm, "views", None)
+        view_rows = dm.rows("train") if views is not None else np.zeros(0, np.int64)
+        view_parts = {**parts, "views": views.key() if views is not None else None,
+                      "rows": hashlib.sha256(view_rows.astype(np.int64).tobytes()).hexdigest()}
+        view_folders = [view_folder(folder, v, view_parts) for v in range(1, (views.views if views else 0) + 1)]
         if self.trainer.is_global_zero:
             # Two fits on one cache folder: the first builds, the second waits for it and reuses it.
             with exclusive_lock(folder.with_name(f".{folder.name}.lock")):
-                self._build_cache(folder, dm, bev)
+                self._build_cache(folder, view_folders, view_rows, dm, bev)
         self.trainer.strategy.barrier("bev2pr-feature-cache")
-        self.cache = FrozenFeatureCache(folder)
+        self.cache = ViewedFeatureCache(FrozenFeatureCache(folder), [FrozenFeatureCache(f) for f in view_folders])
 
-    def _build_cache(self, folder: Path, dm, bev: bool) -> None:
-        """Fill the frozen-feature cache ``folder`` (every row of the DataModule) unless it exists."""
-        if FrozenFeatureCache.exists(folder):
-            return
+    def _build_cache(self, folder: Path, view_folders: list[Path], view_rows: np.ndarray, dm, bev: bool) -> None:
+        """Fill the frozen-feature cache ``folder`` (every row of the DataModule) and those of the augmented views
+        of the training rows, where missing."""
         n_rows = len(self.test_recall.gt)  # the DataModule's rows (its index, or its own ground truth)
-        loader = dm.image_loader(np.arange(n_rows))  # every row: predict may ask for any split
         was_training = self.net.training
         self.net.eval()
 
@@ -358,11 +370,13 @@ class BEV2PRModule(L.LightningModule):
             batch = self.transfer_batch_to_device(batch, self.device, 0)
             return self.net.frozen(batch["image"], *(batch[k] for k in CAMERA_KEYS), bev=bev)
 
+        def loader(view: int):  # every row of the images (predict may ask for any split), the training rows' views
+            return dm.image_loader(np.arange(n_rows)) if view == 0 else dm.image_loader(view_rows, view=view)
+
         # Its own generator state: a fit that builds the cache must train what one that finds it does.
         with torch.random.fork_rng(devices=[]):
-            FrozenFeatureCache.build(folder, compute, loader, n_rows, dtype=self.hparams.feature_cache_dtype,
-                                     total=len(loader),
-                                     progress=self.trainer.progress_bar_callback is not None)
+            build_viewed_cache(folder, compute, loader, n_rows, view_folders, dtype=self.hparams.feature_cache_dtype,
+                               progress=self.trainer.progress_bar_callback is not None, totals=len)
         self.net.train(was_training)
 
     @torch.no_grad()
@@ -388,7 +402,7 @@ class BEV2PRModule(L.LightningModule):
         if self.cache is not None:
             names = ("block11", "bev") if self.net.structural else ("block11",)
             return {k: v.reshape(-1, *v.shape[ids.ndim:])
-                    for k, v in self.cache.lookup(ids, self.device, names=names).items()}
+                    for k, v in self.cache.lookup(ids, self.device, names=names, views=batch.get("views")).items()}
         if "image" not in batch and "images" not in batch:
             raise Bev2prError("the batch holds no images (load_images=False) and the module has no feature_cache_dir")
         images = batch["image"] if single else batch["images"].flatten(0, 1)

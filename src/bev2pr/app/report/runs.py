@@ -64,6 +64,9 @@ class RunResult:
         rankings: :meth:`RecallAtK.rankings` behind ``recall``: each query's first 25 test samples.
         seed: the config's ``seed_everything`` (``None`` if it has none).
         stage1: ``model.stage1_checkpoint`` as the config gives it (``None`` without one).
+        streams: with the structural stream, the recall (as ``recall``) of each stream's descriptor alone:
+            ``{"visual": …, "structural": …}``, the fused descriptor's first ``descriptor_dim − structural_dim``
+            columns and its last ``structural_dim``, each L2-normalised (:func:`stream_descriptors`).
     """
 
     path: Path
@@ -79,13 +82,16 @@ class RunResult:
     rankings: Rankings | None = None
     seed: int | None = None
     stage1: str | None = None
+    streams: dict[str, dict[str, float]] = field(default_factory=dict)
 
-    def recall_at(self, subset: str, k: int) -> float:
-        """Recall@k in percent of ``subset`` (``whole``, ``easy``, ``semi_hard``, ``hard``); NaN without queries."""
+    def recall_at(self, subset: str, k: int, stream: str | None = None) -> float:
+        """Recall@k in percent of ``subset`` (``whole``, ``easy``, ``semi_hard``, ``hard``) of the fused descriptor
+        or, with ``stream`` (``visual``, ``structural``), of that stream alone; NaN without queries."""
         key = f"recall@{k}" if subset == "whole" else f"{subset}/recall@{k}"
-        if key not in self.recall:
+        recall = self.recall if stream is None else self.streams[stream]
+        if key not in recall:
             raise KeyError(f"no {key} in the recall of {self.path}: subsets {', '.join(SUBSETS)}, k 1..{RECALL_N[-1]}")
-        return self.recall[key]
+        return recall[key]
 
     def queries(self, subset: str = "whole") -> int:
         """Number of test queries of ``subset``."""
@@ -181,9 +187,33 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
         raise ReportError(f"{desc_path}: {err}") from None
     seed = cfg.get("seed_everything")
     stage1 = model.get("stage1_checkpoint")
+    try:
+        streams = {k: split_recall(index, rows, d)[0] for k, d in stream_descriptors(desc, model).items()} \
+            if structural else {}
+    except ReportError as err:
+        raise ReportError(f"{desc_path}: {err}; {fix}") from None
     return RunResult(run, name or default_name(aggregator, structural), aggregator, structural, cfg, dataroot, index,
                      rows, desc, recall, rankings, seed if isinstance(seed, int) else None,
-                     None if stage1 is None else str(stage1))
+                     None if stage1 is None else str(stage1), streams)
+
+
+def stream_descriptors(fused: np.ndarray, model: dict) -> dict[str, np.ndarray]:
+    """Each stream's descriptor of a two-stream run's fused ones ``(N, D)``: ``f = concat(w_v·f_v, w_s·f_s)`` (then
+    L2-normalised) with unit ``f_v`` and ``f_s``, so its first ``D − structural_dim`` columns, L2-normalised, are
+    ``f_v`` (up to its sign) and its last ``structural_dim`` are ``f_s``. ``model`` is the run config's ``model:``
+    section (``bev2pr vpr fit`` writes every option there); ``{}`` where it gives no ``descriptor_dim`` and
+    ``structural_dim``."""
+    if model.get("descriptor_dim") is None or model.get("structural_dim") is None:
+        return {}
+    dim, structural_dim = int(model["descriptor_dim"]), int(model["structural_dim"])
+    if fused.shape[1] != dim or not 0 < structural_dim < dim:
+        raise ReportError(f"descriptors of {fused.shape[1]} columns, but the run's config gives descriptor_dim {dim} "
+                          f"and structural_dim {structural_dim}")
+
+    def unit(x: np.ndarray) -> np.ndarray:
+        return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+    return {"visual": unit(fused[:, :dim - structural_dim]), "structural": unit(fused[:, dim - structural_dim:])}
 
 
 def split_recall(index: VPRIndex, rows: np.ndarray, descriptors: np.ndarray) -> tuple[dict[str, float], Rankings]:
@@ -366,4 +396,4 @@ def load_bev_examples(stage1: str | Path | Stage1Run, n: int = 4) -> list[BEVExa
 
 __all__ = ["RECALL_N", "SUBSETS", "BEVExample", "ReportError", "RunResult", "Stage1Run", "default_name",
            "load_bev_examples", "load_run", "load_runs", "load_stage1", "recall_curves", "run_label",
-           "split_recall", "stage1_label"]
+           "split_recall", "stage1_label", "stream_descriptors"]

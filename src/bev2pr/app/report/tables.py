@@ -135,7 +135,8 @@ def group_runs(runs: Sequence[RunResult]) -> list[tuple[str, list[RunResult]]]:
 
 def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = ()) -> str:
     """Markdown: the floor and the poolings (training-free references) first; then each group of runs
-    (:func:`group_runs`), one row per run and, for several, their mean ± std (population std); then the Δ of each
+    (:func:`group_runs`), one row per run and, for several, their mean ± std (population std), and for runs with the
+    structural stream each stream alone (mean ± std, :attr:`RunResult.streams`); then the Δ of each
     aggregator's pairs (:func:`delta_pairs`) alike, one row per pair and their mean ± std; the ceiling last."""
     cols = [h for *_, h in SUMMARY_COLUMNS]
     lines = ["| Descriptor | runs | " + " | ".join(cols) + " |", "|---|---:|" + "---:|" * len(cols)]
@@ -157,6 +158,10 @@ def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = (
             line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k in keys])
     for name, group in group_runs(runs):
         rows(name, [{(s, k): r.recall_at(s, k) for s, k in keys} for r in group], [r.name for r in group], False)
+        for stream in ("visual", "structural") if all(r.streams for r in group) else ():
+            values = [[r.recall_at(s, k, stream) for r in group] for s, k in keys]
+            line(f"{name}: its {stream} stream alone" + (", mean ± std" if len(group) > 1 else ""), len(group),
+                 [_mean_std(v) for v in values])
     for agg, mine in _pairs_by_aggregator(runs).items():
         several = len({b.stage1 for _, b in mine}) > 1
         title = f"Δ {aggregator_title(agg)} (w/ − w/o BEV)"

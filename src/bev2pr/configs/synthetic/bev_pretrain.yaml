@@ -8,6 +8,9 @@ trainer:
   max_time: null
   max_epochs: 8
   precision: 32-true
+  deterministic: true                   # the same digits from a run repeated on one machine: without it CPU
+                                        # index_put(accumulate=True), the backward of tensor indexing, adds in
+                                        # threads' order (docs/reproduce.md)
   log_every_n_steps: 10
   logger:
     class_path: lightning.pytorch.loggers.TensorBoardLogger

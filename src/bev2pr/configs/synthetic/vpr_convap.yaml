@@ -11,6 +11,9 @@ trainer:
   max_epochs: 3                         # benchmarks/vpr_quality.py's --epochs: on this town 8 epochs
                                         # score lower than 3 (README, "Stage II")
   precision: 32-true
+  deterministic: true                   # the same digits from a run repeated on one machine: without it CPU
+                                        # index_put(accumulate=True), the backward of tensor indexing, adds in
+                                        # threads' order (docs/reproduce.md)
   log_every_n_steps: 10
   logger:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
@@ -24,7 +27,9 @@ model:
   visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
   bev_tap: map                          # as vpr_convap_bev.yaml: the pair shares one feature cache
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
-  new_lr: 1.0e-3                        # the randomly initialised parts
+  new_lr: null                          # lr for every part, as the paper: at 1e-3 the randomly initialised
+                                        # conv_head and aggregator unlearn in the first epoch what Stage I's
+                                        # features hold (docs/experiments.md, 2026-12-21)
   feature_cache_dir: data/cache/vpr
 data:
   dataroot: data/synth

@@ -9,6 +9,9 @@ trainer:
   max_epochs: 3                         # benchmarks/vpr_quality.py's --epochs: on this town 8 epochs
                                         # score lower than 3 (README, "Stage II")
   precision: 32-true
+  deterministic: true                   # the same digits from a run repeated on one machine: without it CPU
+                                        # index_put(accumulate=True), the backward of tensor indexing, adds in
+                                        # threads' order (docs/reproduce.md)
   log_every_n_steps: 10
   logger:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
@@ -23,13 +26,14 @@ model:
   # Synthetic-town deviations from the paper (configs/vpr/ keeps the paper's; configs/README.md says what each
   # bought): the structural stream reads Stage I's predicted map and keeps where its lines lie (MapLayout: the
   # map on a 10×10 grid, blurred, plus a learned residual that starts at zero; the paper's refinement → GeM
-  # drops the position), and the fusion weight w_s is the one of this list that the validation scenes prefer.
+  # drops the position). The fusion is the paper's: two learned scalars, w_v = w_s = 1 at the start.
   bev_tap: map
   structural_dim: 300                   # 3 classes × 10 × 10
   structural_layout: {grid: 10, hidden: 32}
-  fusion_weights: [0.5, 1, 1.5, 2, 3, 4, 6, 8]
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
-  new_lr: 1.0e-3                        # the randomly initialised parts
+  new_lr: null                          # lr for every part, as the paper: at 1e-3 the randomly initialised
+                                        # conv_head and aggregator unlearn in the first epoch what Stage I's
+                                        # features hold (docs/experiments.md, 2026-12-21)
   feature_cache_dir: data/cache/vpr
 data:
   dataroot: data/synth
