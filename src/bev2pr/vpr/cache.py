@@ -148,13 +148,12 @@ def view_folder(folder: Path, view: int, parts: dict) -> Path:
     return folder.with_name(f"view{view}-{cache_key(parts)}")
 
 
-def build_viewed_cache(folder: Path, compute: Callable[[dict], dict[str, Tensor]], loader: Callable[[int], Iterable],
-                       n_rows: int, views: Sequence[Path] = (), dtype: str = "float16", progress: bool = True,
-                       totals: Callable[[Iterable], int | None] = lambda batches: None) -> None:
+def build_viewed_cache(folder: Path, compute: Callable[[dict], dict[str, Tensor]], loader: Callable[[int], Sequence],
+                       n_rows: int, views: Sequence[Path] = (), dtype: str = "float16", progress: bool = True) -> None:
     """Build what is missing of the images' cache ``folder`` (view 0: ``loader(0)``'s batches) and of the view
     caches ``views`` (view ``v``: ``loader(v)``), each atomically (:meth:`FrozenFeatureCache.build`)."""
     for v, path in enumerate([folder, *views]):
         if not FrozenFeatureCache.exists(path):
             batches = loader(v)
-            FrozenFeatureCache.build(path, compute, batches, n_rows, dtype=dtype, total=totals(batches),
+            FrozenFeatureCache.build(path, compute, batches, n_rows, dtype=dtype, total=len(batches),
                                      progress=progress)

@@ -18,7 +18,6 @@ to the run folder's ``test_recall.md``.
 """
 from __future__ import annotations
 
-import hashlib
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -347,11 +346,10 @@ class BEV2PRModule(L.LightningModule):
                  "share": self.net.share_bottom, "bev": bev, "dtype": self.hparams.feature_cache_dtype,
                  "version": CACHE_VERSION}
         folder = Path(self.hparams.feature_cache_dir) / f"frozen-{cache_key(parts)}"
-        views = getattr(dm, "views", None)
+        views = getattr(dm, "views", None)  # augmented views of the training rows (VPRDataModule(augment=…))
         view_rows = dm.rows("train") if views is not None else np.zeros(0, np.int64)
-        view_parts = {**parts, "views": views.key() if views is not None else None,
-                      "rows": hashlib.sha256(view_rows.astype(np.int64).tobytes()).hexdigest()}
-        view_folders = [view_folder(folder, v, view_parts) for v in range(1, (views.views if views else 0) + 1)]
+        view_parts = {**parts, "views": views.key(), "rows": view_rows.tolist()} if views is not None else {}
+        view_folders = [view_folder(folder, v, view_parts) for v in range(1, views.views + 1)] if views else []
         if self.trainer.is_global_zero:
             # Two fits on one cache folder: the first builds, the second waits for it and reuses it.
             with exclusive_lock(folder.with_name(f".{folder.name}.lock")):
@@ -376,7 +374,7 @@ class BEV2PRModule(L.LightningModule):
         # Its own generator state: a fit that builds the cache must train what one that finds it does.
         with torch.random.fork_rng(devices=[]):
             build_viewed_cache(folder, compute, loader, n_rows, view_folders, dtype=self.hparams.feature_cache_dtype,
-                               progress=self.trainer.progress_bar_callback is not None, totals=len)
+                               progress=self.trainer.progress_bar_callback is not None)
         self.net.train(was_training)
 
     @torch.no_grad()

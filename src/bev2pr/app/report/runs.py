@@ -16,6 +16,7 @@ import numpy as np
 
 from bev2pr.aggregators.registry import aggregator_title
 from bev2pr.errors import Bev2prError
+from bev2pr.eval.references import l2_rows
 from bev2pr.geometry import CLASSES
 from bev2pr.protocol import DIFFICULTIES
 from bev2pr.runs.layout import (
@@ -209,11 +210,7 @@ def stream_descriptors(fused: np.ndarray, model: dict) -> dict[str, np.ndarray]:
     if fused.shape[1] != dim or not 0 < structural_dim < dim:
         raise ReportError(f"descriptors of {fused.shape[1]} columns, but the run's config gives descriptor_dim {dim} "
                           f"and structural_dim {structural_dim}")
-
-    def unit(x: np.ndarray) -> np.ndarray:
-        return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-
-    return {"visual": unit(fused[:, :dim - structural_dim]), "structural": unit(fused[:, dim - structural_dim:])}
+    return {"visual": l2_rows(fused[:, :dim - structural_dim]), "structural": l2_rows(fused[:, dim - structural_dim:])}
 
 
 def split_recall(index: VPRIndex, rows: np.ndarray, descriptors: np.ndarray) -> tuple[dict[str, float], Rankings]:
