@@ -23,6 +23,8 @@ import numpy as np
 from bev2pr.errors import Bev2prError
 
 CONDITIONS = ("day", "night", "day_rain", "night_rain")
+#: How the paper writes each condition (Table 2).
+CONDITION_TITLES = {"day": "Day", "night": "Night", "day_rain": "Day&Rain", "night_rain": "Night&Rain"}
 DIFFICULTIES = ("easy", "semi_hard", "hard")
 SPLITS = ("train", "test", "bev_only")
 #: The share of the training scenes both stages validate on (``data.val_fraction``), carved from train.

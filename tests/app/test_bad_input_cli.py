@@ -58,3 +58,23 @@ def test_index_flags(flags, message, tiny_root, tmp_path, capsys):
     msg = run_cli(["index", "--dataroot", str(tiny_root), "--out", str(tmp_path / "idx"), *flags], capsys)
     assert message in msg
     assert listing(tmp_path) == []
+
+
+#: Each command of a --device flag, with what else it needs to parse (none of it exists: the device is checked first).
+DEVICE_COMMANDS = {
+    "eval": ["eval", "--ckpt", "{tmp}/no.ckpt", "--database", "{tmp}/db", "--queries", "{tmp}/q", "--out",
+             "{tmp}/results.json"],
+    "place build": ["place", "build", "--ckpt", "{tmp}/no.ckpt", "--out", "{tmp}/places", "--images", "{tmp}/img"],
+    "place add": ["place", "add", "--db", "{tmp}/places", "--images", "{tmp}/img"],
+    "query": ["query", "{tmp}/a.jpg", "--db", "{tmp}/places"],
+}
+
+
+@pytest.mark.parametrize("device,why", [("gpu", "is not a torch device; give cpu, cuda, cuda:N or mps"),
+                                        ("cuda:99", "this machine has")])
+@pytest.mark.parametrize("command", list(DEVICE_COMMANDS))
+def test_device_flag_is_named(command, device, why, tmp_path, capsys):
+    args = [a.format(tmp=tmp_path) for a in DEVICE_COMMANDS[command]]
+    msg = run_cli([*args, "--device", device], capsys)
+    assert msg.startswith(f"bev2pr {command}: --device {device!r}") and why in msg and "\n" not in msg, msg
+    assert listing(tmp_path) == []

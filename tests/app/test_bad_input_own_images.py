@@ -1,5 +1,6 @@
 """Bad input to ``bev2pr eval`` and ``bev2pr.load(...).describe`` (the contract: tests/conftest.py): one line each,
 naming what is wrong and what would do, and no results file left behind."""
+import codecs
 import json
 import re
 import subprocess
@@ -96,10 +97,11 @@ CASES = {
                                    r"q/poses.csv lacks the column image \(its header 'image;x;y;heading_deg' is "
                                    r"separated by ';'; poses.csv is comma-separated"),
     "a device torch does not know": ({}, {}, ["--device", "gpu"],
-                                     r"device 'gpu' is not a torch device; give cpu, cuda, cuda:N or mps"),
+                                     r"^bev2pr eval: --device 'gpu' is not a torch device; give cpu, cuda, cuda:N or "
+                                     r"mps$"),
     "a GPU the machine lacks": ({}, {}, ["--device", "cuda:99"],
-                                r"device 'cuda:99': this machine has (no CUDA GPU; give cpu|\d+ CUDA GPU\(s\), "
-                                r"cuda:0 … cuda:\d+)"),
+                                r"^bev2pr eval: --device 'cuda:99': this machine has (no CUDA GPU; give cpu|\d+ CUDA "
+                                r"GPU\(s\), cuda:0 … cuda:\d+)"),
 }
 
 
@@ -113,6 +115,70 @@ def test_eval_refuses(case, bev_ckpt, tmp_path, capsys):
         _folder(tmp_path / "q", **q_kw)
     msg = _eval(bev_ckpt, tmp_path, capsys, *flags)
     assert msg.startswith("bev2pr eval: ") or "error: argument" in msg, msg
+    assert re.search(message, msg), msg
+
+
+#: poses.csv files that are the same table in another encoding: read as the UTF-8 one is.
+TABLE = "image,x,y,heading_deg\n0.png,0,0,90\nZürich.png,2,0,90\n2.png,4,0,90\n"
+SAME_TABLE = {
+    "UTF-8 with a BOM (Excel's 'CSV UTF-8')": codecs.BOM_UTF8 + TABLE.encode(),
+    "UTF-16 LE with a BOM, comma-separated (Windows PowerShell's >)": codecs.BOM_UTF16_LE + TABLE.encode("utf-16-le"),
+    "UTF-16 BE with a BOM": codecs.BOM_UTF16_BE + TABLE.encode("utf-16-be"),
+    "CRLF line ends": TABLE.replace("\n", "\r\n").encode(),
+}
+
+
+@pytest.mark.parametrize("case", list(SAME_TABLE))
+def test_poses_csv_in_another_unicode_encoding_is_read(case, tmp_path):
+    folders = []
+    for name, data in (("utf8", TABLE.encode()), ("other", SAME_TABLE[case])):
+        folder = _folder(tmp_path / name, n=3)
+        (folder / "1.png").rename(folder / "Zürich.png")  # found only when the name is decoded right
+        (folder / "poses.csv").write_bytes(data)
+        folders.append(read_poses(folder, every_image=True))
+    want, got = folders
+    assert got.image == want.image == ["0.png", "Zürich.png", "2.png"]
+    assert np.array_equal(got.position, want.position) and np.array_equal(got.heading_deg, want.heading_deg)
+
+
+BAD_ENCODINGS = {  # poses.csv bytes → the message
+    "Excel's 'Unicode text' (UTF-16 LE with a BOM, tabs)": (
+        TABLE.replace(",", "\t").encode("utf-16"),
+        r"q/poses.csv lacks the column image \(its header 'image\\tx\\ty\\theading_deg' is separated by tabs; "
+        r"poses.csv is comma-separated: save it as UTF-8 CSV \(Excel: Save As → 'CSV UTF-8 \(Comma delimited\)'\)\)"),
+    "UTF-16 LE without a BOM": (TABLE.encode("utf-16-le"),
+                                r"q/poses.csv holds NUL bytes \(line 1\), which CSV text never does: UTF-16 without "
+                                r"a byte-order mark, or not a text file; save it as UTF-8 CSV"),
+    "UTF-16 BE without a BOM": (TABLE.encode("utf-16-be"), r"q/poses.csv holds NUL bytes \(line 1\)"),
+    "UTF-16 with a BOM, cut to an odd length": (TABLE.encode("utf-16")[:-1],
+                                                r"q/poses.csv starts with a UTF-16 byte-order mark but is not UTF-16 "
+                                                r"text \(truncated data at byte \d+\); save it as UTF-8 CSV"),
+    "Latin-1": (TABLE.encode("latin-1"), r"q/poses.csv is not UTF-8 text: line 3 holds the byte 0xfc, which UTF-8 "
+                                         r"does not allow there \(Latin-1 or Windows-1252, as Excel's plain 'CSV "
+                                         r"\(Comma delimited\)' saves accents\?\); save it as UTF-8 CSV"),
+    "Windows-1252": ((TABLE.replace("heading_deg", "heading_deg,condition").replace("90\n", "90,night – rain\n")
+                      .encode("cp1252")), r"q/poses.csv is not UTF-8 text: line 2 holds the byte 0x96"),
+    "binary garbage": (np.random.default_rng(0).integers(0, 256, 512, dtype=np.uint8).tobytes(),
+                       r"q/poses.csv holds NUL bytes \(line \d+\), which CSV text never does"),
+    "binary garbage without NUL bytes": (bytes(range(128, 256)) * 4,
+                                         r"q/poses.csv is not UTF-8 text: line 1 holds the byte 0x80"),
+    "an Excel workbook": (b"PK\x03\x04\x14\x00\x06\x00" + bytes(64),
+                          r"q/poses.csv is a ZIP archive \(an Excel workbook .xlsx\?\), not CSV text; save it as "
+                          r"UTF-8 CSV"),
+    "a quote never closed": (('image,x,y\n0.png,0,0\n"1.png,2,0\n' + "2.png,4,0\n" * 20_000).encode(),
+                             r"q/poses.csv: line 3: field larger than field limit \(\d+\) \(a '\"' never closed\?\); "
+                             r"header image,x,y"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_ENCODINGS))
+def test_eval_refuses_a_poses_csv_that_is_not_utf8_text(case, bev_ckpt, tmp_path, capsys):
+    data, message = BAD_ENCODINGS[case]
+    _folder(tmp_path / "db")
+    _folder(tmp_path / "q")
+    (tmp_path / "q" / "poses.csv").write_bytes(data)
+    msg = _eval(bev_ckpt, tmp_path, capsys)
+    assert msg.startswith("bev2pr eval: ") and "\n" not in msg, msg
     assert re.search(message, msg), msg
 
 
@@ -209,17 +275,23 @@ def _cut_jpeg(path):
     return path
 
 
-def test_a_jpeg_cut_short_is_refused_by_name(bev_ckpt, tmp_path, capsys):
+def test_a_jpeg_cut_short_is_refused_by_name(bev_ckpt, tmp_path, capfd):
+    """capfd: stderr at the file descriptor, where libjpeg writes its own ``Premature end of JPEG file``."""
     _folder(tmp_path / "db")
     _folder(tmp_path / "q", rows=["0.png,0,0,90", "1.png,2,0,90", "2.png,4,0,90", "cut.jpg,6,0,90"])
     cut = _cut_jpeg(tmp_path / "q" / "cut.jpg")
     _camera(tmp_path / "db" / "camera.json")
-    msg = _eval(bev_ckpt, tmp_path, capsys, "--camera", str(tmp_path / "db" / "camera.json"))
+    capfd.readouterr()
+    msg = _eval(bev_ckpt, tmp_path, capfd, "--camera", str(tmp_path / "db" / "camera.json"))
     assert re.search(rf"^bev2pr eval: {re.escape(str(cut))} is a JPEG cut short \(\d+ bytes, no end-of-image "
-                     rf"marker: an interrupted copy or download\?\)", msg), msg
+                     rf"marker: an interrupted copy or download\?\)[^\n]*$", msg), msg
+    assert capfd.readouterr().err == ""  # our line (the SystemExit's) is all the command prints
     model = bev2pr.load(bev_ckpt, device="cpu")
     with pytest.raises(ImageInputError, match=rf"image 0 {re.escape(str(cut))} is a JPEG cut short"):
         model.describe(cut, CAMERA)
+    with pytest.raises(ImageInputError, match=r"^image 0 is a JPEG cut short \(\d+ bytes"):
+        model.describe(cut.read_bytes(), CAMERA)
+    assert capfd.readouterr().err == ""
     with pytest.raises(ImageInputError, match=r"image 0: the PIL image \(mode 'RGB'\) cannot be read as RGB \(image "
                                               r"file is truncated"):
         model.describe(Image.open(cut), CAMERA)
@@ -228,6 +300,82 @@ def test_a_jpeg_cut_short_is_refused_by_name(bev_ckpt, tmp_path, capsys):
     cv2.imwrite(str(whole), np.zeros((54, 96, 3), np.uint8))
     whole.write_bytes(whole.read_bytes() + b"\0" * 64)
     assert model.describe(whole, CAMERA).shape == (1, 48)
+
+
+def test_describe_decodes_the_bytes_of_an_image_file(bev_ckpt, tmp_path):
+    """Bytes (an HTTP response's body, ``open(path, 'rb').read()``) give the descriptor of the file they are."""
+    model = bev2pr.load(bev_ckpt, device="cpu")
+    rgb = cv2.resize(np.random.default_rng(1).integers(0, 256, (9, 16, 3), dtype=np.uint8), (96, 54))
+    for name in ("a.jpg", "a.png"):
+        cv2.imwrite(str(tmp_path / name), rgb)
+        data = (tmp_path / name).read_bytes()
+        want = model.describe(tmp_path / name, CAMERA)
+        for form in (data, bytearray(data), memoryview(data)):
+            assert np.array_equal(model.describe(form, CAMERA), want), (name, type(form))
+        pair = model.describe([tmp_path / name] * 2, CAMERA)  # a batch of two: the same shape, the same sums
+        assert np.array_equal(model.describe([data, tmp_path / name], CAMERA), pair)
+
+
+def test_describe_refuses_what_is_no_image_by_what_it_is(bev_ckpt, tmp_path):
+    model = bev2pr.load(bev_ckpt, device="cpu")
+    fix = r"; give the bytes of an image file \(open\(path, 'rb'\).read\(\)\), its path, an RGB \(H, W, 3\) uint8"
+    with pytest.raises(ImageInputError, match=rf"^image 0 is 12 bytes that cv2 cannot decode as an image \(not an "
+                                              rf"image file's content, or cut short\){fix}"):
+        model.describe(b"not an image", CAMERA)
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((54, 96, 3), np.uint8))
+    with pytest.raises(ImageInputError, match=r"^image 0 is \d+ bytes that cv2 cannot decode as an image \(they "
+                                              r"spell a file's path: give it as a str\)"):
+        model.describe(str(tmp_path / "a.png").encode(), CAMERA)
+    with pytest.raises(ImageInputError, match=r"^image 0 is 0 bytes that cv2 cannot decode"):
+        model.describe(bytearray(), CAMERA)
+    with pytest.raises(ImageInputError, match=r"^images is an int; give one image \(an RGB \(H, W, 3\) uint8 "
+                                              r"numpy array, a PIL image, an image file or its bytes\) or a sequence "
+                                              r"of them$"):
+        model.describe(42, CAMERA)
+    with pytest.raises(ImageInputError, match=r"^image 1 is an int; give an RGB"):
+        model.describe([np.zeros((54, 96, 3), np.uint8), 7], CAMERA)
+    with pytest.raises(ImageInputError, match=r"^camera is a bytes; give a camera.json file"):
+        model.describe(np.zeros((54, 96, 3), np.uint8), json.dumps(CAMERA).encode())
+    with pytest.raises(ImageInputError, match=r"^camera is an int; give a camera.json file"):
+        model.describe(np.zeros((54, 96, 3), np.uint8), 5)
+    with pytest.raises(Bev2prError, match=r"^checkpoint is a bytes; give the path of a Stage II checkpoint file"):
+        bev2pr.load(bev_ckpt.read_bytes()[:64])
+
+
+def _corrupt_jpeg(path):
+    """A JPEG whose entropy-coded data is hit by restart markers mid-scan: cv2 decodes it, libjpeg complains."""
+    cv2.imwrite(str(path), cv2.resize(np.random.default_rng(0).integers(0, 256, (9, 16, 3), dtype=np.uint8), (96, 54)))
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 40] = b"\xff\xd0" * 20
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_decoder_messages_become_our_one_line(bev_ckpt, tmp_path, capfd):
+    """What libjpeg and libpng print to stderr is named by file: an error's reason, or a warning of its own."""
+    model = bev2pr.load(bev_ckpt, device="cpu")
+    corrupt = _corrupt_jpeg(tmp_path / "corrupt.jpg")
+    assert cv2.imread(str(corrupt)) is not None and "Corrupt JPEG data" in capfd.readouterr().err  # the premise
+    for image in (corrupt, corrupt.read_bytes()):
+        with pytest.warns(UserWarning, match=r"^image 0.*: the decoder says 'Corrupt JPEG data: [^']*'; cv2 read it "
+                                             r"anyway: check that the picture is whole$"):
+            assert model.describe(image, CAMERA).shape == (1, 48)
+    png = tmp_path / "crc.png"
+    cv2.imwrite(str(png), np.zeros((54, 96, 3), np.uint8))
+    data = bytearray(png.read_bytes())
+    data[29] ^= 0xFF  # the IHDR chunk's CRC (8 bytes of signature, 4 of length, 4 of type, 13 of data)
+    png.write_bytes(bytes(data))
+    with pytest.raises(ImageInputError, match=rf"^image 0 {re.escape(str(png))} is not an image file cv2 can read "
+                                              rf"\(libpng error: IHDR: CRC error\)$"):
+        model.describe(png, CAMERA)
+    assert capfd.readouterr().err == ""
+
+
+@pytest.mark.parametrize("encoding", ["utf-8-sig", "utf-16"])
+def test_a_camera_json_with_a_bom_is_read(encoding, tmp_path):
+    path = tmp_path / "camera.json"
+    path.write_bytes(json.dumps(CAMERA).encode(encoding))
+    assert VehicleCamera.from_json(path).to_json() == VehicleCamera.from_dict(CAMERA).to_json()
 
 
 def test_describe_refuses_a_bad_camera(bev_ckpt):
@@ -355,3 +503,4 @@ def test_eval_checks_its_outputs_are_writable_first(flag, tmp_path):
     assert f"cannot write {flag} {target}: its folder {ro} does not let bev2pr create entries (Permission " \
            f"denied)" in out.stderr, out.stderr
     assert listing(ro) == [] and not (tmp_path / "results.json").exists()
+

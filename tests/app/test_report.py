@@ -9,16 +9,21 @@ import pytest
 import yaml
 
 from bev2pr.app.cli import main as cli_main
+from bev2pr.app.report.figures import PAIR_KINDS, SINGLE_KINDS, spread
 from bev2pr.data import BEVGroundTruth, IndexConfig, RasterConfig, VPRIndex
+from bev2pr.eval.pictures import text_band
+from bev2pr.protocol import CONDITIONS
 from bev2pr.report import (
     RECALL_N,
-    example_queries,
+    choice_lines,
+    choose_examples,
     find_run,
     find_stage1_run,
     load_bev_examples,
     load_run,
     load_runs,
     plot_bev,
+    plot_retrievals,
     recall_curves,
     results_csv,
     results_table,
@@ -158,22 +163,68 @@ def test_table_and_delta(runs, index):
     assert "Δ" not in results_table([a, load_run(runs["without"], name="again")])
 
 
+def _ranked_by_hand(desc, index, q):
+    test = [int(r) for r in index.rows("test")]
+    cand = [c for c in test if index["scene_name"][c] != index["scene_name"][q]]
+    return sorted(cand, key=lambda c: float(np.sum((desc[c] - desc[q]) ** 2)))
+
+
 def test_retrievals_brute_force(runs, index):
     run = load_run(runs["with"])
-    qs = example_queries(run, 4)
-    diff = list(index["difficulty"][qs])
-    order = {"hard": 0, "semi_hard": 1, "easy": 2}
-    assert [order[d] for d in diff] == sorted(order[d] for d in diff)  # hard ones first
-    hard = [int(r) for r in index.rows("test") if index["difficulty"][r] == "hard"]
-    assert [int(q) for q in qs[:len(hard)]] == hard[:4]
+    qs = run.rankings.query[::3]
     top, is_pos = retrievals(run, qs, 5)
     desc = _descriptors_of(runs["with"], index)
     pos = {(int(q), int(p)) for q, p in index.positives}
     for q, got, got_pos in zip(qs, top, is_pos):
-        cand = [int(c) for c in index.rows("test") if index["scene_name"][c] != index["scene_name"][q]]
-        cand.sort(key=lambda c: float(np.sum((desc[c] - desc[q]) ** 2)))
+        cand = _ranked_by_hand(desc, index, q)
         assert got.tolist()[:len(cand[:5])] == cand[:5]
         assert got_pos.tolist()[:len(cand[:5])] == [(int(q), c) in pos for c in cand[:5]]
+
+
+def test_spread_takes_turns_and_the_middle_of_equal_parts():
+    difficulty = np.array(["hard"] * 6 + ["easy"] * 4)
+    rows = np.arange(10)
+    # hard, easy, hard: 2 hard rows, the middles of [0..2] and [3..5]; 1 easy, the middle of [6..9]
+    assert spread(rows, difficulty, 3).tolist() == [1, 4, 8]
+    assert spread(rows, difficulty, 1).tolist() == [3]
+    assert spread(rows[:2], difficulty, 5).tolist() == [0, 1]  # fewer than asked: all
+    assert spread(rows[:0], difficulty, 2).tolist() == []
+
+
+def test_example_choice_against_brute_force(runs, index, tmp_path):
+    """The kinds of retrieval_examples.png are R@1 of each run by hand; the report says what it shows."""
+    without, with_ = load_runs([runs["without"], runs["with"]])
+    choice = choose_examples([without, with_], n=2)
+    assert choice.runs == (without, with_) and [k for k, _ in choice.kinds] == [k for k, _ in PAIR_KINDS]
+    pos = {(int(q), int(p)) for q, p in index.positives}
+    hit = {}
+    for name, folder in (("without", runs["without"]), ("with", runs["with"])):
+        desc = _descriptors_of(folder, index)
+        hit[name] = {int(q): (int(q), _ranked_by_hand(desc, index, q)[0]) in pos for q in with_.rankings.query}
+    want = {"miss_to_hit": (False, True), "hit_to_miss": (True, False), "both_hit": (True, True),
+            "both_miss": (False, False)}
+    for key, (a, b) in want.items():
+        members = [q for q in sorted(hit["with"]) if (hit["without"][q], hit["with"][q]) == (a, b)]
+        assert choice.members[key].tolist() == members
+        assert choice.shown[key].tolist() == spread(np.array(members, np.int64),
+                                                    np.asarray(index["difficulty"]).astype(str), 2).tolist()
+    assert sum(len(m) for m in choice.members.values()) == with_.queries()
+    assert choose_examples([with_], 3).kinds == SINGLE_KINDS  # one run: its hits and misses
+    pic = plot_retrievals([without, with_], tmp_path / "ex.png", n_queries=2, k=3)
+    assert _png(tmp_path / "ex.png").shape == pic.shape
+    lines = choice_lines(choice)
+    cli_main(["report", str(runs["without"]), str(runs["with"]), "--out", str(tmp_path / "r"), "--queries", "2"])
+    md = (tmp_path / "r" / "results.md").read_text()
+    for (key, title), line in zip(choice.kinds, lines[1:]):
+        assert line in md and line.startswith(f"- {title}: {len(choice.members[key])} of ")
+        assert [t.split(" ")[0] for t in line.split("shown: ")[1].split("), ")] if "shown" in line else [] \
+            == [index.tokens[q] for q in choice.shown[key]]
+
+
+def test_captions_fit_their_band():
+    band = text_band(["a caption far too long for its band " * 3, "short"], 120)
+    assert band.shape == (2 * 15 + 5, 120, 3)
+    assert band[:, -2:].min() == 255 and band.min() < 128  # drawn, and nothing past the right edge
 
 
 def _png(path: Path) -> np.ndarray:
@@ -261,11 +312,18 @@ def test_stage1_examples(runs, vpr_data, tmp_path, capsys):
                     np.ascontiguousarray(rgb.transpose(1, 2, 0)[..., ::-1]))
     (run / "predictions" / "tokens.csv").write_text("token\n" + "\n".join(samples.token[rows]) + "\n")
     examples = load_bev_examples(run, n=4)
-    assert [e.token for e in examples] == list(samples.token[rows])
-    for e in examples:
+    conditions = [CONDITIONS.index(str(index["condition"][i])) for i in rows]
+    first_of_each = [int(rows[conditions.index(c)]) for c in sorted(set(conditions))]
+    want = list(dict.fromkeys(first_of_each + [int(i) for i in rows]))  # one per condition first, then the rest
+    assert [e.token for e in examples] == list(samples.token[want])
+    for e, i in zip(examples, want):
         assert e.classes == ("lane_divider", "lane_boundary")
+        assert (e.scene, e.condition) == (index["scene_name"][i], index["condition"][i])
         np.testing.assert_array_equal(e.gt, truth[e.token][[0, 2]])
         np.testing.assert_allclose(e.pred, truth[e.token][[0, 2]], atol=1e-6)
+        # the prediction is the ground truth: IoU 1 where the class is present, undefined where absent
+        for c, v in e.iou().items():
+            assert v == 1.0 if e.gt[e.classes.index(c)].any() else np.isnan(v)
     pic = plot_bev(examples, tmp_path / "bev.png")
     assert pic.dtype == np.uint8 and _png(tmp_path / "bev.png").shape == pic.shape
     cli_main(["report", str(runs["with"]), "--stage1", str(run.parent), "--out", str(tmp_path / "r")])

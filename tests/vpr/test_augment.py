@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from bev2pr.geometry import BEVGrid
-from bev2pr.vpr import BEV2PRModule, BEVAugment, BEVMotionAugment, BEVRangeCut
+from bev2pr.vpr import BEVAugment, BEVMotionAugment, BEVRangeCut
+from bev2pr.vpr.augment import make_bev_augment
 
 
 def _dot_map(grid: BEVGrid, xy: tuple[float, float]) -> torch.Tensor:
@@ -97,6 +98,6 @@ def test_augment_without_a_cut_draws_the_motions_alone():
     ({"range_m": 10, "range_p": 2}, r"range_p must lie in \[0, 1\]"), ({"range_p": 0.5}, "needs range_m")])
 def test_bad_options_name_what_is_wrong(options, message):
     with pytest.raises(ValueError, match=message):
-        BEV2PRModule._make_bev_augment(options, type("Stage1", (), {"grid": BEVGrid()})())
+        make_bev_augment(options, BEVGrid())
     with pytest.raises(ValueError, match="needs structural=True"):
-        BEV2PRModule._make_bev_augment({"shift_m": 1.0}, None)
+        make_bev_augment({"shift_m": 1.0}, None)

@@ -12,7 +12,7 @@ import torch
 from bev2pr.aggregators import GeM
 from bev2pr.app.cli import main as cli_main
 from bev2pr.vpr import BEV2PRModule, BEV2PRNet, MultiHeadTripletLoss, TripletFilter, TupleMiner, tuple_labels
-from bev2pr.vpr.loss import mine
+from bev2pr.vpr.loss import make_miner, mine
 from helpers import ROOT, SIZE, TINY_VPR, _cli_args, _timm_name
 
 
@@ -181,7 +181,7 @@ def test_miner_never_uses_a_positive_or_own_scene_as_negative(miner):
     emb = torch.nn.functional.normalize(torch.randn(10, 8, generator=torch.Generator().manual_seed(1)), dim=1)
     labels = tuple_labels(2, 5, 1)
     kwargs = {"TripletMarginMiner": {"margin": 10.0, "type_of_triplets": "all"}}.get(miner, {})
-    m = BEV2PRModule._make_miner(miner, kwargs)
+    m = make_miner(miner, kwargs)
     if isinstance(m, TupleMiner):
         m.tuple_size, m.n_positives = 5, 1
     a, p, n = flt(mine(m, emb, labels), rows)
@@ -197,7 +197,7 @@ def test_miner_never_uses_a_positive_or_own_scene_as_negative(miner):
 def test_unknown_miner_lists_the_valid_ones():
     with pytest.raises(ValueError, match="miner 'Hardest' is not a pytorch-metric-learning miner; valid: tuple, "
                                          ".*TripletMarginMiner"):
-        BEV2PRModule._make_miner("Hardest", {})
+        make_miner("Hardest", {})
 
 
 # --- the LightningModule --------------------------------------------------------------------------------------

@@ -60,6 +60,15 @@ def float_in(low: float, high: float | None = None, low_open: bool = False, high
     return parse
 
 
+def check_device(device: str | None) -> None:
+    """Refuse a ``--device`` this machine lacks before any work, by the flag's name
+    (:func:`bev2pr.app.describe.resolve_device`; imported here only when one is given: ``--help`` loads no torch)."""
+    if device is not None:
+        from bev2pr.app.describe import resolve_device
+
+        resolve_device(device, "--device")
+
+
 #: Set (to anything but ``0`` or empty) to see the full traceback of an error instead of its one line.
 TRACEBACK_ENV = "BEV2PR_TRACEBACK"
 

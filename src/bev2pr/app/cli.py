@@ -180,8 +180,9 @@ def _add_report(sub) -> None:
     p.add_argument("--claim", nargs="+", metavar="SUBSET@K=MEAN:STD", default=[],
                    help="claimed Δ (w/ − w/o BEV) to check, e.g. hard@1=23.5:6.0: results.md and the output give "
                         "the measured mean ± std over every pair of runs and whether it lies within the claim's std")
-    p.add_argument("--queries", type=int_in(1, 32), default=4,
-                   help="queries in retrieval_examples.png, hard ones first, 1 to 32 (default 4)")
+    p.add_argument("--queries", type=int_in(1, 8), default=2,
+                   help="queries of each kind in retrieval_examples.png (BEV turns a miss into a hit, a hit into a "
+                        "miss, a hit of both, a miss of both), 1 to 8 (default 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out that `bev2pr report` wrote")
     p.set_defaults(func=_run_report)
 

@@ -23,10 +23,13 @@ from tqdm.auto import tqdm
 
 from bev2pr.app.images import (
     CAMERA_JSON,
+    IMAGE_FORMS,
     CameraLike,
+    ImageBytes,
     ImageInputError,
     ImageLike,
     VehicleCamera,
+    a_type,
     as_camera,
     model_items,
 )
@@ -34,7 +37,7 @@ from bev2pr.data.transforms import ResizeCrop
 from bev2pr.errors import Bev2prError
 from bev2pr.geometry import CAMERA_KEYS
 from bev2pr.utils.config import as_config, plain
-from bev2pr.vpr.checkpoint import Stage2Checkpoint, read_stage2_checkpoint
+from bev2pr.vpr.checkpoint import CheckpointError, Stage2Checkpoint, read_stage2_checkpoint
 from bev2pr.vpr.module import BEV2PRModule
 
 
@@ -42,9 +45,9 @@ class DeviceError(Bev2prError):
     """A torch device that does not name one this machine has (``--device``, ``load(device=...)``)."""
 
 
-def resolve_device(device: str | torch.device | None) -> torch.device:
+def resolve_device(device: str | torch.device | None, what: str = "device") -> torch.device:
     """The torch device ``device`` names, checked against this machine (default: ``cuda`` when a GPU is there,
-    else ``cpu``).
+    else ``cpu``); messages name it ``what`` (``--device`` for a command).
 
     Raises:
         DeviceError: a name torch does not know (``gpu``), a CUDA device without CUDA, or an index past the last GPU.
@@ -54,17 +57,17 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError):
-        raise DeviceError(f"device {device!r} is not a torch device; give cpu, cuda, cuda:N or mps") from None
+        raise DeviceError(f"{what} {device!r} is not a torch device; give cpu, cuda, cuda:N or mps") from None
     if dev.type == "cuda":
         n = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if n == 0:
-            raise DeviceError(f"device {device!r}: this machine has no CUDA GPU; give cpu (or leave it out)")
+            raise DeviceError(f"{what} {device!r}: this machine has no CUDA GPU; give cpu (or leave it out)")
         if dev.index is not None and dev.index >= n:
-            raise DeviceError(f"device {device!r}: this machine has {n} CUDA GPU(s), cuda:0 … cuda:{n - 1}")
+            raise DeviceError(f"{what} {device!r}: this machine has {n} CUDA GPU(s), cuda:0 … cuda:{n - 1}")
     elif dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
-        raise DeviceError(f"device {device!r}: MPS is not available here; give cpu")
+        raise DeviceError(f"{what} {device!r}: MPS is not available here; give cpu")
     elif dev.type not in ("cpu", "cuda", "mps"):
-        raise DeviceError(f"device {device!r}: bev2pr runs on cpu, cuda, cuda:N or mps")
+        raise DeviceError(f"{what} {device!r}: bev2pr runs on cpu, cuda, cuda:N or mps")
     return dev
 
 
@@ -153,6 +156,9 @@ class ImageDescriber:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ImageInputError(f"batch_size must be a positive integer, got {batch_size!r}")
         dev = resolve_device(device)  # before the file is read: a wrong device is the cheaper mistake to report
+        if not isinstance(checkpoint, (str, os.PathLike, Stage2Checkpoint)):
+            raise CheckpointError(f"checkpoint is {a_type(checkpoint)}; give the path of a Stage II checkpoint file "
+                                  f"of bev2pr vpr fit (a str or a Path)")
         ck = checkpoint if isinstance(checkpoint, Stage2Checkpoint) else read_stage2_checkpoint(checkpoint, reader)
         self.checkpoint = ck.path
         self.sha256 = ck.sha256
@@ -182,7 +188,9 @@ class ImageDescriber:
         Args:
             images: one image or a sequence of images (:data:`ImageLike`), or an ``(N, H, W, 3)`` uint8 array; any
                 size: each goes through the checkpoint's ``ResizeCrop`` (scaled to cover its input, the rest cropped).
-                Read one batch at a time. A file is read as ``cv2.imread`` reads it (16 bits scaled by 1/256). A PIL
+                Read one batch at a time. A file is read as ``cv2.imread`` reads it (16 bits scaled by 1/256); the
+                bytes of one (``bytes``, ``bytearray``, ``memoryview``: ``open(path, "rb").read()``, an HTTP
+                response's body) are decoded as that file would be. A PIL
                 image may be of any mode PIL converts to RGB, or 16-bit grey (``I;16``), scaled by 1/256 as cv2
                 reads the same file; modes ``I`` and ``F`` are refused (no one range to scale from).
             cameras: required only when :attr:`structural`: one camera for all images or one per image
@@ -192,17 +200,19 @@ class ImageDescriber:
             progress: show a bar.
 
         Raises:
-            ImageInputError: an image that is not RGB uint8, an image file that is missing, unreadable or a JPEG
-                cut short, a PIL image of mode ``I`` or ``F``, an aspect ratio 64 times the checkpoint input's or
-                more, a missing, malformed or mismatched camera (focal lengths not positive, a last row not
-                ``[0, 0, 1]``), a wrong count of cameras.
+            ImageInputError: an image that is not RGB uint8, an image file (or its bytes) that is missing,
+                unreadable or a JPEG cut short, a PIL image of mode ``I`` or ``F``, an aspect ratio 64 times the
+                checkpoint input's or more, a missing, malformed or mismatched camera (focal lengths not positive,
+                a last row not ``[0, 0, 1]``), a wrong count of cameras, something that is no image nor sequence.
 
         Warns:
             UserWarning: an image with a side under 32 pixels, or an aspect ratio 8 times the input's or more (the
                 crop keeps 1/8 of it or less): its descriptor says little (:func:`bev2pr.app.images.check_size`).
         """
-        single = isinstance(images, (str, os.PathLike)) or hasattr(images, "convert") or (
+        single = isinstance(images, (str, os.PathLike, ImageBytes)) or hasattr(images, "convert") or (
             isinstance(images, np.ndarray) and images.ndim in (2, 3))
+        if not single and not isinstance(images, Iterable):
+            raise ImageInputError(f"images is {a_type(images)}; give one image ({IMAGE_FORMS}) or a sequence of them")
         seq = [images] if single else images if isinstance(images, np.ndarray) else list(images)
         n = len(seq)
         cams = None
@@ -211,7 +221,8 @@ class ImageDescriber:
                 raise ImageInputError(f"{self.checkpoint} has the structural (BEV) stream, which needs each image's "
                                     f"camera: describe(images, cameras=...) with one camera for all or one per "
                                     f"image, {CAMERA_JSON}")
-            one = isinstance(cameras, (VehicleCamera, Mapping, str, os.PathLike))
+            one = isinstance(cameras, (VehicleCamera, Mapping, str, os.PathLike, ImageBytes)) or not isinstance(
+                cameras, Iterable)  # bytes and non-sequences too: as_camera names what they are
             cams = [as_camera(cameras)] * n if one else [as_camera(c, f"camera {i}") for i, c in enumerate(cameras)]
             if len(cams) != n:
                 raise ImageInputError(f"{len(cams)} cameras for {n} images: give one camera for all, or one per image")

@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from bev2pr.app.arguments import float_in, int_in, one_line_errors
+from bev2pr.app.arguments import check_device, float_in, int_in, one_line_errors
 from bev2pr.errors import Bev2prError
 
 
@@ -65,6 +65,7 @@ def add_eval(sub) -> None:
 def _run_eval(args: argparse.Namespace) -> int:
     with one_line_errors("eval"):
         check_outputs(args.out, args.picture, args.overwrite)
+        check_device(args.device)
         from bev2pr.app.evaluate import evaluate_folders, write_results
         from bev2pr.eval.radius import RadiusProtocol
 

@@ -3,8 +3,13 @@ and the model input they make — for ``bev2pr.load(...).describe``, ``bev2pr ev
 --images`` and ``bev2pr query``."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
+import sys
+import tempfile
+import threading
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,7 +68,7 @@ class VehicleCamera:
         """Read ``camera.json`` (class doc). Raises :class:`ImageInputError` naming the file and the field."""
         p = Path(path)
         try:
-            raw = json.loads(p.read_text())
+            raw = json.loads(p.read_bytes())  # bytes: json finds UTF-8 (with or without a BOM) or UTF-16 itself
         except OSError as err:
             raise ImageInputError(f"cannot read the camera file {p}: {err.strerror}") from None
         except ValueError as err:
@@ -142,11 +147,8 @@ def plain_item(image: np.ndarray, transform: ResizeCrop) -> dict:
 
 
 def jpeg_complete(path: str | os.PathLike) -> bool:
-    """Whether a file is not a JPEG cut short: ``False`` only for a JPEG with no end-of-image marker after its
-    first scan (cv2 decodes such a file, grey where the bytes stopped, and only libjpeg's ``Premature end of JPEG
-    file`` on stderr says so). Cheap: a complete JPEG ends with the marker, and just its first and last two bytes
-    are read; only a file that does not (bytes after the marker, or a cut) is read whole and its segments walked
-    (an EXIF thumbnail's marker does not count)."""
+    """Whether a file is not a JPEG cut short (:func:`jpeg_data_complete`). Cheap: a complete JPEG ends with the
+    end-of-image marker, and just its first and last two bytes are read; only a file that does not is read whole."""
     with open(path, "rb") as f:
         if f.read(2) != b"\xff\xd8":
             return True  # not a JPEG
@@ -156,7 +158,15 @@ def jpeg_complete(path: str | os.PathLike) -> bool:
             if f.read(2) == b"\xff\xd9":
                 return True
         f.seek(0)
-        data = f.read()
+        return jpeg_data_complete(f.read())
+
+
+def jpeg_data_complete(data: bytes) -> bool:
+    """Whether encoded image bytes are not a JPEG cut short: ``False`` only for a JPEG with no end-of-image marker
+    after its first scan (cv2 decodes such a file, grey where the bytes stopped, and only libjpeg's ``Premature end
+    of JPEG file`` on stderr says so). The segments are walked, so an EXIF thumbnail's marker does not count."""
+    if data[:2] != b"\xff\xd8":
+        return True  # not a JPEG
     pos = 2
     while pos + 4 <= len(data):
         if data[pos] != 0xFF:
@@ -175,42 +185,122 @@ def jpeg_complete(path: str | os.PathLike) -> bool:
     return False  # the header segments run past the end of the file
 
 
+#: What OpenCV's log puts before a message (``[ WARN:0@4.2] global grfmt_png.cpp:678 read_from_io ``).
+OPENCV_LOG_PREFIX = re.compile(r"^\[ ?[A-Z]+:[^]]*\] (global )?\S+:\d+ \S+ ", re.MULTILINE)
+#: One decode at a time may redirect file descriptor 2: it is the process's, and two redirections that overlap
+#: would restore each other's.
+_STDERR_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def decoder_messages() -> Iterator[list[str]]:
+    """The lines C code inside (libjpeg's ``Corrupt JPEG data …``, libpng's ``libpng error: …``, OpenCV's log)
+    writes to file descriptor 2, collected into the list it gives instead of shown: a command's stderr keeps to its
+    own one line, and the caller names the file the lines are about."""
+    said: list[str] = []
+    with _STDERR_LOCK, tempfile.TemporaryFile() as sink:
+        try:
+            if sys.stderr is not None:
+                sys.stderr.flush()  # Python's own pending text goes to the real stderr, not to the sink
+            saved = os.dup(2)
+        except (OSError, ValueError):  # no stderr to keep clean (closed, or a GUI process without one)
+            saved = None
+        if saved is not None:
+            os.dup2(sink.fileno(), 2)
+        try:
+            yield said
+        finally:
+            if saved is not None:
+                os.dup2(saved, 2)
+                os.close(saved)
+            sink.seek(0)
+            text = OPENCV_LOG_PREFIX.sub("", sink.read().decode(errors="replace"))
+            said += [line.strip() for line in text.splitlines() if line.strip()]
+
+
+def _cut_short(label: str, size: int) -> str:
+    return (f"{label} is a JPEG cut short ({size} bytes, no end-of-image marker: an interrupted copy or download?); "
+            f"the rest of the picture would be grey: copy it again, or remove it")
+
+
+def _decoded(img: np.ndarray | None, said: list[str], label: str, why: str, guess: str, fix: str = "") -> np.ndarray:
+    """RGB of what cv2 decoded, or :class:`ImageInputError` ``label why (reason); fix``, the reason the decoder's
+    own first line where it said one, else ``guess``; a decoder's complaint about an image it did decode becomes
+    one warning that names it."""
+    if img is None:
+        raise ImageInputError(f"{label} {why} ({said[0] if said else guess})" + (f"; {fix}" if fix else ""))
+    if said:
+        warn(f"{label}: the decoder says {'; '.join(said)!r}; cv2 read it anyway: check that the picture is whole")
+    return np.ascontiguousarray(img[..., ::-1])
+
+
 def read_rgb(path: str | os.PathLike, what: str = "image") -> np.ndarray:
     """``(H, W, 3)`` uint8 RGB of an image file, as ``cv2.imread(IMREAD_COLOR)`` reads it (a 16-bit file is scaled
-    to 8 bits, ``v / 256``).
+    to 8 bits, ``v / 256``). What the decoder prints is kept off stderr (:func:`decoder_messages`): a complaint
+    about an image it still decodes (``Corrupt JPEG data``) is a ``UserWarning`` naming the file.
 
     Raises:
         ImageInputError: a missing file, a folder, a file cv2 cannot decode, or a JPEG cut short
-            (:func:`jpeg_complete`), naming the file."""
+            (:func:`jpeg_complete`), naming the file.
+        OSError: a file that cannot be opened (``Permission denied``)."""
     p = Path(path)
     label = str(path) if what == str(path) else f"{what} {path}"
     if not p.is_file():
         raise ImageInputError(f"{label} {'is a folder, not an image file' if p.is_dir() else 'does not exist'}")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ImageInputError(f"{label} is not an image file cv2 can read (not an image, or cut short)")
-    if not jpeg_complete(p):
-        raise ImageInputError(f"{label} is a JPEG cut short ({p.stat().st_size} bytes, no end-of-image marker: "
-                              f"an interrupted copy or download?); the rest of the picture would be grey: copy it "
-                              f"again, or remove it")
-    return np.ascontiguousarray(img[..., ::-1])
+    if not jpeg_complete(p):  # before cv2, which would decode it and let libjpeg print its own warning
+        raise ImageInputError(_cut_short(label, p.stat().st_size))
+    with decoder_messages() as said:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return _decoded(img, said, label, "is not an image file cv2 can read", "not an image, or cut short")
 
 
-#: An image: RGB ``(H, W, 3)`` uint8 numpy array, a PIL image, or an image file.
-ImageLike = Union[np.ndarray, "PIL.Image.Image", str, os.PathLike]  # noqa: F821 - PIL is not imported here
+#: Encoded image bytes: an image file's content (``open(path, "rb").read()``, an HTTP response's body).
+ImageBytes = bytes | bytearray | memoryview
+#: What an image may be, for messages.
+IMAGE_FORMS = "an RGB (H, W, 3) uint8 numpy array, a PIL image, an image file or its bytes"
+
+
+def decode_rgb(data: ImageBytes, what: str = "image") -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB of an image file's bytes, decoded by ``cv2.imdecode`` as :func:`read_rgb` decodes
+    the file (the same pixels).
+
+    Raises:
+        ImageInputError: bytes cv2 cannot decode (named when they spell the path of a file: give it as ``str``),
+            or a JPEG cut short."""
+    data = bytes(data)
+    if not jpeg_data_complete(data):
+        raise ImageInputError(_cut_short(what, len(data)))
+    with decoder_messages() as said:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    guess = "they spell a file's path: give it as a str" if len(data) < 4096 and os.path.isfile(data) \
+        else "not an image file's content, or cut short"
+    return _decoded(img, said, what, f"is {len(data)} bytes that cv2 cannot decode as an image", guess,
+                    "give the bytes of an image file (open(path, 'rb').read()), its path, an RGB (H, W, 3) uint8 "
+                    "numpy array or a PIL image")
+
+
+def a_type(value: Any) -> str:
+    """``a list``, ``an int``: the type of ``value`` with its article, for messages."""
+    name = type(value).__name__
+    return f"{'an' if name[0].lower() in 'aeiou' else 'a'} {name}"
+
+
+#: An image: RGB ``(H, W, 3)`` uint8 numpy array, a PIL image, an image file, or an image file's bytes.
+ImageLike = Union[np.ndarray, "PIL.Image.Image", str, os.PathLike, ImageBytes]  # noqa: F821 - PIL is not imported
 #: A camera: a :class:`VehicleCamera`, a mapping in the ``camera.json`` form, or a ``camera.json`` file.
 CameraLike = VehicleCamera | Mapping | str | os.PathLike
 
 
 def as_rgb(image: Any, what: str) -> np.ndarray:
-    """``(H, W, 3)`` uint8 RGB of an :data:`ImageLike` (a file is read; a PIL image converted to RGB)."""
+    """``(H, W, 3)`` uint8 RGB of an :data:`ImageLike` (a file is read, bytes decoded, a PIL image converted)."""
     if isinstance(image, (str, os.PathLike)):
         return read_rgb(image, what)
+    if isinstance(image, ImageBytes):
+        return decode_rgb(image, what)
     if hasattr(image, "convert") and hasattr(image, "size"):  # PIL.Image.Image, without importing PIL
         return pil_rgb(image, what)
     if not isinstance(image, np.ndarray):
-        raise ImageInputError(f"{what} is a {type(image).__name__}; give an RGB (H, W, 3) uint8 numpy array, a PIL "
-                              f"image or an image file")
+        raise ImageInputError(f"{what} is {a_type(image)}; give {IMAGE_FORMS}")
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         hint = " (multiply floats in [0, 1] by 255 and cast to uint8)" if np.issubdtype(image.dtype, np.floating) \
             else " (16 bits: divide by 256, as cv2 reads a 16-bit file)" if image.dtype == np.uint16 else ""
@@ -254,7 +344,7 @@ def as_camera(camera: Any, what: str = "camera") -> VehicleCamera:
         return VehicleCamera.from_json(camera)
     if isinstance(camera, Mapping):
         return VehicleCamera.from_dict(camera, what)
-    raise ImageInputError(f"{what} is a {type(camera).__name__}; give a camera.json file, a mapping {CAMERA_JSON}, "
+    raise ImageInputError(f"{what} is {a_type(camera)}; give a camera.json file, a mapping {CAMERA_JSON}, "
                           f"or a VehicleCamera")
 
 

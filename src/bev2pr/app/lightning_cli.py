@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint
+from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint, ProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
@@ -27,6 +27,8 @@ from bev2pr.runs.layout import CONFIG_FILE, predictions_dir, stage_config_file
 from bev2pr.runs.predictions import write_bev_map, write_descriptors, write_tokens
 from bev2pr.utils.config import init_args, plain
 from bev2pr.utils.io import write_bytes_atomic
+from bev2pr.utils.lightning_progress import LineProgressBar
+from bev2pr.utils.progress import on_terminal
 from bev2pr.vpr.checkpoint import CheckpointError, read_checkpoint
 
 
@@ -182,10 +184,22 @@ class BEV2PRCLI(LightningCLI):
 
 
     def instantiate_trainer(self, **kwargs):
+        if not on_terminal():
+            kwargs = self._line_progress(kwargs)
         trainer = super().instantiate_trainer(**kwargs)
         if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:  # a user's own plugin stays
             trainer.strategy.checkpoint_io = AtomicCheckpointIO()
         return trainer
+
+    def _line_progress(self, kwargs: dict) -> dict:
+        # Output to a file: a line per N steps and per epoch instead of a bar's redraws, unless the config names a
+        # progress bar of its own or none (enable_progress_bar: false).
+        config = self._get(self.config_init, "trainer", default={})
+        callbacks = kwargs.get("callbacks", config.get("callbacks")) or []
+        callbacks = list(callbacks) if isinstance(callbacks, (list, tuple)) else [callbacks]
+        if config.get("enable_progress_bar") is False or any(isinstance(c, ProgressBar) for c in callbacks):
+            return kwargs
+        return {**kwargs, "callbacks": [*callbacks, LineProgressBar()]}
 
     def after_fit(self) -> None:
         """Say which checkpoint is the best, and what to do with it (:meth:`next_step`)."""
@@ -296,6 +310,8 @@ def run(stage: str, argv: Sequence[str]) -> None:
     sub = next((a for a in argv if not a.startswith("-")), "")
     with one_line_errors(f"{stage} {sub}".strip(), code=2), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")  # we pass ours on purpose
+        # torch's deprecation of what Lightning's own code calls, twice a run: nothing a user can act on.
+        warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
         # auto_configure_optimizers=False: the modules build their own optimiser (the lr / new_lr groups) and
         # take --model.lr_schedule, so LightningCLI's --optimizer / --lr_scheduler would only be dead options.
         cli(model, data, args=argv, trainer_defaults={"logger": logger}, save_config_callback=RunConfigCallback,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from bev2pr.app.arguments import int_in, one_line_errors
+from bev2pr.app.arguments import check_device, int_in, one_line_errors
 from bev2pr.errors import Bev2prError
 
 
@@ -103,6 +103,7 @@ def _run_place(args: argparse.Namespace) -> int:
             return 0
         from bev2pr.app.place import add_to_database, build_database, check_index_type
 
+        check_device(args.device)
         source = _place_source(args)
         if args.action == "build":
             db = build_database(args.out, args.ckpt, source, check_index_type(args.index_type), args.nprobe,
@@ -158,6 +159,7 @@ def _run_query(args: argparse.Namespace) -> int:
     with one_line_errors("query"):
         if args.camera and args.camera_from:
             raise Bev2prError("give --camera-from TOKEN or --camera JSON, not both")
+        check_device(args.device)
         if args.picture and Path(args.picture).exists() and not args.overwrite:
             raise FileExistsError(f"--picture {args.picture} exists; pass --overwrite to replace it")
         db = PlaceDatabase.load(args.db)

@@ -1,7 +1,8 @@
 """``poses.csv``, the pose table of a folder of images (``bev2pr place build --images``, ``bev2pr eval``): its one
 reader, and latitude/longitude → UTM metres.
 
-The file: a header, then one image a line. Columns:
+The file: comma-separated UTF-8 text (a BOM is fine; UTF-16 with a BOM is read too), a header, then one image
+a line. Columns:
 
 * ``image`` — the image's path relative to the folder (required), one line per image: paths are normalised
   (``./a.jpg`` and ``sub/../a.jpg`` are ``a.jpg``), so one file cannot be listed twice in two spellings;
@@ -16,6 +17,7 @@ The file: a header, then one image a line. Columns:
 """
 from __future__ import annotations
 
+import codecs
 import csv
 import io
 import math
@@ -32,6 +34,8 @@ POSES_CSV = "poses.csv"
 #: The form of ``poses.csv``, for messages.
 POSES_FORM = ("header image,x,y (metres) or image,lat,lon (degrees), optional heading_deg, camera and any other "
               "column (token, scene, sequence, condition …), one image a line")
+#: How to save a ``poses.csv`` that cannot be read, for messages.
+SAVE_AS_UTF8 = "save it as UTF-8 CSV (Excel: Save As → 'CSV UTF-8 (Comma delimited)')"
 #: What counts as an image file of a folder (``every_image``).
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 METRES, DEGREES = "metres", "degrees"
@@ -104,8 +108,36 @@ def _separator_hint(header: list[str]) -> str:
         for sep, name in ((";", "';'"), ("\t", "tabs"), ("|", "'|'")):
             if sep in header[0] and "image" in (h.strip() for h in header[0].split(sep)):
                 return (f" (its header {header[0]!r} is separated by {name}; {POSES_CSV} is comma-separated: "
-                        f"save it as CSV with ',')")
+                        f"{SAVE_AS_UTF8})")
     return ""
+
+
+def poses_text(path: Path) -> str:
+    """The text of a ``poses.csv``: UTF-8 (its BOM dropped) or UTF-16 with a BOM (Excel's "Unicode text", Windows
+    PowerShell's ``>``: the BOM says which, so nothing is guessed).
+
+    Raises:
+        PosesError: a ZIP file (an Excel workbook), NUL bytes (UTF-16 without a BOM, or binary), or bytes that are
+            not UTF-8 (Latin-1 / Windows-1252, as Excel's plain "CSV" saves accents), with the line."""
+    data = path.read_bytes()
+    if data.startswith(b"PK\x03\x04"):
+        raise PosesError(f"{path} is a ZIP archive (an Excel workbook .xlsx?), not CSV text; {SAVE_AS_UTF8}")
+    utf16 = data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE))
+    if not utf16 and b"\0" in data:
+        line = data.count(b"\n", 0, data.index(b"\0")) + 1
+        raise PosesError(f"{path} holds NUL bytes (line {line}), which CSV text never does: UTF-16 without a "
+                         f"byte-order mark, or not a text file; {SAVE_AS_UTF8}")
+    try:
+        text = data.decode("utf-16" if utf16 else "utf-8-sig")
+    except UnicodeDecodeError as err:
+        if utf16:
+            raise PosesError(f"{path} starts with a UTF-16 byte-order mark but is not UTF-16 text ({err.reason} at "
+                             f"byte {err.start}); {SAVE_AS_UTF8}") from None
+        line = data.count(b"\n", 0, err.start) + 1
+        raise PosesError(f"{path} is not UTF-8 text: line {line} holds the byte 0x{data[err.start]:02x}, which "
+                         f"UTF-8 does not allow there (Latin-1 or Windows-1252, as Excel's plain 'CSV (Comma "
+                         f"delimited)' saves accents?); {SAVE_AS_UTF8}") from None
+    return text
 
 
 def read_poses(folder: str | os.PathLike, what: str = "image folder", every_image: bool = False) -> PoseTable:
@@ -117,10 +149,10 @@ def read_poses(folder: str | os.PathLike, what: str = "image folder", every_imag
             ``poses.csv`` does not list: an evaluation over a folder should not silently skip part of it.
 
     Raises:
-        PosesError: a missing folder or file, an empty file or table, a missing or mixed column (a file separated
-            by ``;`` or tabs is named so), a bad number, a latitude or longitude out of range, a missing image, an
-            image listed twice (paths are compared normalised: ``./a.jpg`` is ``a.jpg``), an unlisted image
-            (``every_image``) — with the line.
+        PosesError: a missing folder or file, a file that is not text (:func:`poses_text`), an empty file or
+            table, a missing or mixed column (a file separated by ``;`` or tabs is named so), a bad number, a
+            latitude or longitude out of range, a missing image, an image listed twice (paths are compared
+            normalised: ``./a.jpg`` is ``a.jpg``), an unlisted image (``every_image``) — with the line.
     """
     folder = Path(folder)
     path = folder / POSES_CSV
@@ -130,12 +162,16 @@ def read_poses(folder: str | os.PathLike, what: str = "image folder", every_imag
         empty = not any(folder.iterdir())
         raise PosesError(f"{what} {folder} {'is empty' if empty else f'holds no {POSES_CSV}'}; it needs images and "
                          f"a {POSES_CSV}: {POSES_FORM}")
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        text = f.read()
+    text = poses_text(path)
     if not text.strip():
-        raise PosesError(f"{path} is empty{' (0 bytes)' if not text else ''}; it needs a {POSES_FORM}")
+        raise PosesError(f"{path} is empty{' (0 bytes)' if not path.stat().st_size else ''}; it needs a {POSES_FORM}")
     reader = csv.DictReader(io.StringIO(text, newline=""))
-    rows = list(reader)
+    rows = []
+    try:
+        for row in reader:
+            rows.append(row)
+    except csv.Error as err:  # a quote never closed runs one field to the end, past csv's field size limit
+        raise PosesError(f"{path}: line {len(rows) + 2}: {err} (a '\"' never closed?); {POSES_FORM}") from None
     header = [h.strip() for h in (reader.fieldnames or [])]
     rows = [{(k or "").strip(): (v or "").strip() if isinstance(v, str) else "" for k, v in r.items()} for r in rows]
     metres, degrees = {"x", "y"} & set(header), {"lat", "lon"} & set(header)

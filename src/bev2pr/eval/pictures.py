@@ -31,6 +31,35 @@ def _tile(image: np.ndarray, height: int, color: tuple[int, int, int], label: st
     return tile
 
 
+def _text_width(text: str, scale: float) -> int:
+    return cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+
+
+def text_band(lines: Sequence[str], width: int, colors: Sequence[tuple[int, int, int]] | None = None,
+              scale: float = 0.4, line_height: int = 15, background: int = 255) -> np.ndarray:
+    """An RGB ``(len(lines) · line_height + 5, width, 3)`` uint8 band with one line of text under another, black (or
+    ``colors``, one per line) on white, each shrunk until it fits ``width`` (and cut short with ``...`` below a
+    readable size): a caption that never overlaps. OpenCV's
+    fonts draw ASCII only: other characters are drawn as ``?``."""
+    band = np.full((len(lines) * line_height + 5, width, 3), background, np.uint8)
+    colors = list(colors) if colors is not None else [(0, 0, 0)] * len(lines)
+    for i, (text, color) in enumerate(zip(lines, colors)):
+        text = text.encode("ascii", "replace").decode()
+        s = scale
+        while s > 0.3 and _text_width(text, s) > width - 6:
+            s -= 0.02
+        while len(text) > 3 and _text_width(text, s) > width - 6:  # too long at the smallest readable size: cut
+            text = text[:-4] + "..."
+        cv2.putText(band, text, (3, (i + 1) * line_height), cv2.FONT_HERSHEY_SIMPLEX, s, tuple(int(c) for c in color),
+                    1, cv2.LINE_AA)
+    return band
+
+
+def framed(image: np.ndarray, height: int, color: tuple[int, int, int], border: int = 4) -> np.ndarray:
+    """``image`` (RGB ``(H, W, 3)`` uint8) scaled to ``height`` pixels (aspect kept) in a frame of ``color``."""
+    return _tile(image, height, color, "", border)
+
+
 def draw_retrievals(query: np.ndarray, matches: Sequence[np.ndarray], correct: Sequence[bool | None],
                     labels: Sequence[str] | None = None, query_label: str = "query", height: int = 96,
                     border: int = 4) -> np.ndarray:

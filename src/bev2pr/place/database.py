@@ -37,7 +37,6 @@ from pathlib import Path
 
 import faiss
 import numpy as np
-from tqdm.auto import tqdm
 
 from bev2pr.place.errors import PlaceDatabaseError
 from bev2pr.place.index_type import IndexType, new_faiss_index, parse_index_type
@@ -53,6 +52,7 @@ from bev2pr.place.records import (
 )
 from bev2pr.place.search import SearchResult, exact_rerank, flat_search
 from bev2pr.utils.io import OUTPUT_MARKER, atomic_output_dir, check_output_dir, write_text_atomic
+from bev2pr.utils.progress import progress_bar
 from bev2pr.utils.warn import warn
 
 #: The ``bev2pr`` command named in a database folder's output marker.
@@ -400,7 +400,7 @@ class PlaceDatabase:
                          f"ivf<nlist>,flat with nlist ≤ {max(1, size // 39)}", RuntimeWarning)
             self._index.train(gather_rows(self._parts, sample, self.dim))
             meta["trained_on"] = int(size)
-        bar = tqdm(total=n - self._index_rows, desc=f"bev2pr place: indexing ({kind})", unit="desc",
+        bar = progress_bar(total=n - self._index_rows, desc=f"bev2pr place: indexing ({kind})", unit="desc",
                    disable=not progress, unit_scale=True)
         chunk = 10_000 if kind.kind == "hnsw" else ADD_CHUNK
         while self._index_rows < n:
@@ -476,7 +476,7 @@ class PlaceDatabase:
         n, dim = len(self), self.dim
         with atomic_output_dir(self.folder, COMMAND, self._overwrite, flag="database folder") as tmp:
             out = np.lib.format.open_memmap(tmp / DESCRIPTORS, mode="w+", dtype=np.float32, shape=(n, dim))
-            bar = tqdm(total=n, desc="bev2pr place: writing descriptors", unit="desc", unit_scale=True,
+            bar = progress_bar(total=n, desc="bev2pr place: writing descriptors", unit="desc", unit_scale=True,
                        disable=not progress)
             for start in range(0, n, ADD_CHUNK):
                 stop = min(n, start + ADD_CHUNK)

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm.auto import tqdm
 
 from bev2pr.errors import Bev2prError
 from bev2pr.protocol import CONDITIONS, NUSCENES_TABLES, SYNTH_FORMAT
@@ -38,6 +37,7 @@ from bev2pr.synth.nuscenes_format import (
 from bev2pr.synth.render import Camera, Renderer
 from bev2pr.synth.world import Town, build_town
 from bev2pr.utils.io import atomic_output_dir, check_writable_parent, write_image_atomic
+from bev2pr.utils.progress import progress_bar, stage_line
 
 SCENES_PER_LOG = 4
 JPEG_QUALITY = 90
@@ -122,6 +122,8 @@ def _town_and_drives(cfg: WorldConfig) -> tuple[Town, list[ScenePlan], bool]:
 
 def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) -> None:
     global _RENDERER
+    if progress:
+        stage_line(f"bev2pr synth: planning the town of {cfg.location} and its {cfg.scenes} scenes (seed {cfg.seed})")
     town, plans, drive_left = _town_and_drives(cfg)
     tok = TokenFactory(cfg.seed)
     W, H = cfg.image_size
@@ -191,6 +193,8 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
     tables["scene"].sort(key=lambda r: r["name"])
     # The map: nuScenes' own token and file name for the location, the semantic prior (drivable area) and the
     # basemap (the ground at 10 px/m) as nuscenes-devkit's BitMap opens them, and the map expansion.
+    if progress:
+        stage_line(f"bev2pr synth: writing the {len(NUSCENES_TABLES)} nuScenes tables and the maps")
     map_token = NUSCENES_MAP_TOKENS[cfg.location]
     tables["map"].append({"token": map_token, "log_tokens": [r["token"] for r in tables["log"]],
                           "category": "semantic_prior", "filename": f"maps/{map_token}.png"})
@@ -208,7 +212,9 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
     # Render.
     _RENDERER = renderer
     n_workers = min(workers if workers is not None else min(os.cpu_count() or 1, 8), len(jobs))
-    bar = tqdm(total=len(jobs), desc="bev2pr synth: rendering", unit="img", disable=not progress)
+    if progress:
+        stage_line(f"bev2pr synth: rendering {len(jobs)} images ({W}x{H}) in {n_workers} process(es)")
+    bar = progress_bar(total=len(jobs), desc="bev2pr synth: rendering", unit="img", disable=not progress)
     try:
         if n_workers > 1 and "fork" in mp.get_all_start_methods():
             with mp.get_context("fork").Pool(n_workers, initializer=_worker_init) as pool:

@@ -8,7 +8,7 @@ left) and turned by ``ψ`` shows at its BEV point ``p`` what the original map sh
 augmentation draws ``t`` and ``ψ`` uniformly per map and resamples (bilinear; cells that come from outside
 the original grid read zero, i.e. "nothing seen"). It acts on the Stage I features the structural stream
 refines, whatever the tap, since every tap is a raster of the same BEV extent; with a feature cache it runs
-on the cached maps, so it costs one ``grid_sample`` per step.
+on the cached maps, so it costs one ``grid_sample`` per step. :func:`make_bev_augment` checks the option.
 """
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from torch import Tensor, nn
 
 from bev2pr.errors import Bev2prError
 from bev2pr.geometry import BEVGrid
+from bev2pr.utils.config import init_args
 
 
 def _check_metres(name: str, value) -> None:
@@ -160,3 +161,21 @@ class BEVAugment(nn.Module):
         """``(B, C, H, W)`` → the same shape, each map moved (and cut) at random."""
         bev = self.motion(bev, generator=generator)
         return self.cut(bev, generator=generator) if self.cut is not None else bev
+
+
+def make_bev_augment(options: dict | None, grid: BEVGrid | None) -> BEVAugment | None:
+    """The :class:`BEVAugment` of ``BEV2PRModule``'s ``bev_augment`` option on the maps of ``grid`` (Stage I's;
+    ``None``: no structural stream); ``None`` for no (or empty) options.
+
+    Raises:
+        Bev2prError: options without a structural stream, an unknown option or a bad value.
+    """
+    if not options:
+        return None
+    if grid is None:
+        raise Bev2prError("bev_augment changes the structural stream's BEV features: it needs structural=True")
+    valid = init_args(BEVAugment)[1:]  # its options, after the grid
+    unknown = sorted(set(options) - set(valid))
+    if unknown:
+        raise Bev2prError(f"bev_augment: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
+    return BEVAugment(grid, **options)

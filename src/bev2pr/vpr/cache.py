@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import Tensor, nn
-from tqdm.auto import tqdm
 
 from bev2pr.utils.io import atomic_output_dir, write_text_atomic
+from bev2pr.utils.progress import progress_bar
 
 CACHE_VERSION = 1
 
@@ -82,7 +82,7 @@ class FrozenFeatureCache:
         with atomic_output_dir(folder, "vpr feature cache", overwrite=True, flag="cache folder") as tmp:
             arrays: dict[str, np.ndarray] = {}
             filled = np.zeros(n_rows, bool)
-            for batch in tqdm(batches, total=total, desc="bev2pr: caching frozen features", unit="batch",
+            for batch in progress_bar(batches, total=total, desc="bev2pr: caching frozen features", unit="batch",
                               disable=not progress):
                 out = compute(batch)
                 ids = batch["id"].cpu().numpy()

@@ -7,9 +7,13 @@ a checkpoint of the other stage and anything else. The networks are rebuilt from
 their own classes (:meth:`bev2pr.bev.CameraToBEV.from_hparams`, :class:`~bev2pr.vpr.BEV2PRNet`), never through a
 training LightningModule: :meth:`Stage1Checkpoint.network` is the trained ``CameraToBEV``,
 :meth:`Stage2Checkpoint.network` the ``BEV2PRNet`` (what ``bev2pr export`` exports), and
-:meth:`bev2pr.vpr.BEV2PRModule.from_checkpoint` the whole module (what ``bev2pr place`` and ``bev2pr query``
-run). A Stage II checkpoint holds Stage I's shape (``stage1_hparams``) and every weight, so neither the Stage I
-file nor an ImageNet file is needed.
+:meth:`Stage2Checkpoint.module`, by :meth:`bev2pr.vpr.BEV2PRModule.from_checkpoint`, the whole module (what
+``bev2pr place`` and ``bev2pr query`` run). A Stage II checkpoint holds Stage I's shape (``stage1_hparams``)
+and every weight, so neither the Stage I file nor an ImageNet file is needed.
+
+Stage II's Stage I: :func:`stage1_for_stage2` gives ``BEV2PRModule`` its Stage I model (from the checkpoint, or
+shaped from the hyper-parameters a Stage II checkpoint stores), and :func:`check_stage1_carve` refuses a Stage I
+that trained on the DataModule's validation scenes.
 
 Models know no ``bev2pr.data``: the DataModule's image transform comes back as the plain values the checkpoint
 stores (:meth:`Stage2Checkpoint.transform_params`); the caller makes its ``ResizeCrop``.
@@ -22,6 +26,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any, TypeVar
 
 import torch
 from torch import nn
@@ -42,6 +47,8 @@ class CheckpointError(Bev2prError):
 #: What would do, in the messages about a file that is not a usable checkpoint.
 STAGE1_FIX = "give a checkpoint of `bev2pr bev fit` (runs/<name>/version_<n>/checkpoints/*.ckpt)"
 STAGE2_FIX = "give a Stage II checkpoint of `bev2pr vpr fit` (runs/<name>/version_<n>/checkpoints/*.ckpt)"
+
+_M = TypeVar("_M", bound=nn.Module)
 
 
 @dataclass
@@ -125,6 +132,25 @@ class Stage2Checkpoint:
         load_weights(net, {k.removeprefix("net."): v for k, v in self.state_dict.items() if k.startswith("net.")},
                      self.path)
         return net.eval()
+
+    def module(self, cls: type[_M], **overrides: Any) -> _M:
+        """``cls`` (``BEV2PRModule``: :meth:`bev2pr.vpr.BEV2PRModule.from_checkpoint`) built from the stored
+        hyper-parameters it takes, with ``overrides``, and the checkpoint's weights, in eval mode on the CPU:
+        Stage I's trunk weights come from the state dict too (``stage1_hparams`` with ``weights="none"``).
+
+        Raises:
+            CheckpointError: a module that cannot be rebuilt (no record of Stage I, an aggregator that is not
+                installed, …) or weights that do not fit it.
+        """
+        self.check_rebuildable()
+        hp = {k: v for k, v in self.hparams.items() if k in init_args(cls)}
+        hp |= overrides
+        if hp.get("stage1_hparams") is not None:  # Stage I's trunk weights come from our state dict too
+            hp["stage1_hparams"] = {**hp["stage1_hparams"], "weights": "none"}
+        with rebuilding(self.path):
+            module = cls(**hp)
+        load_weights(module, self.state_dict, self.path)
+        return module.eval()
 
     # --- rebuilding -------------------------------------------------------------------------------------------
     def _needs_stage1(self) -> bool:
@@ -286,6 +312,80 @@ def load_stage1(path: str | os.PathLike) -> tuple[CameraToBEV, dict]:
     """The trained :class:`CameraToBEV` of a Stage I checkpoint and its hyper-parameters."""
     ck = read_stage1_checkpoint(path)
     return ck.network(), ck.hparams
+
+
+def stage1_for_stage2(stage1_checkpoint: str | None, stage1_hparams: dict | None,
+                      stage1_carve: dict | None) -> tuple[CameraToBEV, str | None, dict, dict | None]:
+    """Stage II's Stage I model and what ``BEV2PRModule`` records of it: ``(model, stage1_checkpoint,
+    stage1_hparams, stage1_carve)``.
+
+    Restoring a Stage II checkpoint (``stage1_hparams`` given), the model is only shaped from them
+    (``weights="none"``: the Stage II state dict holds its weights) and the rest is returned as given. Otherwise
+    it is read from ``stage1_checkpoint`` (:func:`read_stage1_checkpoint`), a run folder recorded as the file it
+    meant today, and an unset ``stage1_carve`` becomes the checkpoint's (:attr:`Stage1Checkpoint.carve`).
+
+    Raises:
+        CheckpointError: no ``stage1_checkpoint`` to read, or one that is not a usable Stage I checkpoint.
+    """
+    if stage1_hparams is not None:
+        stage1 = CameraToBEV.from_hparams(stage1_hparams, weights="none")
+        return stage1, stage1_checkpoint, stage1_hparams, stage1_carve
+    if stage1_checkpoint is None:
+        raise CheckpointError("structural=True or share_bottom=True needs stage1_checkpoint (a checkpoint "
+                              "of `bev2pr bev fit`); for a single-stream baseline set both to false")
+    ck = read_stage1_checkpoint(stage1_checkpoint)
+    stage1, stage1_hparams = ck.network(), ck.hparams
+    if Path(stage1_checkpoint).is_dir():  # a run folder: record the file it meant today
+        stage1_checkpoint = str(ck.path)
+    return stage1, stage1_checkpoint, stage1_hparams, ck.carve if stage1_carve is None else stage1_carve
+
+
+def check_stage1_carve(dm: Any, recorded: dict | None, stage1_checkpoint: str | None = None) -> None:
+    """Stage I must have left out exactly the validation scenes of the DataModule ``dm``: else Stage II's
+    validation would measure BEV maps of scenes Stage I trained on, and select checkpoints on them.
+
+    Args:
+        dm: the DataModule (its ``carve()``, ``{val_fraction, val_scenes, tables_sha256}``, and ``dataroot``;
+            :class:`bev2pr.data.VPRDataModule`).
+        recorded: the carve Stage I's checkpoint recorded (:attr:`Stage1Checkpoint.carve`, ``BEV2PRModule``'s
+            ``stage1_carve``): only ``val_fraction`` is compared where it records no scenes.
+        stage1_checkpoint: the Stage I checkpoint, as the messages name it (``None``: "the Stage I model").
+
+    Raises:
+        CheckpointError: no carve recorded, or another fraction, dataset or set of scenes than ``dm``'s; the
+            message says which setting would make them one carve.
+    """
+    ours, theirs = dm.carve(), recorded
+    name = stage1_checkpoint or "the Stage I model"
+    ours_f = ours["val_fraction"]
+    if theirs is None:
+        raise CheckpointError(
+            f"{name} records no validation carve (no data val_fraction): it comes from a bev2pr that validated "
+            f"Stage I on the test split and trained it on the scenes Stage II validates on; retrain it (`bev2pr "
+            f"bev fit`, data.val_fraction={ours_f:g}), or set model.stage1_carve={{val_fraction: {ours_f:g}}} "
+            f"if it left those scenes out")
+    theirs_f = float(theirs["val_fraction"])
+    if "val_scenes" not in theirs:  # recorded by a bev2pr that saved the fraction alone
+        if abs(theirs_f - ours_f) > 1e-12:
+            raise CheckpointError(
+                f"{name} left val_fraction={theirs_f:g} of the training scenes out, but this DataModule "
+                f"validates on val_fraction={ours_f:g}: set data.val_fraction={theirs_f:g} (one carve for both "
+                f"stages), or retrain Stage I with data.val_fraction={ours_f:g}")
+        return
+    sha_ours, sha_theirs = ours["tables_sha256"], theirs.get("tables_sha256")
+    if sha_ours and sha_theirs and sha_ours != sha_theirs:
+        raise CheckpointError(
+            f"{name} was trained on another dataset (tables sha256 {sha_theirs[:12]}…, this DataModule's index "
+            f"{sha_ours[:12]}…): train Stage I on {dm.dataroot} (`bev2pr bev fit`), or give Stage II the "
+            f"dataroot and index Stage I used")
+    scenes = sorted(theirs["val_scenes"])
+    if scenes != ours["val_scenes"]:
+        raise CheckpointError(
+            f"{name} left the scenes {', '.join(scenes) or 'none'} out of its training "
+            f"(val_fraction={theirs_f:g}), but this DataModule validates on "
+            f"{', '.join(ours['val_scenes']) or 'none'} (val_fraction={ours_f:g}): set "
+            f"data.val_fraction={theirs_f:g} and the index's seed Stage I used (one carve for both stages), "
+            f"or retrain Stage I on this carve")
 
 
 # --- Stage II -------------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from pytorch_metric_learning import distances, losses, reducers
+from pytorch_metric_learning import miners as pml_miners
 from pytorch_metric_learning.miners import BaseMiner
 from pytorch_metric_learning.utils import loss_and_miner_utils as lmu
 from torch import Tensor, nn
@@ -153,3 +154,20 @@ def mine(miner: BaseMiner, embeddings: Tensor, labels: Tensor) -> tuple[Tensor, 
     if len(out) == 4:
         out = lmu.convert_to_triplets(out, labels, t_per_anchor="all")
     return tuple(t.long() for t in out)
+
+
+def make_miner(name: str, kwargs: dict) -> BaseMiner:
+    """The miner ``name`` with the options ``kwargs``: ``tuple`` (:class:`TupleMiner`, the data's tuples) or the
+    class name of a pytorch-metric-learning miner (``TripletMarginMiner``, ``BatchHardMiner``…).
+
+    Raises:
+        Bev2prError: a name that is neither, with the valid ones.
+    """
+    if name == "tuple":
+        return TupleMiner(**kwargs)
+    cls = getattr(pml_miners, name, None)
+    if not (isinstance(cls, type) and issubclass(cls, pml_miners.BaseMiner)):
+        valid = sorted(n for n in dir(pml_miners) if n.endswith("Miner") and n != "BaseMiner")
+        raise Bev2prError(f"miner {name!r} is not a pytorch-metric-learning miner; valid: tuple, "
+                          f"{', '.join(valid)}")
+    return cls(**kwargs)

@@ -26,34 +26,31 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_warn
-from pytorch_metric_learning import miners as pml_miners
 from torch import Tensor
 
-from bev2pr.bev.model import CameraToBEV
 from bev2pr.errors import Bev2prError
 from bev2pr.eval import FusionWeightSearch, Rankings, RecallAtK, RetrievalGroundTruth
 from bev2pr.eval.fusion import check_weights
-from bev2pr.eval.pictures import draw_retrievals, stack_rows
 from bev2pr.eval.recall import group_table
 from bev2pr.geometry import CAMERA_KEYS
 from bev2pr.utils.config import init_args, plain
 from bev2pr.utils.io import exclusive_lock, write_image_atomic, write_text_atomic
 from bev2pr.utils.schedule import LRSchedule, lr_scheduler_config
 from bev2pr.utils.trainer import run_folder
-from bev2pr.vpr.augment import BEVAugment
+from bev2pr.vpr.augment import make_bev_augment
 from bev2pr.vpr.cache import (
     CACHE_VERSION,
     FrozenFeatureCache,
     ViewedFeatureCache,
     build_viewed_cache,
     cache_key,
-    tensors_sha256,
     view_folder,
 )
-from bev2pr.vpr.checkpoint import CheckpointError, Stage2Checkpoint, load_weights, read_stage1_checkpoint, rebuilding
-from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, mine, tuple_labels
+from bev2pr.vpr.checkpoint import Stage2Checkpoint, check_stage1_carve, stage1_for_stage2
+from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, make_miner, mine, tuple_labels
 from bev2pr.vpr.mining import HardNegativeSampler, mining_options
 from bev2pr.vpr.net import BEV2PRNet, Descriptors
+from bev2pr.vpr.visualize import retrieval_picture
 
 
 class BEV2PRModule(L.LightningModule):
@@ -157,19 +154,9 @@ class BEV2PRModule(L.LightningModule):
         if feature_cache_dtype not in ("float16", "float32"):
             raise Bev2prError(f"feature_cache_dtype must be float16 or float32, got {feature_cache_dtype!r}")
         stage1 = None
-        if structural or share_bottom:
-            if stage1_hparams is not None:  # restoring a Stage II checkpoint: our state_dict holds the weights
-                stage1 = CameraToBEV.from_hparams(stage1_hparams, weights="none")
-            elif stage1_checkpoint is None:
-                raise CheckpointError("structural=True or share_bottom=True needs stage1_checkpoint (a checkpoint "
-                                      "of `bev2pr bev fit`); for a single-stream baseline set both to false")
-            else:
-                ck = read_stage1_checkpoint(stage1_checkpoint)
-                stage1, stage1_hparams = ck.network(), ck.hparams
-                if Path(stage1_checkpoint).is_dir():  # a run folder: record the file it meant today
-                    stage1_checkpoint = str(ck.path)
-                if stage1_carve is None:
-                    stage1_carve = ck.carve
+        if structural or share_bottom:  # read from stage1_checkpoint, or shaped from stage1_hparams (restoring)
+            stage1, stage1_checkpoint, stage1_hparams, stage1_carve = stage1_for_stage2(
+                stage1_checkpoint, stage1_hparams, stage1_carve)
         self.negative_mining = mining_options(negative_mining)
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
@@ -184,9 +171,9 @@ class BEV2PRModule(L.LightningModule):
             for w in (self.net.w_v, self.net.w_s):
                 w.requires_grad_(False)  # chosen on the validation scenes, not learned
         self.val_fusion: FusionWeightSearch | None = None
-        self.bev_augment = self._make_bev_augment(bev_augment, stage1 if structural else None)
+        self.bev_augment = make_bev_augment(bev_augment, stage1.grid if structural else None)
         self.loss = MultiHeadTripletLoss(margin, (alpha, beta, gamma), reducer)
-        self.miner = self._make_miner(miner, miner_kwargs or {})
+        self.miner = make_miner(miner, miner_kwargs or {})
         self.register_buffer("clusters_initialised", torch.zeros((), dtype=torch.bool))
         self.cache: ViewedFeatureCache | None = None
         self.triplet_filter: TripletFilter | None = None
@@ -201,38 +188,7 @@ class BEV2PRModule(L.LightningModule):
             CheckpointError: a module that cannot be rebuilt (no record of Stage I, an aggregator that is not
                 installed, …) or weights that do not fit it.
         """
-        ck.check_rebuildable()
-        hp = {k: v for k, v in ck.hparams.items() if k in init_args(cls)}
-        hp |= {"feature_cache_dir": None, "pictures": 0, "visual_weights": "none"}
-        if hp.get("stage1_hparams") is not None:  # Stage I's trunk weights come from our state dict too
-            hp["stage1_hparams"] = {**hp["stage1_hparams"], "weights": "none"}
-        with rebuilding(ck.path):
-            module = cls(**hp)
-        load_weights(module, ck.state_dict, ck.path)
-        return module.eval()
-
-    @staticmethod
-    def _make_bev_augment(options: dict | None, stage1: CameraToBEV | None) -> BEVAugment | None:
-        if not options:
-            return None
-        if stage1 is None:
-            raise Bev2prError("bev_augment changes the structural stream's BEV features: it needs structural=True")
-        valid = init_args(BEVAugment)[1:]  # its options, after the grid
-        unknown = sorted(set(options) - set(valid))
-        if unknown:
-            raise Bev2prError(f"bev_augment: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
-        return BEVAugment(stage1.grid, **options)
-
-    @staticmethod
-    def _make_miner(name: str, kwargs: dict):
-        if name == "tuple":
-            return TupleMiner(**kwargs)
-        cls = getattr(pml_miners, name, None)
-        if not (isinstance(cls, type) and issubclass(cls, pml_miners.BaseMiner)):
-            valid = sorted(n for n in dir(pml_miners) if n.endswith("Miner") and n != "BaseMiner")
-            raise Bev2prError(f"miner {name!r} is not a pytorch-metric-learning miner; valid: tuple, "
-                              f"{', '.join(valid)}")
-        return cls(**kwargs)
+        return ck.module(cls, feature_cache_dir=None, pictures=0, visual_weights="none")
 
     # --- set-up from the DataModule --------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -251,8 +207,8 @@ class BEV2PRModule(L.LightningModule):
                               "call Trainer.fit/validate/test(module, datamodule=dm)")
         if dm.index is None:
             dm.setup(stage)
-        if stage in ("fit", "validate"):
-            self._check_stage1_carve(dm)
+        if stage in ("fit", "validate") and self.net.stage1 is not None and hasattr(dm, "carve"):
+            check_stage1_carve(dm, self.hparams.stage1_carve, self.hparams.stage1_checkpoint)
         self.triplet_filter = TripletFilter(dm.index.positives, dm.index.scene_ids()).to(self.device)
         if hasattr(dm, "retrieval_ground_truth"):  # its protocol: validation queries may search train too
             gt = dm.retrieval_ground_truth()
@@ -262,43 +218,6 @@ class BEV2PRModule(L.LightningModule):
         self.test_recall = RecallAtK(gt, k=self.hparams.k)
         if self.hparams.get("fusion_weights") is not None:
             self.val_fusion = FusionWeightSearch(gt, self.hparams.fusion_weights, k=self.hparams.k)
-
-    def _check_stage1_carve(self, dm) -> None:
-        """Stage I must have left out exactly the validation scenes of ``dm``: else validation would measure
-        BEV maps of scenes it trained on, and select checkpoints on them."""
-        if self.net.stage1 is None or not hasattr(dm, "carve"):
-            return
-        ours, theirs = dm.carve(), self.hparams.stage1_carve
-        name = self.hparams.stage1_checkpoint or "the Stage I model"
-        ours_f = ours["val_fraction"]
-        if theirs is None:
-            raise CheckpointError(
-                f"{name} records no validation carve (no data val_fraction): it comes from a bev2pr that validated "
-                f"Stage I on the test split and trained it on the scenes Stage II validates on; retrain it (`bev2pr "
-                f"bev fit`, data.val_fraction={ours_f:g}), or set model.stage1_carve={{val_fraction: {ours_f:g}}} "
-                f"if it left those scenes out")
-        theirs_f = float(theirs["val_fraction"])
-        if "val_scenes" not in theirs:  # recorded by a bev2pr that saved the fraction alone
-            if abs(theirs_f - ours_f) > 1e-12:
-                raise CheckpointError(
-                    f"{name} left val_fraction={theirs_f:g} of the training scenes out, but this DataModule "
-                    f"validates on val_fraction={ours_f:g}: set data.val_fraction={theirs_f:g} (one carve for both "
-                    f"stages), or retrain Stage I with data.val_fraction={ours_f:g}")
-            return
-        sha_ours, sha_theirs = ours["tables_sha256"], theirs.get("tables_sha256")
-        if sha_ours and sha_theirs and sha_ours != sha_theirs:
-            raise CheckpointError(
-                f"{name} was trained on another dataset (tables sha256 {sha_theirs[:12]}…, this DataModule's index "
-                f"{sha_ours[:12]}…): train Stage I on {dm.dataroot} (`bev2pr bev fit`), or give Stage II the "
-                f"dataroot and index Stage I used")
-        scenes = sorted(theirs["val_scenes"])
-        if scenes != ours["val_scenes"]:
-            raise CheckpointError(
-                f"{name} left the scenes {', '.join(scenes) or 'none'} out of its training "
-                f"(val_fraction={theirs_f:g}), but this DataModule validates on "
-                f"{', '.join(ours['val_scenes']) or 'none'} (val_fraction={ours_f:g}): set "
-                f"data.val_fraction={theirs_f:g} and the index's seed Stage I used (one carve for both stages), "
-                f"or retrain Stage I on this carve")
 
     def on_fit_start(self) -> None:
         self._prepare_cache()
@@ -338,12 +257,7 @@ class BEV2PRModule(L.LightningModule):
         if self.hparams.feature_cache_dir is None or self.cache is not None:
             return
         dm = self.trainer.datamodule
-        frozen = torch.nn.ModuleList([m for m in (self.net.stage1, self.net.own_bottom) if m is not None])
-        # With a Stage I model the cache always holds its BEV features too: one cache for the with / without
-        # BEV pair of the same Stage I (Table 3's rows), whichever trains first.
-        bev = self.net.stage1 is not None
-        parts = {"frozen": tensors_sha256(frozen), "data": dm.content_key(), "tap": self.net.bev_tap,
-                 "share": self.net.share_bottom, "bev": bev, "dtype": self.hparams.feature_cache_dtype,
+        parts = {**self.net.frozen_key(), "data": dm.content_key(), "dtype": self.hparams.feature_cache_dtype,
                  "version": CACHE_VERSION}
         folder = Path(self.hparams.feature_cache_dir) / f"frozen-{cache_key(parts)}"
         views = getattr(dm, "views", None)  # augmented views of the training rows (VPRDataModule(augment=…))
@@ -353,7 +267,7 @@ class BEV2PRModule(L.LightningModule):
         if self.trainer.is_global_zero:
             # Two fits on one cache folder: the first builds, the second waits for it and reuses it.
             with exclusive_lock(folder.with_name(f".{folder.name}.lock")):
-                self._build_cache(folder, view_folders, view_rows, dm, bev)
+                self._build_cache(folder, view_folders, view_rows, dm, parts["bev"])
         self.trainer.strategy.barrier("bev2pr-feature-cache")
         self.cache = ViewedFeatureCache(FrozenFeatureCache(folder), [FrozenFeatureCache(f) for f in view_folders])
 
@@ -389,8 +303,7 @@ class BEV2PRModule(L.LightningModule):
         maps = []
         for batch in dm.image_loader(np.sort(rows)):
             batch = self.transfer_batch_to_device(batch, self.device, 0)
-            fmap = self.net.visual_top(self._frozen(batch, single=True)["block11"])
-            maps.append((self.net.visual_head(fmap) if self.net.visual_head is not None else fmap).float())
+            maps.append(self.net.visual_map(self._frozen(batch, single=True)["block11"]).float())
         agg.init_clusters(torch.cat(maps))
         self.clusters_initialised.fill_(True)
 
@@ -516,20 +429,7 @@ class BEV2PRModule(L.LightningModule):
         """RGB picture of ``n`` queries (hard ones first, in id order) beside their top 5, framed green where a
         match is a positive; images come from the DataModule (``images.item(row)["image"]``)."""
         images = getattr(self.trainer.datamodule, "images", None) if self._trainer is not None else None
-        if images is None or not len(rankings.query):
-            return None
-        order = np.argsort(rankings.difficulty != "hard", kind="stable")[:n]
-
-        def rgb(row: int) -> np.ndarray:
-            return images.item(int(row))["image"].permute(1, 2, 0).numpy().astype(np.uint8)
-
-        rows = []
-        for q in order:
-            ranked = [int(r) for r in rankings.ranked[q] if r >= 0]
-            rows.append(draw_retrievals(rgb(rankings.query[q]), [rgb(r) for r in ranked],
-                                        rankings.hits[q][:len(ranked)].tolist(),
-                                        query_label=f"query ({rankings.difficulty[q]})"))
-        return stack_rows(rows)
+        return None if images is None else retrieval_picture(rankings, images, n)
 
     def log_retrievals(self, rankings: Rankings) -> None:
         """The :meth:`retrieval_picture` of ``rankings`` to the logger (when it takes images) and as PNG under
@@ -561,12 +461,7 @@ class BEV2PRModule(L.LightningModule):
 
     def configure_optimizers(self):
         lr, new_lr = self.hparams.lr, self.hparams.new_lr
-        random_head = self.net.visual_head if self.hparams.visual_weights == "none" else None
-        new = {id(p) for m in (self.net.aggregator, getattr(self.net, "refinement", None), self.net.layout,
-                               getattr(self.net, "structural_pool", None), getattr(self.net, "structural_head", None),
-                               random_head)
-               if m is not None for p in m.parameters()}
-        new |= {id(getattr(self.net, w)) for w in ("w_v", "w_s") if hasattr(self.net, w)}
+        new = {id(p) for p in self.net.new_parameters(random_head=self.hparams.visual_weights == "none")}
         params = [p for p in self.parameters() if p.requires_grad]
         groups = [{"params": [p for p in params if id(p) not in new], "lr": lr},
                   {"params": [p for p in params if id(p) in new], "lr": lr if new_lr is None else new_lr}]

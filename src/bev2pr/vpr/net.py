@@ -43,6 +43,7 @@ from bev2pr.aggregators import create_aggregator
 from bev2pr.backbone import HEAD_CHANNELS, TOP_CHANNELS, EfficientNetTrunk, normalize_images
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.errors import Bev2prError
+from bev2pr.vpr.cache import tensors_sha256
 from bev2pr.vpr.layout import MapLayout, layout_options
 from bev2pr.vpr.refinement import MOBILESAL_STAGES, FeatureRefinement
 
@@ -191,6 +192,16 @@ class BEV2PRNet(nn.Module):
             self.visual_top.eval()  # Stage I's batch-norm statistics (module doc); its weights still train
         return self
 
+    def new_parameters(self, random_head: bool = False) -> list[nn.Parameter]:
+        """The parameters of the parts that start from random weights (``BEV2PRModule``'s ``new_lr``): the
+        aggregator, the refinement, the map layout, the structural head and pooling, the fusion scalars and, with
+        ``random_head`` (a visual head of no pretrained weights, ``visual_weights: none``), ``conv_head`` + ``bn2``."""
+        parts = (self.aggregator, getattr(self, "refinement", None), self.layout,
+                 getattr(self, "structural_pool", None), getattr(self, "structural_head", None),
+                 self.visual_head if random_head else None)
+        scalars = [getattr(self, w) for w in ("w_v", "w_s") if hasattr(self, w)]
+        return [p for m in parts if m is not None for p in m.parameters()] + scalars
+
     def _visual_bottom(self, image: Tensor) -> Tensor:
         if self.share_bottom:
             trunk = self.stage1.trunk
@@ -223,11 +234,23 @@ class BEV2PRNet(nn.Module):
             out["block11"] = self._visual_bottom(image)
         return out
 
+    def frozen_key(self) -> dict:
+        """What :meth:`frozen`'s output depends on in the network, for a feature cache's key: the frozen parts'
+        weights (sha256), the tap, the sharing and ``bev``. With a Stage I model a cache always holds its BEV
+        features too: one cache for the with / without BEV pair of the same Stage I (Table 3's rows)."""
+        frozen = nn.ModuleList([m for m in (self.stage1, self.own_bottom) if m is not None])
+        return {"frozen": tensors_sha256(frozen), "tap": self.bev_tap, "share": self.share_bottom,
+                "bev": self.stage1 is not None}
+
+    def visual_map(self, block11: Tensor) -> Tensor:
+        """The visual stream's feature map before its aggregator: ``block11`` ``(B, 112, H/16, W/16)`` →
+        ``(B, 1280, H/32, W/32)`` (``HEAD_CHANNELS``; without ``visual_head`` ``TOP_CHANNELS``, 320)."""
+        fmap = self.visual_top(block11)
+        return self.visual_head(fmap) if self.visual_head is not None else fmap
+
     def from_frozen(self, frozen: dict[str, Tensor]) -> Descriptors:
         """The trainable parts: descriptors from :meth:`frozen`'s output."""
-        fmap = self.visual_top(frozen["block11"])
-        if self.visual_head is not None:
-            fmap = self.visual_head(fmap)
+        fmap = self.visual_map(frozen["block11"])
         f_v = self.aggregator(fmap)
         if not self.structural:
             return Descriptors(f_v, f_v, None)

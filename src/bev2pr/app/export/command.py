@@ -160,9 +160,8 @@ def export_descriptor_model(checkpoint: str | Path, out: str | Path, fmt: str = 
             export differs from the eager model by more than the tolerance. CheckpointError: a checkpoint that
             is not a readable Stage II checkpoint of ``bev2pr vpr fit``.
     """
-    from tqdm.auto import tqdm
-
     from bev2pr.utils.io import check_output_dir
+    from bev2pr.utils.progress import progress_bar
 
     formats = parse_formats(fmt)
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
@@ -170,7 +169,7 @@ def export_descriptor_model(checkpoint: str | Path, out: str | Path, fmt: str = 
     if "onnx" in formats:
         require_onnx()
     check_output_dir(out, "export", overwrite)  # before loading anything
-    bar = tqdm(total=1 + 2 * len(formats), desc="bev2pr export", unit="step", disable=not progress)
+    bar = progress_bar(total=1 + 2 * len(formats), desc="bev2pr export", unit="step", disable=not progress)
     try:
         bar.set_postfix_str("loading the checkpoint")
         ckpt = read_stage2_checkpoint(checkpoint, reader="export")

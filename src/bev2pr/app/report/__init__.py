@@ -23,14 +23,17 @@ Library, for scripts and notebooks::
     runs = load_runs(["runs/vpr_convap", "runs/vpr_convap_bev"])
     print(results_table(runs))
     plot_recall_curves(runs, "recall_at_n.png")    # returns the matplotlib Figure
-    plot_retrievals(runs, "retrieval_examples.png")
+    plot_retrievals(runs, "retrieval_examples.png")  # returns the RGB picture
 
-Figures are drawn on matplotlib's Agg canvas without pyplot (no global backend is changed) and every
-file is written atomically (temporary sibling + rename); :func:`write_report` writes the whole report
-folder as one atomic output (see :func:`bev2pr.utils.io.atomic_output_dir`).
+The recall curves are drawn on matplotlib's Agg canvas without pyplot (no global backend is changed), the
+photo grids with OpenCV, and every file is written atomically (temporary sibling + rename);
+:func:`write_report` writes the whole report folder as one atomic output (see
+:func:`bev2pr.utils.io.atomic_output_dir`).
 """
 from bev2pr.app.report.figures import (
-    example_queries,
+    ExampleChoice,
+    choice_lines,
+    choose_examples,
     plot_bev,
     plot_recall_curves,
     plot_retrievals,
@@ -64,9 +67,9 @@ from bev2pr.app.report.tables import (
 from bev2pr.app.report.writing import default_out, report_markdown, write_report
 from bev2pr.runs.layout import find_run, find_stage1_run, predict_command, read_config
 
-__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "Claim", "Reference", "ReportError", "RunResult", "Stage1Run",
-           "claim_lines", "default_name", "default_out", "delta_pairs", "example_queries", "find_run",
-           "find_stage1_run", "load_bev_examples", "load_references", "load_run", "load_runs", "load_stage1",
-           "plot_bev", "plot_recall_curves", "plot_retrievals", "predict_command", "read_config", "recall_curves",
-           "report_markdown", "results_csv", "results_rows", "results_table", "retrievals", "save_figure",
-           "summary_table", "write_report"]
+__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "Claim", "ExampleChoice", "Reference", "ReportError", "RunResult",
+           "Stage1Run", "choice_lines", "choose_examples", "claim_lines", "default_name", "default_out", "delta_pairs",
+           "find_run", "find_stage1_run", "load_bev_examples", "load_references", "load_run", "load_runs",
+           "load_stage1", "plot_bev", "plot_recall_curves", "plot_retrievals", "predict_command", "read_config",
+           "recall_curves", "report_markdown", "results_csv", "results_rows", "results_table", "retrievals",
+           "save_figure", "summary_table", "write_report"]

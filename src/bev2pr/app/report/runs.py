@@ -18,7 +18,7 @@ from bev2pr.aggregators.registry import aggregator_title
 from bev2pr.errors import Bev2prError
 from bev2pr.eval.references import l2_rows
 from bev2pr.geometry import CLASSES
-from bev2pr.protocol import DIFFICULTIES
+from bev2pr.protocol import CONDITIONS, DIFFICULTIES
 from bev2pr.runs.layout import (
     PREDICTIONS_DIR,
     RunFolderError,
@@ -286,12 +286,21 @@ def recall_curves(run: RunResult, n: Sequence[int] = RECALL_N) -> dict[str, np.n
 @dataclass
 class BEVExample:
     """One Stage I test sample: ``gt`` ``(C, H, W)`` uint8 in {0, 1} and ``pred`` ``(C, H, W)`` float32
-    probabilities, channels ``classes`` (the Stage I model's classes)."""
+    probabilities, channels ``classes`` (the Stage I model's classes), with its scene and condition."""
 
     token: str
     gt: np.ndarray
     pred: np.ndarray
     classes: tuple[str, ...]
+    scene: str = ""
+    condition: str = ""
+
+    def iou(self, threshold: float = 0.5) -> dict[str, float]:
+        """Each class's IoU of the prediction (cells ``≥ threshold``) with the ground truth, |P ∩ G| / |P ∪ G|;
+        NaN where both are empty."""
+        pred, gt = self.pred >= threshold, self.gt > 0
+        inter, union = (pred & gt).sum(axis=(1, 2)), (pred | gt).sum(axis=(1, 2))
+        return {c: float(i / u) if u else float("nan") for c, i, u in zip(self.classes, inter, union)}
 
 
 @dataclass
@@ -370,24 +379,31 @@ def load_stage1(stage1: str | Path) -> Stage1Run:
 
 
 def load_bev_examples(stage1: str | Path | Stage1Run, n: int = 4) -> list[BEVExample]:
-    """The first ``n`` predictions of a Stage I run (``predictions/<token>.png`` of ``bev2pr bev predict``, in
-    ``tokens.csv`` order) with their ground truth, drawn from the map through the run's
-    :class:`~bev2pr.data.BEVPretrainDataModule` (its ``data:`` section of ``config.yaml``)."""
+    """``n`` predictions of a Stage I run (``predictions/<token>.png`` of ``bev2pr bev predict``) with their ground
+    truth, drawn from the map through the run's :class:`~bev2pr.data.BEVPretrainDataModule` (its ``data:``
+    section of ``config.yaml``): the first of each condition (Day, Night, Day&Rain, Night&Rain) in ``tokens.csv``
+    order, then the next ones in that order."""
     run = stage1 if isinstance(stage1, Stage1Run) else load_stage1(stage1)
     fix = run.fix()
-    tokens = read_tokens(run.predictions, fix)[:n]
-    channels = [CLASSES.index(c) for c in run.classes]
-    out = []
+    tokens = read_tokens(run.predictions, fix)
     for t in tokens:
-        pred = read_bev_map(run.predictions, t, fix)
         if not run.has(t):
             raise ReportError(f"{run.predictions / TOKENS_FILE} names sample {t} that the index of "
                               f"{run.path / 'config.yaml'} lacks; {fix}")
+    index = run.datamodule.index
+    condition = {t: str(index["condition"][run.row_of[t]]) for t in tokens}
+    first = [next((t for t in tokens if condition[t] == c), None) for c in CONDITIONS]
+    chosen = list(dict.fromkeys([t for t in first if t is not None] + list(tokens)))[:n]
+    channels = [CLASSES.index(c) for c in run.classes]
+    out = []
+    for t in chosen:
+        pred = read_bev_map(run.predictions, t, fix)
         gt = run.ground_truth(t)
         if pred.shape[1:] != gt.shape[1:]:
             raise ReportError(f"{run.predictions / t}.png is {pred.shape[2]}×{pred.shape[1]} but the ground truth "
                               f"grid of {run.path / 'config.yaml'} is {gt.shape[2]}×{gt.shape[1]}; {fix}")
-        out.append(BEVExample(t, gt, pred[channels], run.classes))
+        out.append(BEVExample(t, gt, pred[channels], run.classes, str(index["scene_name"][run.row_of[t]]),
+                              condition[t]))
     return out
 
 

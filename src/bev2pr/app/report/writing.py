@@ -5,7 +5,7 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from bev2pr.app.report.figures import plot_bev, plot_recall_curves, plot_retrievals
+from bev2pr.app.report.figures import choice_lines, choose_examples, plot_bev, plot_recall_curves, plot_retrievals
 from bev2pr.app.report.references import Reference, load_references
 from bev2pr.app.report.runs import ReportError, RunResult, Stage1Run, load_bev_examples, load_stage1
 from bev2pr.app.report.tables import (
@@ -47,10 +47,11 @@ def stage1_lines(stage1: Sequence[Stage1Run]) -> list[str]:
 
 def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None,
                     references: Sequence[Reference] = (), stage1: Sequence[Stage1Run] = (),
-                    claims: Sequence[Claim] = (), notes: Sequence[str] = ()) -> str:
+                    claims: Sequence[Claim] = (), notes: Sequence[str] = (), examples: Sequence[str] = ()) -> str:
     """The text of ``results.md``: with several runs of a kind or references, the summary (mean ± std, Δ, the
     training-free references, each pair's Δ, the claims' verdicts, the Stage I runs), then the table of every run,
-    query counts, the runs and the pictures."""
+    query counts, the runs and the pictures, with ``examples`` (:func:`~bev2pr.app.report.figures.choice_lines`:
+    what the retrieval examples show) above theirs."""
     lines = ["# BEV²PR results", ""]
     if references or any(len(g) > 1 for _, g in group_runs(runs)):
         lines += ["Each run and the mean ± std of its kind (population std), each pair's Δ (w/ BEV − w/o BEV, the same "
@@ -65,16 +66,19 @@ def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None,
         counts = ", ".join(f"{short} {r.queries(s)}" for s, short in TABLE_SUBSETS[1:])
         lines.append(f"- {r.name}: {r.queries()} ({counts}); run `{r.path}`, aggregator `{r.aggregator}`, "
                      f"structural `{str(r.structural).lower()}`")
-    lines += ["", "![Recall@N](recall_at_n.png)", "", "![Retrieval examples](retrieval_examples.png)", ""]
+    lines += ["", "![Recall@N](recall_at_n.png)", "", *examples, "" if examples else None,
+              "![Retrieval examples](retrieval_examples.png)", ""]
+    lines = [x for x in lines if x is not None]
     lines += [bev_note if bev_note else "![BEV predictions beside ground truth](bev_examples.png)", ""]
     return "\n".join(lines)
 
 
 def write_report(runs: Sequence[RunResult], out: str | Path, stage1: str | Path | Sequence[str | Path] | None = None,
-                 overwrite: bool = False, n_queries: int = 4, n_bev: int = 4, references: bool = True,
+                 overwrite: bool = False, n_queries: int = 2, n_bev: int = 4, references: bool = True,
                  claims: Sequence[Claim] = ()) -> Path:
     """Write the report folder ``out`` atomically: ``results.md``, ``results.csv``, ``recall_at_n.png``,
-    ``retrieval_examples.png`` and, with Stage I runs ``stage1`` (one, or several), ``bev_examples.png`` of the
+    ``retrieval_examples.png`` (up to ``n_queries`` queries of each kind, :func:`~bev2pr.app.report.figures.
+    choose_examples`) and, with Stage I runs ``stage1`` (one, or several), ``bev_examples.png`` of the
     first (without one, ``results.md`` says it was skipped). With ``references``, ``results.md`` also gives the
     training-free references (:func:`~bev2pr.app.report.references.load_references`: the thumbnail; with
     Stage I runs, each one's map pooling, which needs its predictions of the whole test split, and the ceiling)
@@ -89,7 +93,9 @@ def write_report(runs: Sequence[RunResult], out: str | Path, stage1: str | Path 
                                               "(`bev2pr report … --stage1 runs/<stage I name>/version_<n>`).")
     refs, left_out = load_references(runs[0], stage1_runs) if references else ([], [])
     with atomic_output_dir(out, "report", overwrite) as tmp:
-        write_text_atomic(tmp / "results.md", report_markdown(runs, note, refs, stage1_runs, claims, left_out))
+        examples_md = choice_lines(choose_examples(runs, n_queries))
+        write_text_atomic(tmp / "results.md", report_markdown(runs, note, refs, stage1_runs, claims, left_out,
+                                                              examples_md))
         write_text_atomic(tmp / "results.csv", results_csv(runs))
         plot_recall_curves(runs, tmp / "recall_at_n.png")
         plot_retrievals(runs, tmp / "retrieval_examples.png", n_queries=n_queries)
