@@ -88,7 +88,7 @@ def test_line_progress_bar_on_a_trainer():
     steps = [re.match(r"Epoch (\d)/2(?: done)?: (\d)/5 steps", x).groups() for x in lines[:-1]]
     assert steps == [("1", "2"), ("1", "4"), ("1", "5"), ("2", "2"), ("2", "4"), ("2", "5")]
     assert all("done" in lines[i] for i in (2, 5)) and "s/step" in lines[2]
-    assert lines[-1].startswith("Validation done: 2/2 batches")
+    assert re.match(r"Validation done: 2/2 batches, .* s/batch(,|$)", lines[-1])
     with pytest.raises(ValueError, match="every_n_steps must be an integer ≥ 0, got -1"):
         LineProgressBar(every_n_steps=-1)
 

@@ -67,7 +67,7 @@ class LineProgressBar(ProgressBar):
         if done:
             if math.isfinite(total) and done < total:
                 parts.append(f"{clock(elapsed / done * (total - done))} left")
-            parts.append(f"{elapsed / done:.2f} s/{unit.rstrip('s')}")
+            parts.append(f"{elapsed / done:.2f} s/{unit[:-2] if unit.endswith('ches') else unit.rstrip('s')}")
         return ", ".join(parts)
 
     def _epoch(self, trainer) -> str:
