@@ -225,28 +225,23 @@ _GAP = 6
 _QUERY_FRAME = (60, 60, 60)
 
 
-def _row_of(run: RunResult) -> dict[int, int]:
-    return {int(r): i for i, r in enumerate(run.rows)}
-
-
-def _query_block(choice: ExampleChoice, q: int, k: int) -> np.ndarray:
+def _query_block(choice: ExampleChoice, q: int, k: int, desc_row: Sequence[dict[int, int]], cond: np.ndarray,
+                 xy: np.ndarray) -> np.ndarray:
     """One query's row: the query, then each run's top ``k`` (framed green for a positive, red otherwise), each
-    tile with its caption below."""
+    tile with its caption below. ``desc_row``: each run's index row → descriptor row; ``cond``, ``xy``: the index's
+    conditions and ``(N, 2)`` image positions."""
     from bev2pr.eval.pictures import RIGHT, WRONG, framed, text_band
 
     run0 = choice.runs[0]
     index = run0.index
-    cond = np.asarray(index["condition"]).astype(str)
-    xy = np.stack([np.asarray(index["x"], np.float64), np.asarray(index["y"], np.float64)], 1)
     diff = str(index["difficulty"][q])
     tile = framed(_thumbnail(run0, q), _TILE_H, _QUERY_FRAME)
     width = tile.shape[1]
     cells = [np.vstack([tile, text_band([f"query, {SUBSET_TITLES.get(diff, diff).lower()}",
                                          f"{CONDITION_TITLES.get(cond[q], cond[q])}, {index['scene_name'][q]}"],
                                         width)])]
-    for run in choice.runs:
+    for run, at in zip(choice.runs, desc_row):
         rows, pos = retrievals(run, [q], k)
-        at = _row_of(run)
         gap = np.full((cells[0].shape[0], 3 * _GAP, 3), 255, np.uint8)
         gap[:, 3 * _GAP // 2] = 160  # a line between the query and each run's retrievals
         cells.append(gap)
@@ -267,19 +262,25 @@ def _query_block(choice: ExampleChoice, q: int, k: int) -> np.ndarray:
 
 
 def plot_retrievals(runs: Sequence[RunResult], path: str | Path | None = None, n_queries: int = 2,
-                    k: int = 3) -> np.ndarray:
+                    k: int = 3, choice: ExampleChoice | None = None) -> np.ndarray:
     """``retrieval_examples.png``: for the queries of :func:`choose_examples` (up to ``n_queries`` of each kind),
     the query and the top ``k`` test images of each run side by side (w/o BEV left, w/ BEV right), under a
     header per kind. Captions below each image give the query's difficulty, condition and scene, and each
     retrieval's rank, whether it is a positive, its condition, its distance from the query in metres and its
-    descriptor distance ``d``; nothing is drawn over another. Returns the ``(H, W, 3)`` RGB uint8 picture;
+    descriptor distance ``d``; nothing is drawn over another. ``choice``: the queries, when the caller has them
+    already (:func:`choose_examples` of ``runs`` and ``n_queries``). Returns the ``(H, W, 3)`` RGB uint8 picture;
     written as PNG to ``path`` when given."""
     from bev2pr.eval.pictures import text_band
 
     if not 1 <= k <= RECALL_N[-1]:
         raise ReportError(f"k must lie in 1..{RECALL_N[-1]}, got {k}")
-    choice = choose_examples(runs, n_queries)
-    blocks = {key: [_query_block(choice, int(q), k) for q in choice.shown[key]] for key, _ in choice.kinds}
+    choice = choice or choose_examples(runs, n_queries)
+    index = choice.runs[0].index
+    desc_row = [{int(r): i for i, r in enumerate(run.rows)} for run in choice.runs]
+    cond = np.asarray(index["condition"]).astype(str)
+    xy = np.stack([np.asarray(index["x"], np.float64), np.asarray(index["y"], np.float64)], 1)
+    blocks = {key: [_query_block(choice, int(q), k, desc_row, cond, xy) for q in choice.shown[key]]
+              for key, _ in choice.kinds}
     width = max([b.shape[1] for bs in blocks.values() for b in bs], default=800)
     total = sum(len(m) for m in choice.members.values())
     names = "  |  ".join(f"{'right' if i else 'left'}: {r.name}, top {k}" for i, r in enumerate(choice.runs)) \

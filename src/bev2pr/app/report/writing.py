@@ -93,12 +93,12 @@ def write_report(runs: Sequence[RunResult], out: str | Path, stage1: str | Path 
                                               "(`bev2pr report … --stage1 runs/<stage I name>/version_<n>`).")
     refs, left_out = load_references(runs[0], stage1_runs) if references else ([], [])
     with atomic_output_dir(out, "report", overwrite) as tmp:
-        examples_md = choice_lines(choose_examples(runs, n_queries))
+        choice = choose_examples(runs, n_queries)
         write_text_atomic(tmp / "results.md", report_markdown(runs, note, refs, stage1_runs, claims, left_out,
-                                                              examples_md))
+                                                              choice_lines(choice)))
         write_text_atomic(tmp / "results.csv", results_csv(runs))
         plot_recall_curves(runs, tmp / "recall_at_n.png")
-        plot_retrievals(runs, tmp / "retrieval_examples.png", n_queries=n_queries)
+        plot_retrievals(runs, tmp / "retrieval_examples.png", n_queries=n_queries, choice=choice)
         if examples is not None:
             plot_bev(examples, tmp / "bev_examples.png")
     return Path(out)
