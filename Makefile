@@ -8,7 +8,7 @@ DEV_STAMP := $(VENV)/.bev2pr-dev-installed
 export HF_HUB_OFFLINE := 1
 export MPLBACKEND := Agg
 
-.PHONY: install test test-floors lint bench clean demo reproduce
+.PHONY: install test test-floors lint bench clean demo reproduce table3 table4 table5
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -80,9 +80,11 @@ MADE := runs/.make
 # $(call timed,FOLDER,STEP,COMMAND): COMMAND, then "STEP<tab>start<tab>end" (epoch seconds) in FOLDER/minutes.tsv.
 timed = t0=$$(date +%s) && $(3) && printf '%s\t%s\t%s\n' "$(2)" "$$t0" "$$(date +%s)" >> $(1)/minutes.tsv
 # $(call minutes,FOLDER): the minutes of each step (of its last run, when a step ran again) and their sum.
-minutes = awk -F'\t' '{ if (!($$1 in m)) order[++n] = $$1; m[$$1] = ($$3 - $$2) / 60 } \
+minutes = $(call minutes_of,$(1)/minutes.tsv)
+# $(call minutes_of,FILE): the same of a minutes file.
+minutes_of = awk -F'\t' '{ if (!($$1 in m)) order[++n] = $$1; m[$$1] = ($$3 - $$2) / 60 } \
 	END { for (i = 1; i <= n; i++) { t += m[order[i]]; printf "  %-60s %5.1f min\n", order[i], m[order[i]] } \
-	      printf "  %-60s %5.1f min\n", "all steps above", t }' $(1)/minutes.tsv
+	      printf "  %-60s %5.1f min\n", "all steps above", t }' $(1)
 
 $(MADE)/town: | $(STAMP)
 	@echo "== the synthetic town (bev2pr synth): the default world, 800×450"
@@ -95,32 +97,34 @@ $(MADE)/index: $(MADE)/town
 	@$(call timed,$(DEMO),index (bev2pr index),$(BEV2PR) index --dataroot data/synth --out data/synth-index --overwrite)
 	@touch $@
 
-# $(call recipe_guard,FOLDER): refuse FOLDER when it holds runs of other recipe files than today's. The stamp is
-# rewritten only when the files' content changes (a checkout that only touches them retrains nothing).
+# $(call recipe_guard,FOLDER,FILES,VARIABLE): refuse FOLDER when it holds runs of other recipe FILES than today's
+# (default: the demo's); VARIABLE is the make variable that names another folder. The stamp is rewritten only when
+# the files' content changes (a checkout that only touches them retrains nothing).
 define recipe_guard
-$(1)/.done/recipe: $(RECIPE_FILES)
+$(1)/.done/recipe: $(or $(2),$(RECIPE_FILES))
 	@mkdir -p $(1)/.done
-	@if [ -d $(1)/bev_synthetic ] && ! sha256sum --quiet -c $$@ 2>/dev/null; then \
-		echo "make: $(1)/ holds runs of other recipe files than $(RECIPE_FILES) today; move it away, or give \
-another folder (make $(if $(findstring demo,$(1)),demo DEMO,reproduce REPRODUCE)=runs/<new folder>)"; exit 2; fi
-	@sha256sum $(RECIPE_FILES) > $$@.tmp && if cmp -s $$@.tmp $$@; then rm $$@.tmp; else mv $$@.tmp $$@; fi
+	@if [ -n "$$$$(ls -d $(1)/*/version_* 2>/dev/null)" ] && ! sha256sum --quiet -c $$@ 2>/dev/null; then \
+		echo "make: $(1)/ holds runs of other recipe files than $(or $(2),$(RECIPE_FILES)) today; move it away, or \
+give another folder (make $(or $(3),$(if $(findstring demo,$(1)),demo DEMO,reproduce REPRODUCE))=runs/<new folder>)"; exit 2; fi
+	@sha256sum $(or $(2),$(RECIPE_FILES)) > $$@.tmp && if cmp -s $$@.tmp $$@; then rm $$@.tmp; else mv $$@.tmp $$@; fi
 endef
 $(eval $(call recipe_guard,$(DEMO)))
 
-# $(call stage1,FOLDER,SEED): Stage I of seed SEED (the weights' and the data's draws; its config's own when empty) in
-# FOLDER/bev_synthetic/version_N
-# (N = SEED, else 0), then its BEV maps of the whole test split (the report pools them, untrained).
+# $(call stage1,FOLDER,SEED[,NAME,ARGS]): Stage I of seed SEED (the weights' and the data's draws; its config's own
+# when empty) in FOLDER/NAME/version_N (NAME: bev_synthetic; N = SEED, else 0), with the options of the variable
+# named ARGS (make table5's class subsets: a name, so that their commas reach the command), then its BEV maps of
+# the whole test split (the report pools them, untrained).
 define stage1
-$(1)/.done/stage1-$(or $(2),0): $(MADE)/index $(1)/.done/recipe
-	@echo "== Stage I, camera to BEV ($(SYNTH)/bev_pretrain.yaml$(if $(2),$(comma) seed $(2))), then its BEV maps of the test split"
-	@$$(call timed,$(1),Stage I $(or $(2),0) (bev2pr bev fit),$(BEV2PR) bev fit --config $(SYNTH)/bev_pretrain.yaml \
-		--trainer.logger.init_args.save_dir=$(1) --trainer.logger.init_args.version=$(or $(2),0) \
+$(1)/.done/stage1$(if $(3),-$(3))-$(or $(2),0): $(MADE)/index $(1)/.done/recipe
+	@echo "== Stage I, camera to BEV ($(SYNTH)/bev_pretrain.yaml$(if $(2),$(comma) seed $(2))$(if $(4), $$($(4)))), then its BEV maps of the test split"
+	@$$(call timed,$(1),Stage I $(if $(3),$(3) )$(or $(2),0) (bev2pr bev fit),$(BEV2PR) bev fit --config $(SYNTH)/bev_pretrain.yaml$(if $(4), $$($(4))) \
+		--trainer.logger.init_args.save_dir=$(1)$(if $(3), --trainer.logger.init_args.name=$(3)) --trainer.logger.init_args.version=$(or $(2),0) \
 		$(if $(2),--seed_everything=$(2) --data.seed=$(2)) \
-		$$$$(test -f $(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt && \
-		     echo --ckpt_path=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt))
-	@$$(call timed,$(1),Stage I $(or $(2),0) maps of the test split (bev2pr bev predict),$(BEV2PR) bev predict \
-		--config $(SYNTH)/bev_pretrain.yaml --trainer.logger.init_args.save_dir=$(1) \
-		--trainer.logger.init_args.version=$(or $(2),0) --ckpt_path=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt)
+		$$$$(test -f $(1)/$(or $(3),bev_synthetic)/version_$(or $(2),0)/checkpoints/last.ckpt && \
+		     echo --ckpt_path=$(1)/$(or $(3),bev_synthetic)/version_$(or $(2),0)/checkpoints/last.ckpt))
+	@$$(call timed,$(1),Stage I $(if $(3),$(3) )$(or $(2),0) maps of the test split (bev2pr bev predict),$(BEV2PR) bev predict \
+		--config $(SYNTH)/bev_pretrain.yaml$(if $(4), $$($(4))) --trainer.logger.init_args.save_dir=$(1)$(if $(3), --trainer.logger.init_args.name=$(3)) \
+		--trainer.logger.init_args.version=$(or $(2),0) --ckpt_path=$(1)/$(or $(3),bev_synthetic)/version_$(or $(2),0)/checkpoints/last.ckpt)
 	@touch $$@
 endef
 comma := ,
@@ -190,6 +194,86 @@ reproduce: $(REPRODUCE)/report/results.md
 	@echo "Minutes of each step on this machine:"
 	@$(call minutes,$(REPRODUCE))
 	@echo "everything is in $(REPRODUCE)/ (report/results.md: every run, pictures)"
+
+# --- make table3 / table4 / table5: the paper's Tables 3, 4 and 5 on the synthetic town ------------------------
+# Each row is its configs/vpr/ file under configs/synthetic/table.yaml (the recipe of make demo's Stage II), in
+# TABLES/<row>/version_<seed>/, with the same stamps, resume and recipe guard as make reproduce. Tables 3 and 4 read
+# make demo's Stage I (DEMO_STAGE1_SEED), whose rows share one feature cache; Table 4's ② and ④ are Table 3's
+# Conv-AP runs (the same options as make demo's), Table 5's ① is Table 4's ① and its ⑧ Table 3's Conv-AP with BEV
+# (their first seed).
+# docs/results.md gives each table with its minutes.
+TABLES ?= runs/tables
+TABLE_SEEDS ?= $(DEMO_SEEDS)
+TABLE5_SEEDS ?= $(firstword $(TABLE_SEEDS))
+TABLE_STAGE1 := $(DEMO)/bev_synthetic/version_$(DEMO_STAGE1_SEED)
+AGGREGATORS := spoc netvlad gem convap eigenplaces mixvpr
+TABLE3_ROWS := $(foreach a,$(AGGREGATORS),table3_$(a) table3_$(a)_bev)
+TABLE4_ROWS := table4_1 table3_convap table4_3 table3_convap_bev
+# Table 5's Stage I models: row ② to ⑦, the run's suffix and its classes (⑧ is make demo's Stage I, all three).
+TABLE5_STAGE1 := table5_2:div:lane_divider table5_3:pc:ped_crossing table5_4:bound:lane_boundary \
+	table5_5:div_pc:lane_divider+ped_crossing table5_6:div_bound:lane_divider+lane_boundary \
+	table5_7:pc_bound:ped_crossing+lane_boundary
+TABLE5_ROWS := $(foreach r,$(TABLE5_STAGE1),$(firstword $(subst :, ,$(r))))
+# $(call t5,ROW,2|3): the run suffix or the classes (joined by +) of a row of TABLE5_STAGE1.
+t5 = $(word $(2),$(subst :, ,$(filter $(1):%,$(TABLE5_STAGE1))))
+$(foreach r,$(TABLE5_ROWS),$(eval classes_$(r) := --model.classes='[$(subst +,$(comma) ,$(call t5,$(r),3))]'))
+TABLE_RECIPE := $(SYNTH)/bev_pretrain.yaml $(SYNTH)/table.yaml $(SYNTH)/table_stage1_bottom.yaml \
+	$(SYNTH)/table_mixvpr.yaml configs/vpr/_trainer.yaml configs/vpr/_data.yaml $(wildcard configs/vpr/table[345]_*.yaml)
+# The layers over a row: the recipe, the Stage I bottom of Table 3's rows without BEV, MixVPR's 4 × 11 map.
+row_configs = --config configs/vpr/$(1).yaml --config $(SYNTH)/table.yaml$(if $(filter table3_%,$(filter-out \
+	%_bev,$(1))), --config $(SYNTH)/table_stage1_bottom.yaml)$(if $(findstring mixvpr,$(1)), --config $(SYNTH)/table_mixvpr.yaml)
+
+# $(call table_row,ROW,SEED,STAGE I RUN,STAGE I STAMP,ARGS): fit ROW with seed SEED on that Stage I run's last.ckpt
+# into TABLES/ROW/version_SEED, then the test split's descriptors from its best checkpoint.
+define table_row
+$(TABLES)/.done/$(1)-$(2): $(4) $(TABLES)/.done/recipe
+	@echo "== $(1), seed $(2) (the synthetic town)"
+	@$$(call timed,$(TABLES),$(1) seed $(2) (bev2pr vpr fit),$(BEV2PR) vpr fit $(strip $(call row_configs,$(1)))$(if $(5), $(5)) \
+		--trainer.logger.init_args.save_dir=$(TABLES) --trainer.logger.init_args.name=$(1) \
+		--trainer.logger.init_args.version=$(2) --seed_everything=$(2) --data.seed=$(2) \
+		--model.stage1_checkpoint=$(3)/checkpoints/last.ckpt --checkpoint.filename=best \
+		$$$$(test -f $(TABLES)/$(1)/version_$(2)/checkpoints/last.ckpt && \
+		     echo --ckpt_path=$(TABLES)/$(1)/version_$(2)/checkpoints/last.ckpt))
+	@$$(call timed,$(TABLES),$(1) seed $(2) test descriptors (bev2pr vpr predict),$(BEV2PR) vpr predict \
+		$(strip $(call row_configs,$(1)))$(if $(5), $(5)) --trainer.logger.init_args.save_dir=$(TABLES) \
+		--trainer.logger.init_args.name=$(1) --trainer.logger.init_args.version=$(2) \
+		--model.stage1_checkpoint=$(3)/checkpoints/last.ckpt \
+		--ckpt_path=$(TABLES)/$(1)/version_$(2)/checkpoints/best.ckpt --data.predict_split=test)
+	@touch $$@
+endef
+
+$(eval $(call recipe_guard,$(TABLES),$(TABLE_RECIPE),table3 TABLES))
+$(foreach r,$(sort $(TABLE3_ROWS) $(TABLE4_ROWS)),$(foreach s,$(TABLE_SEEDS),\
+	$(eval $(call table_row,$(r),$(s),$(TABLE_STAGE1),$(DEMO)/.done/stage1-$(DEMO_STAGE1_SEED)))))
+$(foreach r,$(TABLE5_ROWS),$(eval $(call stage1,$(TABLES),$(DEMO_STAGE1_SEED),bev_synthetic_$(call t5,$(r),2),classes_$(r))))
+# Rows ② to ⑦ on their Stage I: 100 structural dimensions per class (10 × 10 cells), the visual stream the rest of 640.
+t5_stage1 = $(TABLES)/bev_synthetic_$(call t5,$(1),2)/version_$(DEMO_STAGE1_SEED)
+t5_stamp = $(TABLES)/.done/stage1-bev_synthetic_$(call t5,$(1),2)-$(DEMO_STAGE1_SEED)
+t5_dim = --model.structural_dim=$(words $(subst +, ,$(call t5,$(1),3)))00
+$(foreach r,$(TABLE5_ROWS),$(foreach s,$(TABLE5_SEEDS),\
+	$(eval $(call table_row,$(r),$(s),$(call t5_stage1,$(r)),$(call t5_stamp,$(r)),$(call t5_dim,$(r))))))
+
+# $(call table_report,N,ROWS,SEEDS,STAGE I RUNS): bev2pr report of those rows' runs into TABLES/tableN/, then its
+# summary and the minutes of its steps (TABLES/tableN-minutes.tsv; Table 5's Stage I models included).
+define table_report
+$(TABLES)/table$(1)/results.md: $(foreach r,$(2),$(foreach s,$(3),$(TABLES)/.done/$(r)-$(s)))
+	@echo "== Table $(1): the report (bev2pr report)"
+	@$$(call timed,$(TABLES),table $(1) report (bev2pr report),$(BEV2PR) report \
+		$(foreach r,$(2),$(foreach s,$(3),$(TABLES)/$(r)/version_$(s))) --stage1 $(4) \
+		--out $(TABLES)/table$(1) --overwrite > /dev/null)
+
+table$(1): $(TABLES)/table$(1)/results.md
+	@sed -n '/^Each run and/,/^Every run/p' $(TABLES)/table$(1)/results.md | sed '$$$$d'
+	@echo "Minutes of each step on this machine (make demo's Stage I not included):"
+	@grep -E '^($(subst $(space),|,$(strip $(2))))( |$$$$)|^table $(1) $(if $(filter 5,$(1)),|^Stage I bev_synthetic_)' \
+		$(TABLES)/minutes.tsv > $(TABLES)/table$(1)-minutes.tsv; $$(call minutes_of,$(TABLES)/table$(1)-minutes.tsv)
+	@echo "everything is in $(TABLES)/table$(1)/ (results.md: every run, pictures)"
+endef
+space := $(empty) $(empty)
+$(eval $(call table_report,3,$(TABLE3_ROWS),$(TABLE_SEEDS),$(TABLE_STAGE1)))
+$(eval $(call table_report,4,$(TABLE4_ROWS),$(TABLE_SEEDS),$(TABLE_STAGE1)))
+$(eval $(call table_report,5,table4_1 $(TABLE5_ROWS) table3_convap_bev,$(TABLE5_SEEDS),$(TABLE_STAGE1) \
+	$(foreach r,$(TABLE5_ROWS),$(call t5_stage1,$(r)))))
 
 bench: install
 	$(PY) benchmarks/aggregators.py

@@ -4,6 +4,9 @@
 ``prepend`` import mode also puts ``tests/conftest.py``'s folder there), so this module imports the same from every
 folder below ``tests/``. Fixtures live in ``tests/conftest.py``, not here.
 """
+import re
+import shlex
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -26,6 +29,25 @@ SMALL = WorldConfig(scenes=1, seed=1, image_size=(96, 54), frames_per_scene=2, g
 TINY_MODEL = dict(context_channels=8, encoder_channels=(8, 8, 16), depth=DepthBins(4.0, 45.0, 4.0))
 SIZE = (176, 64)
 TINY_VPR = dict(aggregator="convap", aggregator_kwargs={"s1": 1, "s2": 2}, descriptor_dim=48, structural_dim=16)
+
+
+# --- make -n ---------------------------------------------------------------------------------------------
+
+def make_n(target: str, *variables: str) -> list[str]:
+    """The lines ``make -n -B TARGET VARIABLE=…`` prints in the checkout, continuation lines joined."""
+    run = subprocess.run(["make", "-n", "-B", target, *variables], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert run.returncode == 0, run.stderr
+    return [" ".join(line.split()) for line in run.stdout.replace("\\\n", " ").splitlines()]
+
+
+def bev2pr_commands(lines: list[str]) -> list[list[str]]:
+    """The ``bev2pr`` commands of ``make -n`` lines (inside the timing wrapper), as argv after ``bev2pr``."""
+    out = []
+    for line in lines:
+        for part in re.findall(r"\.venv/bin/bev2pr (.+?)(?: && printf| > /dev/null|$)", line):
+            out.append(shlex.split(re.sub(r"\$\(test -f .*?\)", "", part)))
+    return out
 
 
 def _timm_name(name: str) -> str:

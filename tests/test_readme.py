@@ -21,7 +21,7 @@ import yaml
 
 from bev2pr.app.cli import main as cli_main
 from bev2pr.data import RasterConfig, build_index, read_front_camera
-from helpers import TINY_MODEL, write_tiny_stage2
+from helpers import TINY_MODEL, bev2pr_commands, make_n, write_tiny_stage2
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -191,28 +191,13 @@ def test_option_table_matches_the_cli(capsys):
         assert yaml.safe_load(default) == node, f"--{option}: README says {default}, the CLI {node!r}"
 
 
-def _make_n(target: str) -> list[str]:
-    run = subprocess.run(["make", "-n", "-B", target], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert run.returncode == 0, run.stderr
-    return [" ".join(line.split()) for line in run.stdout.replace("\\\n", " ").splitlines()]
-
-
-def _bev2pr_commands(lines: list[str]) -> list[list[str]]:
-    """The ``bev2pr`` commands of ``make -n`` lines (inside the timing wrapper), as argv after ``bev2pr``."""
-    out = []
-    for line in lines:
-        for part in re.findall(r"\.venv/bin/bev2pr (.+?)(?: && printf| > /dev/null|$)", line):
-            out.append(shlex.split(re.sub(r"\$\(test -f .*?\)", "", part)))
-    return out
-
-
 @pytest.mark.parametrize("target, stage1_seeds, seeds", [("demo", [31], [41, 42, 43]),
                                                          ("reproduce", [31, 32, 33], [41, 42, 43])])
 def test_demo_and_reproduce_run_the_configs_recipe(target, stage1_seeds, seeds):
     """``make demo`` (issue 36): the configs with no other layer, Stage I then ② and ④ for each Stage II seed, then
     the report of every row with the Stage I run (the references) and the README's claim; ``make reproduce``: the
     same for 3 Stage I seeds × 3 (issue 42), the demo's Stage I first."""
-    cmds = _bev2pr_commands(_make_n(target))
+    cmds = bev2pr_commands(make_n(target))
     assert all(c[c.index("--config") + 1].startswith("configs/synthetic/") for c in cmds if "--config" in c)
     assert all(c.count("--config") <= 1 for c in cmds), "no layer over the configs"
     synth = [c for c in cmds if c[0] == "synth"]

@@ -447,3 +447,17 @@ def test_every_config_parses(capsys):
 def test_index_config_reaches_the_grid(tiny_root):
     dm = BEVPretrainDataModule(str(tiny_root), index=IndexConfig(ahead_m=20.0), num_workers=0)
     assert dm.bev_grid == BEVGrid(x_max=45.0, x_min=-5.0, y_half=25.0, resolution=0.25)
+
+
+@pytest.mark.parametrize("classes", [1, 3])
+def test_class_iou_is_the_brute_force_for_one_class_and_several(classes):
+    """Table 5's Stage I models of one class log their IoU too: |P ∩ G| / |P ∪ G| per class at 0.5."""
+    from bev2pr.bev.module import class_iou
+
+    g = torch.Generator().manual_seed(classes)
+    prob, gt = torch.rand(2, classes, 8, 8, generator=g), (torch.rand(2, classes, 8, 8, generator=g) > 0.6).int()
+    metric = class_iou(classes)
+    metric.update(prob, gt)
+    pred, true = prob >= 0.5, gt == 1
+    want = [((pred[:, c] & true[:, c]).sum() / (pred[:, c] | true[:, c]).sum()).item() for c in range(classes)]
+    np.testing.assert_allclose(metric.compute().reshape(-1).numpy(), want, rtol=1e-6)

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torchmetrics.classification import MultilabelJaccardIndex
+from torchmetrics import Metric
+from torchmetrics.classification import BinaryJaccardIndex, MultilabelJaccardIndex
 
 from bev2pr.bev.lift import DepthBins
 from bev2pr.bev.model import CameraToBEV
@@ -35,6 +36,14 @@ from bev2pr.utils.io import write_image_atomic
 from bev2pr.utils.schedule import LRSchedule, lr_scheduler_config
 from bev2pr.utils.trainer import run_folder
 
+
+def class_iou(num_classes: int, threshold: float = 0.5) -> Metric:
+    """Each class's IoU of ``(B, C, H, W)`` probabilities against ``{0, 1}`` targets: torchmetrics' multilabel
+    Jaccard index (``average="none"``, ``(C,)``), or its binary one for a model of one class (Table 5's single-class
+    Stage I), which torchmetrics' multilabel metric refuses; its scalar is read as ``(1,)``."""
+    if num_classes == 1:
+        return BinaryJaccardIndex(threshold=threshold)
+    return MultilabelJaccardIndex(num_classes, threshold=threshold, average="none")
 
 class BEVPretrainModule(L.LightningModule):
     """Stage I: trains :class:`~bev2pr.bev.model.CameraToBEV` on BEV ground truth.
@@ -87,8 +96,8 @@ class BEVPretrainModule(L.LightningModule):
         self.register_buffer("channels", torch.tensor([CLASSES.index(c) for c in self.classes]), persistent=False)
         self.register_buffer("pos_weight", torch.full((len(self.classes), 1, 1), float(pos_weight)),
                              persistent=False)
-        self.val_iou = MultilabelJaccardIndex(len(self.classes), threshold=iou_threshold, average="none")
-        self.test_iou = MultilabelJaccardIndex(len(self.classes), threshold=iou_threshold, average="none")
+        self.val_iou = class_iou(len(self.classes), iou_threshold)
+        self.test_iou = class_iou(len(self.classes), iou_threshold)
 
     # --- the model -------------------------------------------------------------------------------------
     def forward(self, batch: dict) -> Tensor:
@@ -120,7 +129,7 @@ class BEVPretrainModule(L.LightningModule):
         self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["image"]))
         return loss
 
-    def _eval_step(self, batch: dict, metric: MultilabelJaccardIndex, prefix: str) -> Tensor:
+    def _eval_step(self, batch: dict, metric: Metric, prefix: str) -> Tensor:
         logits = self(batch)
         gt = self.targets(batch)
         loss = self.loss(logits, gt)
@@ -136,8 +145,8 @@ class BEVPretrainModule(L.LightningModule):
     def test_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, self.test_iou, "test")
 
-    def _log_iou(self, metric: MultilabelJaccardIndex, prefix: str) -> None:
-        iou = metric.compute()
+    def _log_iou(self, metric: Metric, prefix: str) -> None:
+        iou = metric.compute().reshape(-1)  # (C,): a single class's metric gives a scalar
         for name, v in zip(self.classes, iou):
             self.log(f"{prefix}/iou/{name}", v)
         self.log(f"{prefix}/miou", iou.mean(), prog_bar=True)

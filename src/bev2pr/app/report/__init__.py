@@ -54,6 +54,7 @@ from bev2pr.app.report.runs import (
     load_runs,
     load_stage1,
     recall_curves,
+    row_name,
 )
 from bev2pr.app.report.tables import (
     Claim,
@@ -71,5 +72,5 @@ __all__ = ["RECALL_N", "SUBSETS", "BEVExample", "Claim", "ExampleChoice", "Refer
            "Stage1Run", "choice_lines", "choose_examples", "claim_lines", "default_name", "default_out", "delta_pairs",
            "find_run", "find_stage1_run", "load_bev_examples", "load_references", "load_run", "load_runs",
            "load_stage1", "plot_bev", "plot_recall_curves", "plot_retrievals", "predict_command", "read_config",
-           "recall_curves", "report_markdown", "results_csv", "results_rows", "results_table", "retrievals",
+           "recall_curves", "report_markdown", "row_name", "results_csv", "results_rows", "results_table", "retrievals",
            "save_figure", "summary_table", "write_report"]

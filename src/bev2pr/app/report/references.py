@@ -16,8 +16,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from bev2pr.app.report.runs import ReportError, RunResult, Stage1Run, split_recall
-from bev2pr.eval.references import l2_rows, pooled_map_descriptor, thumbnail_descriptor
+from bev2pr.app.report.runs import ReportError, RunResult, Stage1Run, class_titles, split_recall
+from bev2pr.eval.references import MAP_GRID, l2_rows, pooled_map_descriptor, thumbnail_descriptor
+from bev2pr.geometry import CLASSES
 from bev2pr.runs.predictions import read_bev_map, read_tokens
 
 FLOOR = "floor: 32×18 grey thumbnail (no training)"
@@ -25,8 +26,11 @@ CEILING = "ceiling: ground-truth BEV 3×10×10 (no training)"
 
 
 def pooling_name(stage1: Stage1Run) -> str:
-    """``Stage I's predicted maps, 3×10×10 (no training): bev_synthetic/version_0``."""
-    return f"Stage I's predicted maps, 3×10×10 (no training): {stage1.path.parent.name}/{stage1.path.name}"
+    """``Stage I's predicted maps, 3×10×10 (no training): bev_synthetic/version_0`` (C×10×10 for a Stage I of C
+    classes, which the name lists when they are not all three)."""
+    classes = "" if set(stage1.classes) == set(CLASSES) else f", {class_titles(stage1.classes)}"
+    return (f"Stage I's predicted maps, {len(stage1.classes)}×{MAP_GRID}×{MAP_GRID} (no training): "
+            f"{stage1.path.parent.name}/{stage1.path.name}{classes}")
 
 
 @dataclass

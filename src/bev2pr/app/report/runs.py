@@ -51,7 +51,7 @@ class RunResult:
 
     Attributes:
         path: the run folder (``runs/<name>/version_<n>``), as given.
-        name: the row name in tables and legends.
+        name: the run's name in tables and legends: its row's, with what tells it from the row's other runs.
         aggregator: ``model.aggregator`` of the config (registry name).
         structural: ``model.structural`` (the BEV stream, "w/ BEV").
         config: the whole ``config.yaml``.
@@ -68,6 +68,9 @@ class RunResult:
         streams: with the structural stream, the recall (as ``recall``) of each stream's descriptor alone:
             ``{"visual": …, "structural": …}``, the fused descriptor's first ``descriptor_dim − structural_dim``
             columns and its last ``structural_dim``, each L2-normalised (:func:`stream_descriptors`).
+        row: the row (kind of run) it belongs to: the name given to :func:`load_run`, else :func:`row_name` of its
+            config. Runs of one row are its seeds: tables give their mean ± std.
+        share_bottom: ``model.share_bottom`` (the visual stream on Stage I's frozen bottom; else its own trunk).
     """
 
     path: Path
@@ -84,6 +87,8 @@ class RunResult:
     seed: int | None = None
     stage1: str | None = None
     streams: dict[str, dict[str, float]] = field(default_factory=dict)
+    row: str = ""
+    share_bottom: bool = True
 
     def recall_at(self, subset: str, k: int, stream: str | None = None) -> float:
         """Recall@k in percent of ``subset`` (``whole``, ``easy``, ``semi_hard``, ``hard``) of the fused descriptor
@@ -104,6 +109,40 @@ class RunResult:
 def default_name(aggregator: str, structural: bool) -> str:
     """``"Conv-AP w/ BEV"``: the paper's aggregator name and the structural stream."""
     return f"{aggregator_title(aggregator)} {'w/' if structural else 'w/o'} BEV"
+
+
+def class_titles(classes: Sequence[str]) -> str:
+    """``"lane divider + lane boundary"``: the classes as words, in the order given."""
+    return " + ".join(c.replace("_", " ").replace("ped ", "pedestrian ") for c in classes)
+
+
+def row_name(aggregator: str, structural: bool, share_bottom: bool = True, visual_weights: str | None = None,
+             stage1_classes: Sequence[str] | None = None) -> str:
+    """The row of a run, from its model options: :func:`default_name`, then what sets it apart from the paper's
+    default row: its own trunk (``share_bottom: false``; "two trunks" with the structural stream, paper Table 4
+    ①, ③), started from random weights (``visual_weights: none``), and a Stage I trained on a subset of the
+    classes (Table 5): ``"Conv-AP w/o BEV, own trunk (random init)"``, ``"Conv-AP w/ BEV, lane divider"``."""
+    name = default_name(aggregator, structural)
+    if not share_bottom:
+        name += ", two trunks" if structural else ", own trunk"
+        if visual_weights == "none":
+            name += " (random init)"
+    if structural and stage1_classes and set(stage1_classes) != set(CLASSES):
+        name += f", {class_titles(stage1_classes)}"
+    return name
+
+
+def _stage1_classes(checkpoint: str | None, run: Path, cfg: dict) -> tuple[str, ...] | None:
+    """The classes of the Stage I run whose checkpoint a Stage II config names (its ``config.yaml``'s
+    ``model.classes``, default all three); ``None`` where the checkpoint lies outside a readable run folder."""
+    if checkpoint is None:
+        return None
+    try:
+        stage1 = find_stage1_run(resolve_path(checkpoint, run, cfg))
+        classes = config_section(read_config(stage1), "model").get("classes")
+    except Bev2prError:
+        return None
+    return tuple(classes) if isinstance(classes, (list, tuple)) and classes else CLASSES
 
 
 def _load_index(run: Path, cfg: dict) -> VPRIndex:
@@ -138,7 +177,7 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
 
     Args:
         path: ``runs/<name>/version_<n>/`` or ``runs/<name>/`` (see :func:`find_run`).
-        name: row name (default :func:`default_name` of the config's aggregator and structural stream).
+        name: its row's name (default :func:`row_name` of the config's aggregator, streams, bottom and Stage I).
 
     Raises:
         ReportError: not a run folder, a config without ``model.aggregator`` (e.g. a Stage I run), missing or
@@ -193,9 +232,12 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
             if structural else {}
     except ReportError as err:
         raise ReportError(f"{desc_path}: {err}; {fix}") from None
-    return RunResult(run, name or default_name(aggregator, structural), aggregator, structural, cfg, dataroot, index,
-                     rows, desc, recall, rankings, seed if isinstance(seed, int) else None,
-                     None if stage1 is None else str(stage1), streams)
+    share_bottom = model.get("share_bottom", True) is not False  # BEV2PRModule's default: true
+    row = name or row_name(aggregator, structural, share_bottom, model.get("visual_weights"),
+                           _stage1_classes(None if stage1 is None else str(stage1), run, cfg) if structural else None)
+    return RunResult(run, row, aggregator, structural, cfg, dataroot, index, rows, desc, recall, rankings,
+                     seed if isinstance(seed, int) else None, None if stage1 is None else str(stage1), streams, row,
+                     share_bottom)
 
 
 def stream_descriptors(fused: np.ndarray, model: dict) -> dict[str, np.ndarray]:
@@ -230,8 +272,10 @@ def split_recall(index: VPRIndex, rows: np.ndarray, descriptors: np.ndarray) -> 
 
 
 def load_runs(paths: Sequence[str | Path], names: Sequence[str] | None = None) -> list[RunResult]:
-    """:func:`load_run` of each path; ``names`` gives the row names (one per path). Default names that
-    repeat get their run folder appended (``Conv-AP w/ BEV (vpr_convap_bev/version_1)``)."""
+    """:func:`load_run` of each path; ``names`` gives the row names (one per path; runs of one name form one row,
+    its seeds). The runs of a row get what tells them apart appended to their name: their seed (``Conv-AP w/ BEV,
+    seed 41``), with several Stage I models that too, else their run folder (``Conv-AP w/ BEV
+    (vpr_convap_bev/version_1)``)."""
     paths = list(paths)
     if not paths:
         raise ReportError("give at least one Stage II run folder")
@@ -239,19 +283,18 @@ def load_runs(paths: Sequence[str | Path], names: Sequence[str] | None = None) -
         raise ReportError(f"--names gives {len(names)} name(s) for {len(paths)} run(s); give one name per RUN, in "
                           f"the same order")
     runs = [load_run(p, None if names is None else names[i]) for i, p in enumerate(paths)]
-    if names is None:
-        for name in {r.name for r in runs}:
-            same = [r for r in runs if r.name == name]
-            if len(same) < 2:
-                continue
-            keys = [(r.stage1, r.seed) for r in same]
-            if len(set(keys)) < len(same) or any(r.seed is None for r in same):
-                for r in same:
-                    r.name = f"{r.name} ({r.path.parent.name}/{r.path.name})"
-                continue
-            several = len({r.stage1 for r in same}) > 1
+    for row in dict.fromkeys(r.row for r in runs):
+        same = [r for r in runs if r.row == row]
+        if len(same) < 2:
+            continue
+        keys = [(r.stage1, r.seed) for r in same]
+        if len(set(keys)) < len(same) or any(r.seed is None for r in same):
             for r in same:
-                r.name = f"{r.name}, {run_label(r, several)}"
+                r.name = f"{r.row} ({r.path.parent.name}/{r.path.name})"
+            continue
+        several = len({r.stage1 for r in same}) > 1
+        for r in same:
+            r.name = f"{r.row}, {run_label(r, several)}"
     return runs
 
 
@@ -407,6 +450,6 @@ def load_bev_examples(stage1: str | Path | Stage1Run, n: int = 4) -> list[BEVExa
     return out
 
 
-__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "ReportError", "RunResult", "Stage1Run", "default_name",
-           "load_bev_examples", "load_run", "load_runs", "load_stage1", "recall_curves", "run_label",
+__all__ = ["RECALL_N", "SUBSETS", "BEVExample", "ReportError", "RunResult", "Stage1Run", "class_titles", "default_name",
+           "load_bev_examples", "load_run", "load_runs", "load_stage1", "recall_curves", "row_name", "run_label",
            "split_recall", "stage1_label", "stream_descriptors"]

@@ -13,7 +13,7 @@ import numpy as np
 
 from bev2pr.aggregators.registry import aggregator_title
 from bev2pr.app.report.references import CEILING, Reference
-from bev2pr.app.report.runs import SUBSETS, ReportError, RunResult, default_name, run_label
+from bev2pr.app.report.runs import SUBSETS, ReportError, RunResult, run_label
 
 #: Column groups of the paper's Table 3, in its order, with their short names.
 TABLE_SUBSETS: tuple[tuple[str, str], ...] = (("whole", "Whole"), ("easy", "E"), ("hard", "H"), ("semi_hard", "SH"))
@@ -21,23 +21,35 @@ TABLE_SUBSETS: tuple[tuple[str, str], ...] = (("whole", "Whole"), ("easy", "E"),
 TABLE_K: tuple[int, ...] = (1, 5, 10)
 
 
-def delta_pairs(runs: Sequence[RunResult]) -> list[tuple[str, RunResult, RunResult]]:
-    """``(row name, without-BEV run, with-BEV run)`` per aggregator: its one pair if it has exactly one run of each
-    kind, else each with-BEV run beside the without-BEV run of the same Stage I checkpoint and seed (runs without
-    such a partner get no Δ)."""
-    out = []
-    for agg in dict.fromkeys(r.aggregator for r in runs):
-        without = [r for r in runs if r.aggregator == agg and not r.structural]
-        with_ = [r for r in runs if r.aggregator == agg and r.structural]
-        title = aggregator_title(agg)
+def _pair_groups(runs: Sequence[RunResult]) -> dict[str, list[tuple[RunResult, RunResult]]]:
+    """The pairs of :func:`delta_pairs` by their title (``Δ Conv-AP (w/ − w/o BEV)``; ``Δ Conv-AP, own trunks
+    (w/ − w/o BEV)`` for runs whose visual stream has its own trunk, Table 4's ③ beside ①), in run order."""
+    out: dict[str, list[tuple[RunResult, RunResult]]] = {}
+    for agg, shared in dict.fromkeys((r.aggregator, r.share_bottom) for r in runs):
+        kind = [r for r in runs if (r.aggregator, r.share_bottom) == (agg, shared)]
+        without = [r for r in kind if not r.structural]
+        with_ = [r for r in kind if r.structural]
+        title = f"Δ {aggregator_title(agg)}{'' if shared else ', own trunks'} (w/ − w/o BEV)"
         if len(without) == 1 and len(with_) == 1:
-            out.append((f"Δ {title} (w/ − w/o BEV)", without[0], with_[0]))
+            out[title] = [(without[0], with_[0])]
             continue
-        several = len({r.stage1 for r in with_}) > 1
         for r in with_:
             match = [w for w in without if (w.stage1, w.seed) == (r.stage1, r.seed)]
             if len(match) == 1 and r.seed is not None:
-                out.append((f"Δ {title}, {run_label(r, several)} (w/ − w/o BEV)", match[0], r))
+                out.setdefault(title, []).append((match[0], r))
+    return out
+
+
+def delta_pairs(runs: Sequence[RunResult]) -> list[tuple[str, RunResult, RunResult]]:
+    """``(name, without-BEV run, with-BEV run)``: the runs of one aggregator and one bottom (Stage I's shared one,
+    or each stream its own trunk), their one pair if they have exactly one run of each kind, else each with-BEV
+    run beside the without-BEV run of the same Stage I checkpoint and seed (runs without such a partner get no
+    Δ)."""
+    out = []
+    for title, pairs in _pair_groups(runs).items():
+        several = len({b.stage1 for _, b in pairs}) > 1
+        for a, b in pairs:
+            out.append((title if len(pairs) == 1 else title.replace(" (w/", f", {run_label(b, several)} (w/"), a, b))
     return out
 
 
@@ -117,20 +129,12 @@ def _mean_std(values: Sequence[float], delta: bool = False) -> str:
     return text + (f" ± {float(np.nanstd(v)):.1f}" if len(v) > 1 else "")
 
 
-def _pairs_by_aggregator(runs: Sequence[RunResult]) -> dict[str, list[tuple[RunResult, RunResult]]]:
-    """:func:`delta_pairs` as ``{aggregator: [(without, with), …]}``, in run order."""
-    out: dict[str, list[tuple[RunResult, RunResult]]] = {}
-    for _, without, with_ in delta_pairs(runs):
-        out.setdefault(without.aggregator, []).append((without, with_))
-    return out
-
-
 def group_runs(runs: Sequence[RunResult]) -> list[tuple[str, list[RunResult]]]:
-    """The runs by aggregator and structural stream, in the order they come: ``(row name, runs)``."""
-    groups: dict[tuple[str, bool], list[RunResult]] = {}
+    """The runs by row (:attr:`RunResult.row`), in the order they come: ``(row name, runs)``."""
+    groups: dict[str, list[RunResult]] = {}
     for r in runs:
-        groups.setdefault((r.aggregator, r.structural), []).append(r)
-    return [(default_name(agg, st), rs) for (agg, st), rs in groups.items()]
+        groups.setdefault(r.row, []).append(r)
+    return list(groups.items())
 
 
 def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = ()) -> str:
@@ -162,12 +166,11 @@ def summary_table(runs: Sequence[RunResult], references: Sequence[Reference] = (
             values = [[r.recall_at(s, k, stream) for r in group] for s, k in keys]
             line(f"{name}: its {stream} stream alone" + (", mean ± std" if len(group) > 1 else ""), len(group),
                  [_mean_std(v) for v in values])
-    for agg, mine in _pairs_by_aggregator(runs).items():
+    for title, mine in _pair_groups(runs).items():
         several = len({b.stage1 for _, b in mine}) > 1
-        title = f"Δ {aggregator_title(agg)} (w/ − w/o BEV)"
+        short = title.removesuffix(" (w/ − w/o BEV)")
         rows(title, [{(s, k): b.recall_at(s, k) - a.recall_at(s, k) for s, k in keys} for a, b in mine],
-             [f"Δ {aggregator_title(agg)}, {run_label(b, several)}" if len(mine) > 1 else title
-              for a, b in mine], True)
+             [f"{short}, {run_label(b, several)}" if len(mine) > 1 else title for a, b in mine], True)
     for ref in below:
         line(ref.name, "–", [_cell(ref.recall_at(s, k), False) for s, k in keys])
     return "\n".join(lines)
