@@ -169,7 +169,8 @@ def _add_report(sub) -> None:
     p.add_argument("--out", help="folder to write (default: report/ beside the first run's <name>/ folder, "
                                  "e.g. runs/report)")
     p.add_argument("--names", nargs="+", metavar="NAME",
-                   help="row names, one per RUN in order (default: aggregator and w/o BEV or w/ BEV)")
+                   help="row names, one per RUN in order; runs of one name are one row, its seeds (default: "
+                        "aggregator, w/o BEV or w/ BEV, and an own trunk or a Stage I of fewer classes)")
     p.add_argument("--stage1", metavar="RUN_OR_CKPT", nargs="+",
                    help="Stage I run folders (or checkpoints in their checkpoints/) with predictions/ of `bev2pr bev "
                         "predict` of the whole test split: the first draws its BEV predictions beside the ground "
