@@ -90,6 +90,9 @@ class RunResult:
     row: str = ""
     share_bottom: bool = True
 
+    def __post_init__(self) -> None:
+        self.row = self.row or self.name  # a run built without a row is a row of its own name
+
     def recall_at(self, subset: str, k: int, stream: str | None = None) -> float:
         """Recall@k in percent of ``subset`` (``whole``, ``easy``, ``semi_hard``, ``hard``) of the fused descriptor
         or, with ``stream`` (``visual``, ``structural``), of that stream alone; NaN without queries."""
