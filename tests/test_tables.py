@@ -39,14 +39,15 @@ def _table_commands(table: int, base) -> list[list[str]]:
 def _tiny(cmd: list[str], tiny_root, vpr_data, base) -> list[str]:
     """``cmd`` on the tiny town: its data and caches, a step, no validation (the tiny Stage I carved none)."""
     data = [f"--data.dataroot={tiny_root}", f"--data.index_dir={vpr_data.index_dir}",
-            f"--data.cache_dir={base / 'cache'}", "--data.val_fraction=0", "--data.num_workers=0"]
+            f"--data.cache_dir={base / 'cache'}", "--data.val_fraction=0", "--data.num_workers=0",
+            "--data.batch_size=2"]
     if cmd[0] == "bev":
         depth = TINY_MODEL["depth"]
-        data += ["--data.batch_size=2", f"--model.context_channels={TINY_MODEL['context_channels']}",
+        data += [f"--model.context_channels={TINY_MODEL['context_channels']}",
                  f"--model.encoder_channels={list(TINY_MODEL['encoder_channels'])}",
                  f"--model.depth={{start: {depth.start}, stop: {depth.stop}, step: {depth.step}}}"]
     else:
-        data += ["--data.batch_size=2", "--data.n_negatives=3", f"--model.feature_cache_dir={base / 'features'}"]
+        data += ["--data.n_negatives=3", f"--model.feature_cache_dir={base / 'features'}"]
     if cmd[1] == "fit":
         data += ["--trainer.max_epochs=1", "--trainer.limit_train_batches=1", "--trainer.limit_val_batches=0",
                  "--trainer.num_sanity_val_steps=0", "--trainer.enable_model_summary=false", "--model.pictures=0"]

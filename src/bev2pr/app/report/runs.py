@@ -229,7 +229,7 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
     except ValueError as err:
         raise ReportError(f"{desc_path}: {err}") from None
     seed = cfg.get("seed_everything")
-    stage1 = model.get("stage1_checkpoint")
+    stage1 = None if model.get("stage1_checkpoint") is None else str(model["stage1_checkpoint"])
     try:
         streams = {k: split_recall(index, rows, d)[0] for k, d in stream_descriptors(desc, model).items()} \
             if structural else {}
@@ -237,9 +237,9 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
         raise ReportError(f"{desc_path}: {err}; {fix}") from None
     share_bottom = model.get("share_bottom", True) is not False  # BEV2PRModule's default: true
     row = name or row_name(aggregator, structural, share_bottom, model.get("visual_weights"),
-                           _stage1_classes(None if stage1 is None else str(stage1), run, cfg) if structural else None)
+                           _stage1_classes(stage1, run, cfg) if structural else None)
     return RunResult(run, row, aggregator, structural, cfg, dataroot, index, rows, desc, recall, rankings,
-                     seed if isinstance(seed, int) else None, None if stage1 is None else str(stage1), streams, row,
+                     seed if isinstance(seed, int) else None, stage1, streams, row,
                      share_bottom)
 
 
