@@ -12,6 +12,8 @@ it imports numpy only.
   validate on :data:`DEFAULT_VAL_FRACTION` of the training scenes by default.
 * The same place: image positions closer than 10 m and views within 30° (:func:`same_place` for one pair,
   :func:`positive_pairs` for all positives of a dataset, which also need different scenes of one location).
+* KITTI Odometry in BEVPlace's protocol (the paper's Table 6): its sequences, split points, positive radius and
+  camera height, shared by the KITTI reader (:mod:`bev2pr.data.kitti`) and the synthetic KITTI layout.
 """
 from __future__ import annotations
 
@@ -37,6 +39,17 @@ SYNTH_FORMAT = 2
 #: The 13 tables of a nuScenes version folder, all of which nuscenes-devkit needs.
 NUSCENES_TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
                    "log", "scene", "sample", "sample_data", "sample_annotation", "map")
+
+#: The KITTI Odometry sequences of the paper's Table 6.
+TABLE6_SEQUENCES = ("00", "02", "05", "06")
+#: BEVPlace's split points: a sequence's frames before them are the database, the rest the queries.
+BEVPLACE_SPLIT_POINTS = {"00": 3000, "02": 3400, "05": 1000, "06": 600}
+#: Frames of those sequences in the KITTI Odometry download (image_2 PNGs, lines of poses/XX.txt).
+KITTI_SEQUENCE_FRAMES = {"00": 4541, "02": 4661, "05": 2761, "06": 1101}
+#: A KITTI positive: a database frame closer than this in the ground plane, m (BEVPlace's rule, no heading).
+KITTI_POSITIVE_RADIUS_M = 5.0
+#: Height of KITTI's cameras above the road, m (the KITTI setup).
+KITTI_CAMERA_HEIGHT_M = 1.65
 
 # The words that set a scene's condition (case-insensitive, whole words). nuScenes names night and rain
 # in the description and leaves day and dry unsaid, so a description without any of them reads as Day.

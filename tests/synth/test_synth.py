@@ -198,11 +198,13 @@ def test_overwrite_replaces_own_output(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
 
 
-def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
-    import bev2pr.synth.generate as gen
+@pytest.mark.parametrize("layout", ["nuscenes", "kitti"])
+def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch, layout):
+    import bev2pr.synth.batch as batch
+    from bev2pr.synth.kitti_format import KittiLayoutConfig, generate_kitti_layout
 
     calls = {"n": 0}
-    real = gen._render_job
+    real = batch._render_job
 
     def flaky(job):
         calls["n"] += 1
@@ -210,10 +212,15 @@ def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         real(job)
 
-    monkeypatch.setattr(gen, "_render_job", flaky)
-    cfg = WorldConfig(scenes=1, seed=1, image_size=(96, 54), frames_per_scene=4, grid=(2, 2))
+    monkeypatch.setattr(batch, "_render_job", flaky)
     with pytest.raises(KeyboardInterrupt):
-        generate_world(tmp_path / "w", cfg, progress=False, workers=1)
+        if layout == "nuscenes":
+            cfg = WorldConfig(scenes=1, seed=1, image_size=(96, 54), frames_per_scene=4, grid=(2, 2))
+            generate_world(tmp_path / "w", cfg, progress=False, workers=1)
+        else:
+            cfg = KittiLayoutConfig(image_size=(64, 20), sequences=("00",), frames={"00": 6}, split_points={"00": 3},
+                                    grid=(2, 2))
+            generate_kitti_layout(tmp_path / "w", cfg, progress=False, workers=1)
     assert list(tmp_path.iterdir()) == []
 
 

@@ -14,27 +14,48 @@ from bev2pr.app.place_cli import add_place, add_query
 
 
 def _add_synth(sub) -> None:
-    from bev2pr.synth.config import LOCATIONS, WorldConfig
+    from bev2pr.synth.config import CAMERAS, LOCATIONS, WorldConfig
+    from bev2pr.synth.kitti_format import KittiLayoutConfig
 
-    d = WorldConfig()
+    d, k = WorldConfig(), KittiLayoutConfig()
     p = sub.add_parser(
         "synth",
-        help="generate the synthetic town as a nuScenes dataroot",
+        help="generate the synthetic town as a nuScenes dataroot (or its drives as KITTI Odometry sequences)",
         description="Generate a procedural town in genuine nuScenes format (tables, map expansion, CAM_FRONT "
-                    "JPEGs) under Day, Night, Day&Rain and Night&Rain. A test and demo world, not real roads.",
+                    "JPEGs) under Day, Night, Day&Rain and Night&Rain; or, with --format kitti, long day drives "
+                    "through a town in the KITTI Odometry layout (sequences/NN/image_2, calib.txt, times.txt, "
+                    "poses/NN.txt) that come back over their own path after BEVPlace's split points. A test and "
+                    "demo world, not real roads.",
     )
     p.add_argument("--out", help="dataroot to write: a new or empty folder, or an earlier `bev2pr synth` output "
                                  "with --overwrite")
+    p.add_argument("--format", choices=("nuscenes", "kitti"), default="nuscenes",
+                   help="nuscenes: a nuScenes dataroot (default); kitti: KITTI Odometry sequences")
     p.add_argument("--scenes", type=int_in(1, 10_000), default=d.scenes,
                    help=f"number of ~20 s scenes, 1 to 10000 (default {d.scenes})")
-    p.add_argument("--seed", type=int_in(0), default=d.seed, help=f"world seed, ≥ 0 (default {d.seed})")
-    p.add_argument("--image-size", type=image_size, default=d.image_size, metavar="WxH",
-                   help="CAM_FRONT image size (default 800x450)")
-    p.add_argument("--location", default=d.location,
-                   help=f"nuScenes map name, one of: {', '.join(LOCATIONS)} (default {d.location})")
+    p.add_argument("--seed", type=int_in(0), default=None,
+                   help=f"world seed, ≥ 0 (default {d.seed}; {k.seed} with --format kitti, another town)")
+    p.add_argument("--image-size", type=image_size, default=None, metavar="WxH",
+                   help=f"image size (default {d.image_size[0]}x{d.image_size[1]}; {k.image_size[0]}x"
+                        f"{k.image_size[1]} with --format kitti or --camera kitti)")
+    p.add_argument("--location", default=None,
+                   help=f"nuScenes map name, one of: {', '.join(LOCATIONS)} (default {d.location}; {k.location} with "
+                        f"--format kitti)")
+    p.add_argument("--camera", choices=CAMERAS, default=d.camera,
+                   help="nuscenes: CAM_FRONT's intrinsics and mount (default); kitti: KITTI 00's image_2, level and "
+                        "1.65 m high (the town of the same seed, seen through KITTI's camera)")
     p.add_argument("--version", default=d.version, help=f"table folder name (default {d.version})")
     p.add_argument("--frames", type=int_in(2, 2_000), default=d.frames_per_scene,
                    help="keyframes per scene, 2 to 2000 (default 40 = 20 s)")
+    p.add_argument("--sequences", nargs="+", default=list(k.sequences), metavar="NN",
+                   help=f"--format kitti: the sequences to write (default {' '.join(k.sequences)})")
+    p.add_argument("--sequence-frames", nargs="+", default=[], metavar="NN:FRAMES",
+                   help="--format kitti: frames of a sequence (default KITTI's own: 00:4541 02:4661 05:2761 06:1101)")
+    p.add_argument("--split-points", nargs="+", default=[], metavar="NN:FRAME",
+                   help="--format kitti: a sequence's first query frame (default BEVPlace's: 00:3000 02:3400 05:1000 "
+                        "06:600)")
+    p.add_argument("--pitch", type=float_in(-30, 30), default=k.pitch_deg, metavar="DEG",
+                   help="--format kitti: the camera pitched down by DEG degrees (default 0, level)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out that an earlier `bev2pr synth` wrote (and an existing --preview)")
     p.add_argument("--workers", type=int_in(1, 256), default=None, help="render processes, 1 to 256 (default: the "
@@ -50,11 +71,25 @@ def _add_synth(sub) -> None:
 def _run_synth(args: argparse.Namespace) -> int:
     from bev2pr.synth.config import WorldConfig
     from bev2pr.synth.generate import check_preview_path, generate_world, render_preview
+    from bev2pr.synth.kitti_format import KittiLayoutConfig, generate_kitti_layout, parse_sequence_values
 
+    if args.format == "kitti":
+        with one_line_errors("synth"):
+            return _run_synth_kitti(args, KittiLayoutConfig, generate_kitti_layout, parse_sequence_values)
     if not args.out and not args.preview:
         raise SystemExit("bev2pr synth: give --out DIR (the dataroot to write), --preview PNG, or both")
-    cfg = WorldConfig(scenes=args.scenes, seed=args.seed, image_size=args.image_size, location=args.location,
-                      version=args.version, frames_per_scene=args.frames)
+    kitti_only = [flag for flag, given in (("--sequences", args.sequences != list(KittiLayoutConfig().sequences)),
+                                           ("--sequence-frames", args.sequence_frames),
+                                           ("--split-points", args.split_points), ("--pitch", args.pitch != 0))
+                  if given]
+    if kitti_only:
+        raise SystemExit(f"bev2pr synth: {', '.join(kitti_only)} belong to --format kitti (KITTI Odometry "
+                         f"sequences); the nuScenes town takes --scenes and --frames")
+    d = WorldConfig()
+    size = args.image_size or ((1241, 376) if args.camera == "kitti" else d.image_size)
+    cfg = WorldConfig(scenes=args.scenes, seed=d.seed if args.seed is None else args.seed, image_size=size,
+                      location=args.location or d.location, version=args.version, frames_per_scene=args.frames,
+                      camera=args.camera)
     with one_line_errors("synth"):
         cfg.validate()
         if args.preview:
@@ -65,6 +100,37 @@ def _run_synth(args: argparse.Namespace) -> int:
             print(f"wrote {root} (version {cfg.version}, location {cfg.location}, {cfg.scenes} scenes)")
         if args.preview:
             print(f"wrote {render_preview(args.preview, cfg, width=args.preview_width, overwrite=args.overwrite)}")
+    return 0
+
+
+def _run_synth_kitti(args: argparse.Namespace, config_class, generate, parse) -> int:
+    from bev2pr.synth.config import WorldConfig
+
+    if not args.out:
+        raise SystemExit("bev2pr synth --format kitti: give --out DIR (the KITTI Odometry folder to write)")
+    if args.preview:
+        raise SystemExit("bev2pr synth --format kitti: --preview is for the nuScenes town; look at "
+                         "DIR/sequences/NN/image_2 instead")
+    if args.camera != "nuscenes":
+        raise SystemExit("bev2pr synth --format kitti: the KITTI layout always has KITTI's camera; --camera is for "
+                         "the nuScenes town")
+    w = WorldConfig()
+    town_only = [flag for flag, given in (("--scenes", args.scenes != w.scenes),
+                                          ("--frames", args.frames != w.frames_per_scene),
+                                          ("--version", args.version != w.version)) if given]
+    if town_only:
+        raise SystemExit(f"bev2pr synth --format kitti: {', '.join(town_only)} belong to the nuScenes town; a KITTI "
+                         f"sequence takes --sequence-frames NN:N and --split-points NN:N")
+    d = config_class()
+    sequences = tuple(f"{int(s):02d}" if str(s).isdigit() else str(s) for s in args.sequences)
+    cfg = config_class(seed=d.seed if args.seed is None else args.seed, location=args.location or d.location,
+                       image_size=args.image_size or d.image_size, sequences=sequences,
+                       frames=parse(args.sequence_frames, "--sequence-frames"),
+                       split_points=parse(args.split_points, "--split-points"), pitch_deg=args.pitch)
+    cfg.validate()
+    root = generate(args.out, cfg, overwrite=args.overwrite, workers=args.workers, progress=not args.no_progress)
+    frames = ", ".join(f"{s}: {cfg.frame_count(s)} frames, split {cfg.split_point(s)}" for s in cfg.sequences)
+    print(f"wrote {root} (KITTI Odometry layout, town seed {cfg.seed} in {cfg.location}; {frames})")
     return 0
 
 

@@ -51,14 +51,9 @@ from bev2pr.data.errors import DatasetError
 from bev2pr.data.transforms import ResizeCrop, to_tensor
 from bev2pr.eval.recall import RetrievalGroundTruth
 from bev2pr.geometry import bev_from_camera, camera_tensors
+from bev2pr.protocol import BEVPLACE_SPLIT_POINTS, KITTI_CAMERA_HEIGHT_M, KITTI_POSITIVE_RADIUS_M, TABLE6_SEQUENCES
 from bev2pr.utils.config import as_config, init_args, plain
 
-#: BEVPlace's split points: frames before them are the database, the rest the queries.
-BEVPLACE_SPLIT_POINTS: dict[str, int] = {"00": 3000, "02": 3400, "05": 1000, "06": 600}
-#: The sequences of the paper's Table 6.
-TABLE6_SEQUENCES: tuple[str, ...] = ("00", "02", "05", "06")
-#: Height of KITTI's cameras above the road (the KITTI setup: 1.65 m).
-KITTI_CAMERA_HEIGHT_M = 1.65
 #: Bumped whenever what a model sees of a frame changes (cache keys of model outputs).
 KITTI_DATA_VERSION = 1
 
@@ -312,7 +307,7 @@ class KITTIOdometryDataModule(L.LightningDataModule):
     """
 
     def __init__(self, root: str, sequences: Sequence[str | int] = TABLE6_SEQUENCES,
-                 split_points: Mapping[str, int] | None = None, positive_radius_m: float = 5.0,
+                 split_points: Mapping[str, int] | None = None, positive_radius_m: float = KITTI_POSITIVE_RADIUS_M,
                  transform: ResizeCrop = ResizeCrop(), camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
                  batch_size: int = 16, num_workers: int | None = None, pin_memory: bool | None = None) -> None:
         super().__init__()

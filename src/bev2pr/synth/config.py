@@ -14,6 +14,8 @@ MAX_IMAGE_SIDE = 4096
 MAX_IMAGES = 500_000  # 15× the CAM_FRONT keyframes of nuScenes; more would not fit the job list in memory
 VERSION_NAME = re.compile(r"[A-Za-z0-9._-]+")
 RESERVED_FOLDERS = ("maps", "samples", "sweeps")  # the dataroot's other folders
+#: The cameras a town can be rendered with: nuScenes' CAM_FRONT, or KITTI's image_2 (level, 1.65 m high).
+CAMERAS = ("nuscenes", "kitti")
 
 
 @dataclass(frozen=True)
@@ -27,11 +29,14 @@ class WorldConfig:
     version: str = "v1.0-trainval"
     grid: tuple[int, int] = (4, 3)  # column streets, row streets
     frames_per_scene: int = 40
+    camera: str = "nuscenes"  # CAMERAS: whose intrinsics and mount (KITTI's: use image_size 1241x376)
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first invalid field and what would be valid."""
         if self.location not in LOCATIONS:
             raise Bev2prError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
+        if self.camera not in CAMERAS:
+            raise Bev2prError(f"unknown camera {self.camera!r}; valid: {', '.join(CAMERAS)}")
         for name in ("scenes", "seed", "frames_per_scene"):
             if not _is_int(getattr(self, name)):
                 raise Bev2prError(f"{name} must be an integer, got {getattr(self, name)!r}")

@@ -46,46 +46,188 @@ class Loop:
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions ``(K, 2)`` and unit headings ``(K, 2)`` at arc lengths ``s`` (wrapped)."""
         s = np.mod(s, self.length)
-        closed = np.vstack([self.pts, self.pts[:1]])
-        x = np.interp(s, self.s, closed[:, 0])
-        y = np.interp(s, self.s, closed[:, 1])
-        ahead = np.mod(s + 1.0, self.length)
-        behind = np.mod(s - 1.0, self.length)
-        d = np.stack([np.interp(ahead, self.s, closed[:, 0]) - np.interp(behind, self.s, closed[:, 0]),
-                      np.interp(ahead, self.s, closed[:, 1]) - np.interp(behind, self.s, closed[:, 1])], axis=1)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        return np.stack([x, y], axis=1), d
+        return _along(np.vstack([self.pts, self.pts[:1]]), self.s, s, np.mod(s + 1.0, self.length),
+                      np.mod(s - 1.0, self.length))
+
+
+@dataclass
+class Route:
+    """An open vehicle path in the global frame, sampled every ~0.25 m: a drive from one place to another."""
+
+    pts: np.ndarray  # (N, 2)
+    s: np.ndarray  # (N,) arc length at each point
+
+    @property
+    def length(self) -> float:
+        """Length of the path, m."""
+        return float(self.s[-1])
+
+    def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions ``(K, 2)`` and unit headings ``(K, 2)`` at arc lengths ``s`` (clipped to the path)."""
+        s = np.clip(s, 0.0, self.length)
+        return _along(self.pts, self.s, s, np.minimum(s + 1.0, self.length), np.maximum(s - 1.0, 0.0))
+
+
+def _along(pts: np.ndarray, table: np.ndarray, s: np.ndarray, ahead: np.ndarray,
+           behind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``(K, 2)`` of the polyline ``pts`` at arc lengths ``s`` (``table``: the arc length of each point) and
+    unit headings ``(K, 2)`` along the chord from ``behind`` to ``ahead``."""
+    x = np.interp(s, table, pts[:, 0])
+    y = np.interp(s, table, pts[:, 1])
+    d = np.stack([np.interp(ahead, table, pts[:, 0]) - np.interp(behind, table, pts[:, 0]),
+                  np.interp(ahead, table, pts[:, 1]) - np.interp(behind, table, pts[:, 1])], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.stack([x, y], axis=1), d
+
+
+FILLET_M = 7.0  # corners are rounded over this many metres on each side
+LANE_CHANGE_M = 10.0  # a lane change on a straight runs over twice this
+
+
+def _street_between(town: Town, a: tuple[int, int], b: tuple[int, int]):
+    """The street from grid node ``a`` to ``b`` (``(i, j)``: column street i, row street j), one row or column."""
+    if a[1] == b[1]:
+        return town.rows[a[1]]
+    if a[0] == b[0]:
+        return town.cols[a[0]]
+    raise ValueError(f"grid nodes {a} and {b} are not on one street")
+
+
+def lane_plan(town: Town, nodes: list[tuple[int, int]], lanes: list[int], drive_left: bool = False,
+              closed: bool = False) -> np.ndarray:
+    """Plan-frame points of a drive through grid ``nodes`` (``(i, j)``), edge ``k`` (node k → k + 1, and the last
+    back to the first when ``closed``) in lane ``lanes[k]`` (0 = next to the centre; a street's lanes cap it) on
+    the traffic side. Turns are quadratic Bézier corners over :data:`FILLET_M`; a lane change on a straight runs
+    over ``2 ×`` :data:`LANE_CHANGE_M`. Densify and warp the points for the global frame."""
+    corners = np.array([[town.xs[i], town.ys[j]] for i, j in nodes], dtype=np.float64)
+    n = len(corners)
+    m = n if closed else n - 1
+    streets = [_street_between(town, nodes[k], nodes[(k + 1) % n]) for k in range(m)]
+    dirs = np.array([corners[(k + 1) % n] - corners[k] for k in range(m)], dtype=np.float64)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    side = 1.0 if drive_left else -1.0  # left normal (-dy, dx) times side: right for right-hand traffic
+    normals = side * np.stack([-dirs[:, 1], dirs[:, 0]], axis=1)
+    offs = [(min(lane, st.lanes_per_dir - 1) + 0.5) * LANE_WIDTH for lane, st in zip(lanes, streets)]
+    pts = []
+    for k in range(n):
+        if not closed and k in (0, n - 1):
+            e = 0 if k == 0 else m - 1
+            pts.append((corners[k] + offs[e] * normals[e])[None])
+            continue
+        prev = (k - 1) % m
+        if dirs[prev] @ dirs[k] > 0.99:  # straight on through the intersection
+            if offs[prev] == offs[k]:
+                pts.append((corners[k] + offs[k] * normals[k])[None])
+            else:
+                pts.append(np.stack([corners[k] - LANE_CHANGE_M * dirs[k] + offs[prev] * normals[prev],
+                                     corners[k] + LANE_CHANGE_M * dirs[k] + offs[k] * normals[k]]))
+            continue
+        q = corners[k] + offs[prev] * normals[prev] + offs[k] * normals[k]
+        a, b = q - dirs[prev] * FILLET_M, q + dirs[k] * FILLET_M
+        t = np.linspace(0, 1, 24)[:, None]
+        pts.append((1 - t) ** 2 * a + 2 * (1 - t) * t * q + t**2 * b)  # quadratic Bézier corner
+    return np.vstack(pts)
 
 
 def make_loop(town: Town, i0: int, j0: int, i1: int, j1: int, clockwise: bool, lane: int,
               drive_left: bool = False) -> Loop:
     """The loop around the node rectangle ``[i0, i1] × [j0, j1]`` in lane ``lane`` (0 = next to the centre)."""
-    xs, ys = town.xs, town.ys
-    corners = np.array([[xs[i0], ys[j0]], [xs[i1], ys[j0]], [xs[i1], ys[j1]], [xs[i0], ys[j1]]])
-    streets = [town.rows[j0], town.cols[i1], town.rows[j1], town.cols[i0]]  # street of edge k -> k+1
+    nodes = [(i0, j0), (i1, j0), (i1, j1), (i0, j1)]
     if clockwise:
-        corners = corners[::-1]
-        streets = [streets[2], streets[1], streets[0], streets[3]]
-    n = len(corners)
-    dirs = np.array([corners[(k + 1) % n] - corners[k] for k in range(n)], dtype=np.float64)
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    side = 1.0 if drive_left else -1.0  # left normal (-dy, dx) times side: right for right-hand traffic
-    normals = side * np.stack([-dirs[:, 1], dirs[:, 0]], axis=1)
-    offs = [(min(lane, st.lanes_per_dir - 1) + 0.5) * LANE_WIDTH for st in streets]
-    pts = []
-    fillet = 7.0
-    for k in range(n):
-        prev = (k - 1) % n
-        q = corners[k] + offs[prev] * normals[prev] + offs[k] * normals[k]
-        a, b = q - dirs[prev] * fillet, q + dirs[k] * fillet
-        t = np.linspace(0, 1, 24)[:, None]
-        pts.append((1 - t) ** 2 * a + 2 * (1 - t) * t * q + t**2 * b)  # quadratic Bézier corner
-    plan = np.vstack(pts)
+        nodes = nodes[::-1]
+    plan = lane_plan(town, nodes, [lane] * 4, drive_left, closed=True)
     world = town.warp(densify(plan, 0.25, closed=True))
     seg = np.linalg.norm(np.diff(np.vstack([world, world[:1]]), axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     name = f"loop[{i0}:{i1},{j0}:{j1}]{'cw' if clockwise else 'ccw'}/lane{lane}"
     return Loop(world, s, name)
+
+
+def route_through(town: Town, nodes: list[tuple[int, int]], lanes: list[int], drive_left: bool = False) -> Route:
+    """The open :class:`Route` of :func:`lane_plan` through ``nodes``, in the global frame."""
+    world = town.warp(densify(lane_plan(town, nodes, lanes, drive_left), 0.25))
+    seg = np.linalg.norm(np.diff(world, axis=0), axis=1)
+    return Route(world, np.concatenate([[0.0], np.cumsum(seg)]))
+
+
+def _onward(town: Town, prev: tuple[int, int], node: tuple[int, int]) -> list[tuple[int, int]]:
+    """Grid neighbours of ``node`` a car arriving from ``prev`` may drive to: any but back (no U-turns)."""
+    i, j = node
+    out = [(i + di, j + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))
+           if 0 <= i + di < len(town.xs) and 0 <= j + dj < len(town.ys)]
+    return [n for n in out if n != prev]
+
+
+def _edge_length(town: Town, a: tuple[int, int], b: tuple[int, int]) -> float:
+    return float(abs(town.xs[a[0]] - town.xs[b[0]]) + abs(town.ys[a[1]] - town.ys[b[1]]))
+
+
+def _walk(town: Town, nodes: list[tuple[int, int]], length_m: float, rng: np.random.Generator) -> None:
+    """Extend ``nodes`` (≥ 2) by a random drive until the whole drive is ``length_m`` long (grid lengths, plan
+    frame): straight on twice as likely as a turn, never back."""
+    done = sum(_edge_length(town, a, b) for a, b in zip(nodes[:-1], nodes[1:]))
+    while done < length_m:
+        prev, node = nodes[-2], nodes[-1]
+        options = _onward(town, prev, node)
+        ahead = (2 * node[0] - prev[0], 2 * node[1] - prev[1])
+        w = np.array([2.0 if o == ahead else 1.0 for o in options])
+        nodes.append(options[int(rng.choice(len(options), p=w / w.sum()))])
+        done += _edge_length(town, node, nodes[-1])
+
+
+def _path_to_edge(town: Town, start: tuple[tuple[int, int], tuple[int, int]],
+                  targets: dict[tuple[tuple[int, int], tuple[int, int]], int]) -> tuple[list[tuple[int, int]], int]:
+    """The fewest-edge drive (no U-turns) from the directed edge ``start`` (prev, node) onto any directed edge of
+    ``targets`` ({(a, b): a value}): the nodes driven after ``start``'s node, the target's ``b`` last, and the
+    target's value. Breadth first over directed edges."""
+    parent: dict = {start: None}
+    queue = [start]
+    for state in queue:  # a target is taken when first reached: breadth first, so by the fewest edges
+        for nxt in _onward(town, *state):
+            edge = (state[1], nxt)
+            if edge in targets:  # start itself too, by a loop
+                path = [nxt]
+                while state != start:
+                    path.append(state[1])
+                    state = parent[state]
+                return path[::-1], targets[edge]
+            if edge not in parent:
+                parent[edge] = state
+                queue.append(edge)
+    raise ValueError("no drive without U-turns leads back onto the earlier path")
+
+
+def plan_revisiting_route(town: Town, rng: np.random.Generator, first_m: float, total_m: float,
+                          drive_left: bool = False) -> Route:
+    """A long drive that comes back over its own path, ``total_m`` long or a little more.
+
+    First a tour of at least ``first_m`` (grid lengths; the route's own length is within a few metres of it): a
+    random drive that, once half of ``first_m`` is driven and the shortest way back (no U-turns) would complete
+    it, takes that way onto its own first edge. Then the tour again and again, the same way round, each time in
+    the other lane where the street has two: a loop closure at the tour's end, and every later place seen before.
+    """
+    i = int(rng.integers(0, len(town.xs) - 1))
+    j = int(rng.integers(0, len(town.ys)))
+    nodes = [(i, j), (i + 1, j)] if rng.random() < 0.5 else [(i + 1, j), (i, j)]
+    _walk(town, nodes, 0.5 * first_m, rng)
+    start = {(nodes[0], nodes[1]): 1}
+    while True:
+        way_back, _ = _path_to_edge(town, (nodes[-2], nodes[-1]), start)
+        done = sum(_edge_length(town, a, b) for a, b in zip(nodes[:-1], nodes[1:]))
+        if done + sum(_edge_length(town, a, b) for a, b in zip([nodes[-1], *way_back[:-1]], way_back)) >= first_m:
+            break
+        _walk(town, nodes, done + 1.0, rng)  # one more random edge
+    tour = nodes[1:] + way_back[:-1]  # the tour's nodes after its first, back to its first edge's end
+    nodes += way_back[:-1]
+    lane = int(rng.integers(0, 2))
+    lanes = [lane] * (len(nodes) - 1)
+    while True:
+        route = route_through(town, nodes, lanes, drive_left)
+        if route.length >= total_m:
+            return route
+        lane = 1 - lane
+        nodes += tour
+        lanes += [lane] * len(tour)
 
 
 @dataclass

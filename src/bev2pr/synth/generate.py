@@ -1,11 +1,7 @@
 """``generate_world``: the whole synthetic dataroot, written atomically, and ``render_preview``."""
 from __future__ import annotations
 
-import ctypes
-import multiprocessing as mp
 import os
-import signal
-import sys
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
@@ -13,7 +9,8 @@ import cv2
 import numpy as np
 
 from bev2pr.errors import Bev2prError
-from bev2pr.protocol import CONDITIONS, NUSCENES_TABLES, SYNTH_FORMAT
+from bev2pr.protocol import CONDITIONS, KITTI_CAMERA_HEIGHT_M, NUSCENES_TABLES, SYNTH_FORMAT
+from bev2pr.synth.batch import check_workers, render_jobs
 from bev2pr.synth.config import (
     MAX_IMAGE_SIDE,
     WorldConfig,
@@ -21,6 +18,7 @@ from bev2pr.synth.config import (
 )
 from bev2pr.synth.drive import KEYFRAME_DT_US, ScenePlan, plan_scenes
 from bev2pr.synth.ground import GROUND_RES
+from bev2pr.synth.kitti_format import kitti_intrinsics
 from bev2pr.synth.nuscenes_format import (
     CAM_MOUNT,
     NUSCENES_MAP_TOKENS,
@@ -37,11 +35,9 @@ from bev2pr.synth.nuscenes_format import (
 from bev2pr.synth.render import Camera, Renderer
 from bev2pr.synth.world import Town, build_town
 from bev2pr.utils.io import atomic_output_dir, check_writable_parent, write_image_atomic
-from bev2pr.utils.progress import progress_bar, stage_line
+from bev2pr.utils.progress import stage_line
 
 SCENES_PER_LOG = 4
-JPEG_QUALITY = 90
-MAX_WORKERS = 256
 
 
 def camera_for(ego_xy: np.ndarray, heading: np.ndarray, mount_R: np.ndarray, mount_t: np.ndarray,
@@ -52,35 +48,15 @@ def camera_for(ego_xy: np.ndarray, heading: np.ndarray, mount_R: np.ndarray, mou
     return Camera(K=K, R=R_ego @ mount_R, t=p_ego + R_ego @ mount_t, width=size[0], height=size[1])
 
 
-def _log_mount(tok_rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _log_mount(tok_rng: np.random.Generator, camera: str = "nuscenes") -> tuple[np.ndarray, np.ndarray]:
+    """A log's camera mount (ego ← camera rotation, translation): nuScenes' CAM_FRONT with a little jitter, or
+    KITTI's camera, level and 1.65 m high (drawn all the same, so that the rest of the town stays the same)."""
     t = CAM_MOUNT + tok_rng.normal(0, [0.02, 0.01, 0.015])
     R = camera_mount_rotation(pitch_down_deg=float(tok_rng.uniform(0.5, 2.0)),
                               yaw_deg=float(tok_rng.normal(0, 0.3)), roll_deg=float(tok_rng.normal(0, 0.2)))
+    if camera == "kitti":
+        return camera_mount_rotation(0.0), np.array([t[0], t[1], KITTI_CAMERA_HEIGHT_M])
     return R, t
-
-
-# Worker state (set before forking so that the town raster is shared copy-on-write).
-_RENDERER: Renderer | None = None
-
-
-def _render_job(job: tuple) -> None:
-    path, cam, condition, seed, heading = job
-    assert _RENDERER is not None
-    rgb = _RENDERER.render(cam, condition, seed=seed, heading=heading)
-    write_image_atomic(Path(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY], strict=True)
-
-
-def _worker_init() -> None:
-    # The parent handles Ctrl-C and SIGTERM (and then terminates the pool); workers just stop, and die
-    # with the parent should it be killed outright (Linux), instead of writing into a removed folder.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    signal.signal(signal.SIGHUP, signal.SIG_DFL)
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
 
 
 def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), overwrite: bool = False,
@@ -103,9 +79,7 @@ def generate_world(out: str | os.PathLike, config: WorldConfig = WorldConfig(), 
         bev2pr.utils.io.OutputExistsError: ``out`` may not be written (the message says why).
     """
     config.validate()
-    if workers is not None and (not _is_int(workers) or not 1 <= workers <= MAX_WORKERS):
-        raise Bev2prError(f"workers must be an integer from 1 to {MAX_WORKERS} (or None for all cores), "
-                          f"got {workers!r}")
+    check_workers(workers)
     with atomic_output_dir(out, "synth", overwrite, meta={"format": SYNTH_FORMAT}) as tmp:
         _write(tmp, config, workers, progress)
     return Path(out).absolute()
@@ -121,13 +95,12 @@ def _town_and_drives(cfg: WorldConfig) -> tuple[Town, list[ScenePlan], bool]:
 
 
 def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) -> None:
-    global _RENDERER
     if progress:
         stage_line(f"bev2pr synth: planning the town of {cfg.location} and its {cfg.scenes} scenes (seed {cfg.seed})")
     town, plans, drive_left = _town_and_drives(cfg)
     tok = TokenFactory(cfg.seed)
     W, H = cfg.image_size
-    K = scaled_intrinsics(W, H)
+    K = kitti_intrinsics(W, H) if cfg.camera == "kitti" else scaled_intrinsics(W, H)
     tables: dict[str, list[dict]] = {name: [] for name in NUSCENES_TABLES}
     sensor_token = tok("sensor", "CAM_FRONT")
     tables["sensor"].append({"token": sensor_token, "channel": "CAM_FRONT", "modality": "camera"})
@@ -150,7 +123,7 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
         log_token = tok("log", log_idx)
         tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "n015" if drive_left else "n008",
                               "date_captured": start.strftime("%Y-%m-%d"), "location": cfg.location})
-        mount_R, mount_t = _log_mount(rng)
+        mount_R, mount_t = _log_mount(rng, cfg.camera)
         cs_token = tok("calibrated_sensor", log_idx)
         tables["calibrated_sensor"].append({
             "token": cs_token, "sensor_token": sensor_token,
@@ -209,24 +182,7 @@ def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) ->
     for name in NUSCENES_TABLES:
         write_json(root / cfg.version / f"{name}.json", tables[name])
 
-    # Render.
-    _RENDERER = renderer
-    n_workers = min(workers if workers is not None else min(os.cpu_count() or 1, 8), len(jobs))
-    if progress:
-        stage_line(f"bev2pr synth: rendering {len(jobs)} images ({W}x{H}) in {n_workers} process(es)")
-    bar = progress_bar(total=len(jobs), desc="bev2pr synth: rendering", unit="img", disable=not progress)
-    try:
-        if n_workers > 1 and "fork" in mp.get_all_start_methods():
-            with mp.get_context("fork").Pool(n_workers, initializer=_worker_init) as pool:
-                for _ in pool.imap_unordered(_render_job, jobs, chunksize=4):
-                    bar.update()
-        else:
-            for job in jobs:
-                _render_job(job)
-                bar.update()
-    finally:
-        bar.close()
-        _RENDERER = None
+    render_jobs(renderer, jobs, workers, progress)
 
 
 def _straightest_frame(plan: ScenePlan) -> int:
