@@ -10,13 +10,8 @@ from bev2pr.app.cli import main as cli_main
 from bev2pr.data.kitti import KITTIOdometryDataModule, read_calib, read_sequence
 from bev2pr.data.transforms import ResizeCrop
 from bev2pr.protocol import KITTI_CAMERA_HEIGHT_M
-from bev2pr.synth import WorldConfig, generate_world
-from bev2pr.synth.kitti_format import (
-    KITTI00_CALIB,
-    KittiLayoutConfig,
-    generate_kitti_layout,
-    plan_kitti_drives,
-)
+from bev2pr.synth import KittiLayoutConfig, WorldConfig, generate_kitti_layout, generate_world
+from bev2pr.synth.kitti_format import KITTI00_CALIB, plan_kitti_drives
 from bev2pr.synth.world import build_town
 
 # Two sequences in a 2×2 town (one loop round its four streets): 06 long enough to come back over its start after

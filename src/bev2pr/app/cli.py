@@ -14,8 +14,7 @@ from bev2pr.app.place_cli import add_place, add_query
 
 
 def _add_synth(sub) -> None:
-    from bev2pr.synth.config import CAMERAS, LOCATIONS, WorldConfig
-    from bev2pr.synth.kitti_format import KittiLayoutConfig
+    from bev2pr.synth.config import CAMERAS, LOCATIONS, KittiLayoutConfig, WorldConfig
 
     d, k = WorldConfig(), KittiLayoutConfig()
     p = sub.add_parser(
@@ -69,9 +68,9 @@ def _add_synth(sub) -> None:
 
 
 def _run_synth(args: argparse.Namespace) -> int:
-    from bev2pr.synth.config import WorldConfig
+    from bev2pr.synth.config import KittiLayoutConfig, WorldConfig, parse_sequence_values
     from bev2pr.synth.generate import check_preview_path, generate_world, render_preview
-    from bev2pr.synth.kitti_format import KittiLayoutConfig, generate_kitti_layout, parse_sequence_values
+    from bev2pr.synth.kitti_format import generate_kitti_layout
 
     if args.format == "kitti":
         with one_line_errors("synth"):

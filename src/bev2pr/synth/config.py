@@ -1,12 +1,15 @@
-"""The synthetic world's options (:class:`WorldConfig`), light enough for the CLI's parser to read its defaults."""
+"""The synthetic world's options (:class:`WorldConfig`, :class:`KittiLayoutConfig`), light enough for the CLI's parser
+to read its defaults."""
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from bev2pr.errors import Bev2prError
+from bev2pr.protocol import BEVPLACE_SPLIT_POINTS, KITTI_SEQUENCE_FRAMES, TABLE6_SEQUENCES
 
 #: The four map names nuscenes-devkit's ``NuScenesMap`` accepts.
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
@@ -16,6 +19,7 @@ VERSION_NAME = re.compile(r"[A-Za-z0-9._-]+")
 RESERVED_FOLDERS = ("maps", "samples", "sweeps")  # the dataroot's other folders
 #: The cameras a town can be rendered with: nuScenes' CAM_FRONT, or KITTI's image_2 (level, 1.65 m high).
 CAMERAS = ("nuscenes", "kitti")
+KITTI00_IMAGE_SIZE = (1241, 376)  # KITTI Odometry's sequences 00–02
 
 
 @dataclass(frozen=True)
@@ -65,3 +69,82 @@ class WorldConfig:
 
 def _is_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+@dataclass(frozen=True)
+class KittiLayoutConfig:
+    """Options of :func:`bev2pr.synth.kitti_format.generate_kitti_layout` (the CLI's defaults).
+
+    ``sequences``: the sequence names (two digits). ``frames`` and ``split_points``: per sequence, its frames and
+    its first query frame; given entries replace the defaults, KITTI's own frame counts
+    (:data:`~bev2pr.protocol.KITTI_SEQUENCE_FRAMES`) and BEVPlace's split points. ``seed`` and ``location``: the
+    town (the default town is seed 0 in boston-seaport, so these drives are in another world). ``grid``: its
+    column and row streets. ``pitch_deg``: the camera pitched down by that much (the level camera that KITTI's
+    reader assumes is 0). ``image_size``: width, height.
+    """
+
+    seed: int = 1
+    location: str = "singapore-onenorth"
+    image_size: tuple[int, int] = KITTI00_IMAGE_SIZE
+    sequences: tuple[str, ...] = TABLE6_SEQUENCES
+    frames: Mapping[str, int] = field(default_factory=dict)
+    split_points: Mapping[str, int] = field(default_factory=dict)
+    grid: tuple[int, int] = (5, 4)
+    pitch_deg: float = 0.0
+
+    def frame_count(self, name: str) -> int:
+        """Frames of sequence ``name``."""
+        return int(self.frames.get(name, KITTI_SEQUENCE_FRAMES.get(name, 0)))
+
+    def split_point(self, name: str) -> int:
+        """First query frame of sequence ``name``."""
+        return int(self.split_points.get(name, BEVPLACE_SPLIT_POINTS.get(name, 0)))
+
+    def validate(self) -> None:
+        """Raise :class:`~bev2pr.errors.Bev2prError` naming the first invalid field and what would be valid."""
+        if self.location not in LOCATIONS:
+            raise Bev2prError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
+        if not _is_int(self.seed) or self.seed < 0:
+            raise Bev2prError(f"seed must be an integer ≥ 0, got {self.seed!r}")
+        if not (len(self.image_size) == 2 and all(_is_int(v) for v in self.image_size)):
+            raise Bev2prError(f"image_size must be (width, height) in pixels, got {self.image_size!r}")
+        w, h = self.image_size
+        if w < 64 or h < 20 or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
+            raise Bev2prError(f"image size {w}x{h} is out of range; use 64x20 up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} "
+                              f"(WIDTHxHEIGHT; KITTI's is 1241x376)")
+        if not (len(self.grid) == 2 and all(_is_int(v) and v >= 2 for v in self.grid)):
+            raise Bev2prError(f"grid must be two integers ≥ 2 (column and row streets), got {self.grid!r}")
+        if isinstance(self.pitch_deg, bool) or not isinstance(self.pitch_deg, (int, float)) \
+                or not -30 <= self.pitch_deg <= 30:
+            raise Bev2prError(f"pitch_deg must be a number of degrees from -30 to 30 (down > 0), got "
+                              f"{self.pitch_deg!r}")
+        names = [str(s) for s in self.sequences]
+        if not names or len(set(names)) != len(names) or not all(len(s) == 2 and s.isdigit() for s in names):
+            raise Bev2prError(f"sequences must be distinct two-digit names such as 00 or 05, got "
+                              f"{list(self.sequences)}")
+        for which, given in (("frames", self.frames), ("split_points", self.split_points)):
+            unknown = sorted(set(given) - set(names))
+            if unknown:
+                raise Bev2prError(f"{which} names sequences that are not written: {', '.join(unknown)} (sequences: "
+                                  f"{', '.join(names)})")
+        for s in names:
+            n, split = self.frame_count(s), self.split_point(s)
+            if not _is_int(n) or not _is_int(split) or split < 1 or n <= split:
+                raise Bev2prError(f"sequence {s}: {n} frames and split point {split} leave no query; give frames "
+                                  f"{s}:N and split_points {s}:M with 1 ≤ M < N (KITTI's own: "
+                                  f"{KITTI_SEQUENCE_FRAMES.get(s, '?')} frames, BEVPlace's split "
+                                  f"{BEVPLACE_SPLIT_POINTS.get(s, '?')}; sequences outside Table 6 need both)")
+        total = sum(self.frame_count(s) for s in names)
+        if total > MAX_IMAGES:
+            raise Bev2prError(f"{total:,} frames is more than {MAX_IMAGES:,}; ask for fewer")
+
+
+def parse_sequence_values(values: Sequence[str], what: str) -> dict[str, int]:
+    """``["00:3200", "6:700"]`` → ``{"00": 3200, "06": 700}`` (the CLI's ``--frames`` / ``--split-points``)."""
+    out = {}
+    for v in values:
+        name, sep, number = str(v).partition(":")
+        if not sep or not name.strip().isdigit() or not number.strip().isdigit():
+            raise Bev2prError(f"{what} takes SEQUENCE:N pairs such as 00:3200, got {v!r}")
+        out[f"{int(name):02d}"] = int(number)
+    return out

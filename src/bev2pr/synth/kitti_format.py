@@ -22,16 +22,14 @@ same way round, in the other lane where there are two: the queries have positive
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from bev2pr.errors import Bev2prError
-from bev2pr.protocol import BEVPLACE_SPLIT_POINTS, KITTI_CAMERA_HEIGHT_M, KITTI_SEQUENCE_FRAMES, TABLE6_SEQUENCES
+from bev2pr.protocol import KITTI_CAMERA_HEIGHT_M
 from bev2pr.synth.batch import check_workers, render_jobs
-from bev2pr.synth.config import LOCATIONS, MAX_IMAGE_SIDE, MAX_IMAGES, _is_int
+from bev2pr.synth.config import KITTI00_IMAGE_SIZE, KittiLayoutConfig
 from bev2pr.synth.drive import plan_revisiting_route
 from bev2pr.synth.nuscenes_format import camera_mount_rotation, yaw_rotation
 from bev2pr.synth.render import Camera, Renderer
@@ -52,7 +50,6 @@ KITTI00_CALIB: dict[str, tuple[float, ...]] = {
            -7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02,
            9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01),
 }
-KITTI00_IMAGE_SIZE = (1241, 376)
 FRAME_DT_S = 0.1  # KITTI Odometry's 10 Hz
 SPEED_RANGE_MS = (6.0, 9.0)  # a sequence's mean speed: KITTI's residential drives run at 20–35 km/h
 KITTI_FORMAT = 1  # the output marker's "format" of a KITTI layout
@@ -68,74 +65,6 @@ def kitti_projections(width: int, height: int) -> dict[str, np.ndarray]:
 def kitti_intrinsics(width: int, height: int) -> np.ndarray:
     """``(3, 3)`` K of KITTI 00's image_2 (``P2``'s left 3×3) for images of ``width × height``."""
     return kitti_projections(width, height)["P2"][:, :3].copy()
-
-
-@dataclass(frozen=True)
-class KittiLayoutConfig:
-    """Options of :func:`generate_kitti_layout` (the CLI's defaults).
-
-    ``sequences``: the sequence names (two digits). ``frames`` and ``split_points``: per sequence, its frames and
-    its first query frame; given entries replace the defaults, KITTI's own frame counts
-    (:data:`~bev2pr.protocol.KITTI_SEQUENCE_FRAMES`) and BEVPlace's split points. ``seed`` and ``location``: the
-    town (the default town is seed 0 in boston-seaport, so these drives are in another world). ``grid``: its
-    column and row streets. ``pitch_deg``: the camera pitched down by that much (the level camera that KITTI's
-    reader assumes is 0). ``image_size``: width, height.
-    """
-
-    seed: int = 1
-    location: str = "singapore-onenorth"
-    image_size: tuple[int, int] = KITTI00_IMAGE_SIZE
-    sequences: tuple[str, ...] = TABLE6_SEQUENCES
-    frames: Mapping[str, int] = field(default_factory=dict)
-    split_points: Mapping[str, int] = field(default_factory=dict)
-    grid: tuple[int, int] = (5, 4)
-    pitch_deg: float = 0.0
-
-    def frame_count(self, name: str) -> int:
-        """Frames of sequence ``name``."""
-        return int(self.frames.get(name, KITTI_SEQUENCE_FRAMES.get(name, 0)))
-
-    def split_point(self, name: str) -> int:
-        """First query frame of sequence ``name``."""
-        return int(self.split_points.get(name, BEVPLACE_SPLIT_POINTS.get(name, 0)))
-
-    def validate(self) -> None:
-        """Raise :class:`~bev2pr.errors.Bev2prError` naming the first invalid field and what would be valid."""
-        if self.location not in LOCATIONS:
-            raise Bev2prError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
-        if not _is_int(self.seed) or self.seed < 0:
-            raise Bev2prError(f"seed must be an integer ≥ 0, got {self.seed!r}")
-        if not (len(self.image_size) == 2 and all(_is_int(v) for v in self.image_size)):
-            raise Bev2prError(f"image_size must be (width, height) in pixels, got {self.image_size!r}")
-        w, h = self.image_size
-        if w < 64 or h < 20 or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
-            raise Bev2prError(f"image size {w}x{h} is out of range; use 64x20 up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} "
-                              f"(WIDTHxHEIGHT; KITTI's is 1241x376)")
-        if not (len(self.grid) == 2 and all(_is_int(v) and v >= 2 for v in self.grid)):
-            raise Bev2prError(f"grid must be two integers ≥ 2 (column and row streets), got {self.grid!r}")
-        if isinstance(self.pitch_deg, bool) or not isinstance(self.pitch_deg, (int, float)) \
-                or not -30 <= self.pitch_deg <= 30:
-            raise Bev2prError(f"pitch_deg must be a number of degrees from -30 to 30 (down > 0), got "
-                              f"{self.pitch_deg!r}")
-        names = [str(s) for s in self.sequences]
-        if not names or len(set(names)) != len(names) or not all(len(s) == 2 and s.isdigit() for s in names):
-            raise Bev2prError(f"sequences must be distinct two-digit names such as 00 or 05, got "
-                              f"{list(self.sequences)}")
-        for which, given in (("frames", self.frames), ("split_points", self.split_points)):
-            unknown = sorted(set(given) - set(names))
-            if unknown:
-                raise Bev2prError(f"{which} names sequences that are not written: {', '.join(unknown)} (sequences: "
-                                  f"{', '.join(names)})")
-        for s in names:
-            n, split = self.frame_count(s), self.split_point(s)
-            if not _is_int(n) or not _is_int(split) or split < 1 or n <= split:
-                raise Bev2prError(f"sequence {s}: {n} frames and split point {split} leave no query; give frames "
-                                  f"{s}:N and split_points {s}:M with 1 ≤ M < N (KITTI's own: "
-                                  f"{KITTI_SEQUENCE_FRAMES.get(s, '?')} frames, BEVPlace's split "
-                                  f"{BEVPLACE_SPLIT_POINTS.get(s, '?')}; sequences outside Table 6 need both)")
-        total = sum(self.frame_count(s) for s in names)
-        if total > MAX_IMAGES:
-            raise Bev2prError(f"{total:,} frames is more than {MAX_IMAGES:,}; ask for fewer")
 
 
 @dataclass
@@ -226,14 +155,3 @@ def generate_kitti_layout(out: str | os.PathLike, config: KittiLayoutConfig = Ki
                              config.seed * 1_000_003 + int(d.name) * 100_000 + i, d.heading[i]))
         render_jobs(Renderer(town), jobs, workers, progress)
     return Path(out).absolute()
-
-
-def parse_sequence_values(values: Sequence[str], what: str) -> dict[str, int]:
-    """``["00:3200", "6:700"]`` → ``{"00": 3200, "06": 700}`` (the CLI's ``--frames`` / ``--split-points``)."""
-    out = {}
-    for v in values:
-        name, sep, number = str(v).partition(":")
-        if not sep or not name.strip().isdigit() or not number.strip().isdigit():
-            raise Bev2prError(f"{what} takes SEQUENCE:N pairs such as 00:3200, got {v!r}")
-        out[f"{int(name):02d}"] = int(number)
-    return out
