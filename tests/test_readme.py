@@ -132,7 +132,12 @@ def test_bash_command_runs(workdir, command, tmp_path, capsys):
                 argv[argv.index("--out") + 1] = str(tmp_path / out)
             if "--preview" in argv:
                 argv[argv.index("--preview") + 1] = str(tmp_path / argv[argv.index("--preview") + 1])
-            argv += ["--scenes", "2", "--frames", "2", "--image-size", "96x54", "--no-progress"]
+            layout = argv[argv.index("--format") + 1] if "--format" in argv else "nuscenes"
+            if layout == "kitti":
+                argv += ["--sequences", "06", "--sequence-frames", "06:4", "--split-points", "06:2", "--image-size",
+                         "64x20", "--no-progress"]  # one short sequence (the town is built all the same)
+            else:
+                argv += ["--scenes", "2", "--frames", "2", "--image-size", "96x54", "--no-progress"]
         elif argv[0] == "index":
             argv[argv.index("--out") + 1] = str(tmp_path / "index")
             if not Path(argv[argv.index("--dataroot") + 1]).exists():
