@@ -36,10 +36,10 @@ import _common
 import cv2
 import numpy as np
 import torch
+from vpr_quality import recall_of, thumbnails
 
 from bev2pr.data import ResizeCrop, VPRDataModule
 from bev2pr.data.kitti import KITTIOdometryDataModule
-from bev2pr.eval import RecallAtK
 from bev2pr.eval.references import l2_rows, pooled_map_descriptor, thumbnail_descriptor
 from bev2pr.geometry import CAMERA_KEYS
 from bev2pr.protocol import TABLE6_SEQUENCES
@@ -94,15 +94,6 @@ def descriptors(module: BEV2PRModule, frozen: dict[str, np.ndarray], batch: int 
     return out
 
 
-def recall(desc: np.ndarray, ids: np.ndarray, gt, rows: np.ndarray) -> dict[str, float]:
-    """Recall@k (percent) of descriptor rows ``desc`` (row ``i`` is image ``ids[i]``) over the images ``rows``."""
-    where = {int(i): n for n, i in enumerate(ids)}
-    pick = np.array([where[int(r)] for r in rows])
-    metric = RecallAtK(gt, k=(1, 5, 10))
-    metric.update(torch.from_numpy(desc[pick]).float(), torch.from_numpy(rows.astype(np.int64)))
-    return {k: float(v) for k, v in metric.compute().items()}
-
-
 def mean_std(values: list[float]) -> str:
     v = np.array(values, dtype=float)
     return f"{np.nanmean(v):.1f}" + (f" ± {np.nanstd(v):.1f}" if len(v) > 1 else "")
@@ -112,9 +103,11 @@ def evaluate(models: dict[str, list[BEV2PRModule]], dm, gt, rows: np.ndarray, th
              keys: list[str]) -> dict:
     """Every model's fused (and stream) recall, and the references, over ``rows``: ``{name: {key: [per seed]}}``."""
     first = next(m for ms in models.values() for m in ms if m.net.structural)
+    rows = np.sort(rows)  # the order of the frozen features and the thumbnails
     t = time.time()
-    frozen = frozen_features(first.net, dm.image_loader(np.sort(rows)))
+    frozen = frozen_features(first.net, dm.image_loader(rows))
     print(f"  frozen features of {len(rows)} images: {time.time() - t:.0f} s", flush=True)
+    assert np.array_equal(frozen["id"], rows)
     keyed = json.dumps(first.net.frozen_key(), sort_keys=True)
     results: dict = {}
     for title, ms in models.items():
@@ -123,13 +116,13 @@ def evaluate(models: dict[str, list[BEV2PRModule]], dm, gt, rows: np.ndarray, th
                 raise SystemExit(f"{title}: a model on another Stage I; give the runs of one Stage I")
             for stream, desc in descriptors(m, frozen).items():
                 name = title if stream == "fused" else f"{title} — {stream} stream"
-                res = recall(desc, frozen["id"], gt, rows)
+                res = recall_of(desc, rows, gt)
                 for k in keys:
                     results.setdefault(name, {}).setdefault(k, []).append(res.get(k, float("nan")))
     pooled = l2_rows(np.stack([pooled_map_descriptor(b) for b in frozen["bev"].astype(np.float32)]))
-    for name, desc, ids in (("thumbnail 32×18 (no training)", thumbs, np.sort(rows)),
-                            ("Stage I's maps pooled 3×10×10 (no training)", pooled, frozen["id"])):
-        res = recall(desc, ids, gt, rows)
+    for name, desc in (("thumbnail 32×18 (no training)", thumbs),
+                       ("Stage I's maps pooled 3×10×10 (no training)", pooled)):
+        res = recall_of(desc, rows, gt)
         results[name] = {k: [res.get(k, float("nan"))] for k in keys}
     return results
 
@@ -184,9 +177,8 @@ def main() -> None:
         dm = VPRDataModule(dataroot=dataroot, index_dir=index_dir, transform=ResizeCrop(args.size),
                            num_workers=0, batch_size=16, load_images=True)
         dm.setup("test")
-        rows = dm.rows("test")
-        thumbs = l2_rows(np.stack([thumbnail_descriptor(cv2.imread(str(dm.images.samples.image_path(int(i))),
-                                                                   cv2.IMREAD_GRAYSCALE)) for i in np.sort(rows)]))
+        rows = np.sort(dm.rows("test"))
+        thumbs = thumbnails(dm, rows)
         keys = ["recall@1", "easy/recall@1", "semi_hard/recall@1", "hard/recall@1"]
         res = evaluate(models, dm, dm.retrieval_ground_truth(), rows, thumbs, keys)
         out.setdefault("towns", {})[label] = res

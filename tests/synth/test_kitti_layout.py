@@ -82,7 +82,7 @@ def test_positives_are_the_brute_force_ones(layout, drives):
                     expected.append((q + offset, d + offset))
         offset += len(xy)
     got = {tuple(p) for p in dm.positives.tolist()}
-    near_border = {p for p in set(expected) ^ got}
+    near_border = set(expected) ^ got
     assert len(near_border) <= 2, near_border  # pairs within a millimetre of 5 m may fall either side
     assert dm.counts["06"]["query"] >= 30  # the drive came back over its own path after the split
     # 02 never comes back: only its first queries, a few metres past the split, have a positive (the frames just

@@ -68,13 +68,12 @@ def _add_synth(sub) -> None:
 
 
 def _run_synth(args: argparse.Namespace) -> int:
-    from bev2pr.synth.config import KittiLayoutConfig, WorldConfig, parse_sequence_values
+    from bev2pr.synth.config import KittiLayoutConfig, WorldConfig
     from bev2pr.synth.generate import check_preview_path, generate_world, render_preview
-    from bev2pr.synth.kitti_format import generate_kitti_layout
 
     if args.format == "kitti":
         with one_line_errors("synth"):
-            return _run_synth_kitti(args, KittiLayoutConfig, generate_kitti_layout, parse_sequence_values)
+            return _run_synth_kitti(args)
     if not args.out and not args.preview:
         raise SystemExit("bev2pr synth: give --out DIR (the dataroot to write), --preview PNG, or both")
     kitti_only = [flag for flag, given in (("--sequences", args.sequences != list(KittiLayoutConfig().sequences)),
@@ -102,8 +101,9 @@ def _run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_synth_kitti(args: argparse.Namespace, config_class, generate, parse) -> int:
-    from bev2pr.synth.config import WorldConfig
+def _run_synth_kitti(args: argparse.Namespace) -> int:
+    from bev2pr.synth.config import KittiLayoutConfig, WorldConfig, parse_sequence_values
+    from bev2pr.synth.kitti_format import generate_kitti_layout
 
     if not args.out:
         raise SystemExit("bev2pr synth --format kitti: give --out DIR (the KITTI Odometry folder to write)")
@@ -120,14 +120,16 @@ def _run_synth_kitti(args: argparse.Namespace, config_class, generate, parse) ->
     if town_only:
         raise SystemExit(f"bev2pr synth --format kitti: {', '.join(town_only)} belong to the nuScenes town; a KITTI "
                          f"sequence takes --sequence-frames NN:N and --split-points NN:N")
-    d = config_class()
+    d = KittiLayoutConfig()
     sequences = tuple(f"{int(s):02d}" if str(s).isdigit() else str(s) for s in args.sequences)
-    cfg = config_class(seed=d.seed if args.seed is None else args.seed, location=args.location or d.location,
-                       image_size=args.image_size or d.image_size, sequences=sequences,
-                       frames=parse(args.sequence_frames, "--sequence-frames"),
-                       split_points=parse(args.split_points, "--split-points"), pitch_deg=args.pitch)
+    cfg = KittiLayoutConfig(seed=d.seed if args.seed is None else args.seed, location=args.location or d.location,
+                            image_size=args.image_size or d.image_size, sequences=sequences,
+                            frames=parse_sequence_values(args.sequence_frames, "--sequence-frames"),
+                            split_points=parse_sequence_values(args.split_points, "--split-points"),
+                            pitch_deg=args.pitch)
     cfg.validate()
-    root = generate(args.out, cfg, overwrite=args.overwrite, workers=args.workers, progress=not args.no_progress)
+    root = generate_kitti_layout(args.out, cfg, overwrite=args.overwrite, workers=args.workers,
+                                 progress=not args.no_progress)
     frames = ", ".join(f"{s}: {cfg.frame_count(s)} frames, split {cfg.split_point(s)}" for s in cfg.sequences)
     print(f"wrote {root} (KITTI Odometry layout, town seed {cfg.seed} in {cfg.location}; {frames})")
     return 0

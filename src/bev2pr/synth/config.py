@@ -37,19 +37,13 @@ class WorldConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first invalid field and what would be valid."""
-        if self.location not in LOCATIONS:
-            raise Bev2prError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
+        _check_location(self.location)
         if self.camera not in CAMERAS:
             raise Bev2prError(f"unknown camera {self.camera!r}; valid: {', '.join(CAMERAS)}")
         for name in ("scenes", "seed", "frames_per_scene"):
             if not _is_int(getattr(self, name)):
                 raise Bev2prError(f"{name} must be an integer, got {getattr(self, name)!r}")
-        if not (len(self.image_size) == 2 and all(_is_int(v) for v in self.image_size)):
-            raise Bev2prError(f"image_size must be (width, height) in pixels, got {self.image_size!r}")
-        w, h = self.image_size
-        if w < 64 or h < 36 or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
-            raise Bev2prError(f"image size {w}x{h} is out of range; use 64x36 up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} "
-                              f"(WIDTHxHEIGHT; nuScenes is 1600x900)")
+        _check_image_size(self.image_size, 36, "nuScenes is 1600x900")
         if self.scenes < 1:
             raise Bev2prError(f"scenes must be ≥ 1, got {self.scenes}")
         if self.seed < 0:
@@ -60,8 +54,7 @@ class WorldConfig:
             raise Bev2prError(f"{self.scenes} scenes × {self.frames_per_scene} frames = "
                               f"{self.scenes * self.frames_per_scene:,} images is more than {MAX_IMAGES:,}; ask for "
                               f"fewer scenes or frames")
-        if not (len(self.grid) == 2 and all(_is_int(v) and v >= 2 for v in self.grid)):
-            raise Bev2prError(f"grid must be two integers ≥ 2 (column and row streets), got {self.grid!r}")
+        _check_grid(self.grid)
         if not VERSION_NAME.fullmatch(self.version) or self.version in (".", "..", *RESERVED_FOLDERS):
             raise Bev2prError(f"version {self.version!r} is not a table folder name; use letters, digits, '.', '_' "
                               f"and '-' (e.g. v1.0-trainval), not {', '.join(RESERVED_FOLDERS)}")
@@ -69,6 +62,26 @@ class WorldConfig:
 
 def _is_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _check_location(location: str) -> None:
+    if location not in LOCATIONS:
+        raise Bev2prError(f"unknown location {location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
+
+
+def _check_image_size(size, min_height: int, reference: str) -> None:
+    """(width, height) integers from 64 × ``min_height`` up to :data:`MAX_IMAGE_SIDE`; ``reference``: a real size."""
+    if not (len(size) == 2 and all(_is_int(v) for v in size)):
+        raise Bev2prError(f"image_size must be (width, height) in pixels, got {size!r}")
+    w, h = size
+    if w < 64 or h < min_height or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
+        raise Bev2prError(f"image size {w}x{h} is out of range; use 64x{min_height} up to {MAX_IMAGE_SIDE}x"
+                          f"{MAX_IMAGE_SIDE} (WIDTHxHEIGHT; {reference})")
+
+
+def _check_grid(grid) -> None:
+    if not (len(grid) == 2 and all(_is_int(v) and v >= 2 for v in grid)):
+        raise Bev2prError(f"grid must be two integers ≥ 2 (column and row streets), got {grid!r}")
 
 
 @dataclass(frozen=True)
@@ -102,18 +115,11 @@ class KittiLayoutConfig:
 
     def validate(self) -> None:
         """Raise :class:`~bev2pr.errors.Bev2prError` naming the first invalid field and what would be valid."""
-        if self.location not in LOCATIONS:
-            raise Bev2prError(f"unknown location {self.location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")
+        _check_location(self.location)
         if not _is_int(self.seed) or self.seed < 0:
             raise Bev2prError(f"seed must be an integer ≥ 0, got {self.seed!r}")
-        if not (len(self.image_size) == 2 and all(_is_int(v) for v in self.image_size)):
-            raise Bev2prError(f"image_size must be (width, height) in pixels, got {self.image_size!r}")
-        w, h = self.image_size
-        if w < 64 or h < 20 or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
-            raise Bev2prError(f"image size {w}x{h} is out of range; use 64x20 up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} "
-                              f"(WIDTHxHEIGHT; KITTI's is 1241x376)")
-        if not (len(self.grid) == 2 and all(_is_int(v) and v >= 2 for v in self.grid)):
-            raise Bev2prError(f"grid must be two integers ≥ 2 (column and row streets), got {self.grid!r}")
+        _check_image_size(self.image_size, 20, "KITTI's is 1241x376")
+        _check_grid(self.grid)
         if isinstance(self.pitch_deg, bool) or not isinstance(self.pitch_deg, (int, float)) \
                 or not -30 <= self.pitch_deg <= 30:
             raise Bev2prError(f"pitch_deg must be a number of degrees from -30 to 30 (down > 0), got "

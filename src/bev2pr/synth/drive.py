@@ -176,21 +176,20 @@ def _walk(town: Town, nodes: list[tuple[int, int]], length_m: float, rng: np.ran
 
 
 def _path_to_edge(town: Town, start: tuple[tuple[int, int], tuple[int, int]],
-                  targets: dict[tuple[tuple[int, int], tuple[int, int]], int]) -> tuple[list[tuple[int, int]], int]:
-    """The fewest-edge drive (no U-turns) from the directed edge ``start`` (prev, node) onto any directed edge of
-    ``targets`` ({(a, b): a value}): the nodes driven after ``start``'s node, the target's ``b`` last, and the
-    target's value. Breadth first over directed edges."""
+                  target: tuple[tuple[int, int], tuple[int, int]]) -> list[tuple[int, int]]:
+    """The fewest-edge drive (no U-turns) from the directed edge ``start`` (prev, node) onto the directed edge
+    ``target`` (a, b): the nodes driven after ``start``'s node, ``b`` last. Breadth first over directed edges."""
     parent: dict = {start: None}
     queue = [start]
     for state in queue:  # a target is taken when first reached: breadth first, so by the fewest edges
         for nxt in _onward(town, *state):
             edge = (state[1], nxt)
-            if edge in targets:  # start itself too, by a loop
+            if edge == target:  # start itself too, by a loop
                 path = [nxt]
                 while state != start:
                     path.append(state[1])
                     state = parent[state]
-                return path[::-1], targets[edge]
+                return path[::-1]
             if edge not in parent:
                 parent[edge] = state
                 queue.append(edge)
@@ -210,9 +209,8 @@ def plan_revisiting_route(town: Town, rng: np.random.Generator, first_m: float, 
     j = int(rng.integers(0, len(town.ys)))
     nodes = [(i, j), (i + 1, j)] if rng.random() < 0.5 else [(i + 1, j), (i, j)]
     _walk(town, nodes, 0.5 * first_m, rng)
-    start = {(nodes[0], nodes[1]): 1}
     while True:
-        way_back, _ = _path_to_edge(town, (nodes[-2], nodes[-1]), start)
+        way_back = _path_to_edge(town, (nodes[-2], nodes[-1]), (nodes[0], nodes[1]))
         done = sum(_edge_length(town, a, b) for a, b in zip(nodes[:-1], nodes[1:]))
         if done + sum(_edge_length(town, a, b) for a, b in zip([nodes[-1], *way_back[:-1]], way_back)) >= first_m:
             break
