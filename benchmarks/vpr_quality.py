@@ -4,23 +4,24 @@ untrained pooling of Stage I's own maps, over one or several Stage I models.
     python benchmarks/vpr_quality.py --stage1 runs/s1a/version_0/checkpoints/last.ckpt [runs/s1b/…/last.ckpt …]
         [--epochs 3] [--seeds 0 1 2] [--layout '{"grid": 10, "hidden": 32}'] [--structural-dim 300]
         [--fusion-weights 0.5 1 2 3 4 6] [--variants t4-2 t4-4] [--val-fraction 0.15] [--aggregator convap]
-        [--lr 1e-4] [--new-lr 1e-3] [--no-visual-head] [--mining '{"pool": 1000}']
+        [--lr 1e-4] [--new-lr 1e-3] [--visual-weights imagenet] [--no-visual-head] [--mining '{"pool": 1000}']
         [--bev-tap bottleneck|splat|decoder|map] [--structural-aggregator gem] [--structural-kwargs JSON]
         [--structural-head 512] [--refinement-strides 2 2 2 2] [--gamma 1] [--w-s-init 1] [--warmup 0]
         [--normalize-bev] [--bev-augment JSON]
         [--hard-positives 0.5] [--augment '{"brightness": 0.8}' --augment-views 4 --augment-p 0.5]
         [--json out.json]
 
-Trains, for each seed, each asked row of the paper's Table 4 — ② the visual stream on the frozen Stage I
-bottom without the structural stream, ④ BEV²PR; ① and ③ on a trunk Stage I never trained (random init
-offline) — for a fixed number of epochs from cached frozen features, on the same tuples for every row of a
-seed. The epoch is chosen on the validation scenes carved from train (the scenes Stage I left out), by
-``--monitor`` (default: the mean of the easy, semi-hard and hard R@1). Reports R@1/5/10 on the test split,
-whole / easy / semi-hard / hard, as mean ± std over the seeds and per seed, the per-seed difference of each
-pair (④ − ②: the structural stream's own effect on the same bottom; ④ − ①: Table 3's pair), and for the
-rows with BEV each stream's descriptor alone and the fusion weights. References on the test split: a floor
-(the image as a normalised 32×18 grey thumbnail), each Stage I's predicted maps pooled to 3×10×10 without any
-training, and a ceiling (the ground-truth raster pooled alike).
+Trains, for each seed, each asked row of the paper's Table 4 — ② the visual stream on the frozen Stage I bottom
+without the structural stream, ④ BEV²PR; ① and ③ on a trunk Stage I never trained (Stage I's trunk from
+``--visual-weights``, ImageNet by default) — for a fixed number of epochs from cached frozen features, on the same
+tuples for every row of a seed. The epoch is chosen on the validation scenes carved from train (the scenes Stage I
+left out), by ``--monitor`` (default: the mean of the easy, semi-hard and hard R@1). Reports R@1/5/10 on the test
+split, whole / easy / semi-hard / hard, as mean ± std over the seeds and per seed, the per-seed difference of each
+pair (④ − ②: the structural stream's own effect on the same bottom; ④ − ①: Table 3's pair), and for the rows with
+BEV each stream's descriptor alone and the fusion weights. References on the test split: a floor (the image as a
+normalised 32×18 grey thumbnail), each Stage I's predicted maps pooled to 3×10×10 without any training, a ceiling
+(the ground-truth raster pooled alike) and, for each Stage I that started from ImageNet weights, that trunk
+untrained, block 16 GeM-pooled (:func:`bev2pr.report.imagenet_gem_descriptors`): what appearance alone gives.
 
 With several ``--stage1`` checkpoints every (Stage I, Stage II seed) pair is one run: the table gives each Stage
 I's val mIoU (its last epoch, the checkpoint used) and wall minutes (run folder's config.yaml to the checkpoint),
@@ -44,6 +45,7 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 
 from bev2pr.aggregators import PAPER_640
+from bev2pr.app.report.references import IMAGENET_GEM, imagenet_gem_descriptors
 from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule
 from bev2pr.eval import RecallAtK, RetrievalGroundTruth
 from bev2pr.eval.references import l2_rows, pooled_map_descriptor, thumbnail_descriptor
@@ -106,7 +108,7 @@ class ValidationHistory(L.Callback):
 
 
 #: Paper Table 4: (structural stream, shared Stage I bottom). ① is also Table 3's "without BEV" (its trunk never
-#: saw Stage I: random init here, ImageNet where a weights file exists), ④ is BEV²PR.
+#: saw Stage I: from --visual-weights, ImageNet by default), ④ is BEV²PR.
 VARIANTS = {"t4-1": (False, False), "t4-2": (False, True), "t4-3": (True, False), "t4-4": (True, True)}
 NAMES = {"t4-1": "① own trunk, no BEV (Table 3 w/o)", "t4-2": "② Stage I bottom, no BEV",
          "t4-3": "③ own trunk + BEV stream", "t4-4": "④ BEV²PR (shared + BEV)"}
@@ -148,7 +150,8 @@ def train_and_test(args, stage1: str, variant: str, seed: int, workdir: Path,
                     gamma=args.gamma) if structural else {"bev_tap": args.bev_tap}
     module = BEV2PRModule(stage1, aggregator=args.aggregator,
                           aggregator_kwargs=aggregator_kwargs(args, 640 - args.structural_dim if structural else 640),
-                          structural=structural, share_bottom=share, visual_head=args.visual_head, lr=args.lr,
+                          structural=structural, share_bottom=share, visual_head=args.visual_head,
+                          visual_weights=args.visual_weights, lr=args.lr,
                           new_lr=args.new_lr, miner=args.miner, miner_kwargs=args.miner_kwargs,
                           negative_mining=args.mining, feature_cache_dir=f"{args.cache}/vpr", pictures=0, **bev_only)
     run = f"{run_name(stage1)}-{variant}-seed{seed}"
@@ -232,6 +235,9 @@ def main() -> None:
     ap.add_argument("--augment-p", type=float, default=0.5, help="chance a tuple image is one of its views")
     ap.add_argument("--batch", type=int, default=8, help="tuples per batch")
     _common.add_common_arguments(ap, "threads")
+    ap.add_argument("--visual-weights", default="imagenet",
+                    help="weights of the visual stream's own parts (conv_head; ① and ③: the whole trunk): imagenet "
+                         "(the synthetic configs', Stage I's trunk), none or a file")
     ap.add_argument("--visual-head", action=argparse.BooleanOptionalAction, default=True,
                     help="the visual stream ends at conv_head (paper §IV-B; --no-visual-head: block 16)")
     ap.add_argument("--bev-tap", default="bottleneck", choices=["bottleneck", "splat", "decoder", "map"],
@@ -285,6 +291,9 @@ def main() -> None:
                   CEILING: recall_of(bev_rasters(bdm, rows), rows, gt)}
         for j, path in enumerate(args.stage1):
             refs[j] = {POOLED: recall_of(predicted_bev(path, bdm, rows), rows, gt)}
+        for trunk in imagenet_trunks(args.stage1):
+            images = [bdm.images.item(int(i))["image"] for i in rows]
+            shared[IMAGENET_GEM.format(trunk=trunk)] = recall_of(imagenet_gem_descriptors(trunk, images), rows, gt)
         for name, res in [*shared.items(), *((f"{n} (Stage I {j})", r) for j, d in enumerate(refs)
                                              for n, r in d.items())]:
             print(f"{name}: " + row("", res).strip(), flush=True)  # now, too: the runs take long
@@ -371,6 +380,16 @@ def read_stage1_info(path: str) -> dict:
     return {"miou": miou, "epoch": int(ck.get("epoch", -1)) + 1, "minutes": minutes}
 
 
+def imagenet_trunks(paths: list[str]) -> list[str]:
+    """The trunks of the Stage I checkpoints that started from ImageNet weights (``weights: imagenet``), once each."""
+    out = []
+    for path in paths:
+        hp = torch.load(path, map_location="cpu", weights_only=True).get("hyper_parameters", {})
+        if str(hp.get("weights", "none")) == "imagenet":
+            out.append(str(hp.get("trunk") or "efficientnet_b0"))
+    return list(dict.fromkeys(out))
+
+
 def summarise(per_stage1: list[list[dict[str, float]]],
               keys: tuple[str, ...] = ("recall@1", "hard/recall@1")) -> dict[str, dict[str, float]]:
     """Runs grouped by Stage I (``per_stage1[j][i]``: Stage I ``j``, Stage II seed ``i``) → for each key the mean and
@@ -424,3 +443,7 @@ def target_lines(results: dict, refs: list[dict], shared: dict) -> list[str]:
         lines.append(f"target e, ④ whole R@1 ≥ the ground-truth-map ceiling's "
                      f"{shared[CEILING].get('recall@1', np.nan):.1f}: {mean([r for _, r in runs], 'recall@1'):.1f}")
     return lines
+
+
+if __name__ == "__main__":
+    main()

@@ -85,12 +85,14 @@ def vpr_data(tiny_root, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def stage1_ckpt(vpr_data, tmp_path_factory):
-    """A (randomly initialised) tiny Stage I checkpoint in Lightning's format."""
+    """A (randomly initialised) tiny Stage I checkpoint in Lightning's format, on the synthetic recipe's trunk
+    (Lite0, whose ImageNet weights the configs' ``visual_weights: imagenet`` read from the lite0 extra)."""
     from bev2pr.bev import BEVPretrainModule
     from bev2pr.data import RasterConfig
 
     torch.manual_seed(0)
-    module = BEVPretrainModule(RasterConfig().grid(vpr_data.index.config.ahead_m), **TINY_MODEL, pictures=0)
+    module = BEVPretrainModule(RasterConfig().grid(vpr_data.index.config.ahead_m), **TINY_MODEL, pictures=0,
+                               trunk="efficientnet_lite0")
     path = tmp_path_factory.mktemp("stage1") / "stage1.ckpt"
     torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
                 "datamodule_hyper_parameters": {"val_fraction": 0.0}}, path)

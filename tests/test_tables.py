@@ -103,19 +103,22 @@ def test_table3_trains_every_aggregator_without_and_with_bev(tiny_root, vpr_data
 
 
 def test_table4_trains_the_four_bottoms_and_reports_them_as_rows(tiny_root, vpr_data, folders, monkeypatch):
-    """Table 4: ① and ③ with their own trunk from random weights (no ImageNet offline), ② and ④ Table 3's Conv-AP
-    runs; the report keeps the four apart and pairs ③ with ①, ④ with ②."""
+    """Table 4: ① and ③ with their own trunk from ImageNet (Stage I's Lite0, the lite0 extra's file), ② and ④
+    Table 3's Conv-AP runs; the report keeps the four apart and pairs ③ with ①, ④ with ②."""
     rows = ("table4_1", "table3_convap", "table4_3", "table3_convap_bev")
     cmds = _run_table(4, tiny_root, vpr_data, folders, monkeypatch, predict=rows)
     assert _rows(cmds) == list(rows)
     for row, shared in (("table4_1", False), ("table4_3", False)):
         model = _fitted(folders, row)
-        assert model["share_bottom"] is shared and model["visual_weights"] == "none"
+        assert model["share_bottom"] is shared and model["visual_weights"] == "imagenet"
         assert model["train_visual_bottom"] is True
+        hp = torch.load(folders / "tables" / row / "version_41" / "checkpoints" / "last.ckpt",
+                        weights_only=True)["hyper_parameters"]
+        assert (hp["visual_trunk"] or hp["stage1_hparams"]["trunk"]) == "efficientnet_lite0"
     report = next(c for c in cmds if c[0] == "report")
     runs = load_runs([a for a in report[1:report.index("--stage1")]])
-    assert [r.row for r in runs] == ["Conv-AP w/o BEV, own trunk (random init)", "Conv-AP w/o BEV",
-                                     "Conv-AP w/ BEV, two trunks (random init)", "Conv-AP w/ BEV"]
+    assert [r.row for r in runs] == ["Conv-AP w/o BEV, own trunk", "Conv-AP w/o BEV", "Conv-AP w/ BEV, two trunks",
+                                     "Conv-AP w/ BEV"]
     table = summary_table(runs)
     assert "Δ Conv-AP, own trunks (w/ − w/o BEV)" in table and "| Δ Conv-AP (w/ − w/o BEV) |" in table
 

@@ -6,6 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from bev2pr.app.cli import main as cli_main
@@ -428,10 +429,40 @@ def test_seeds_summary_and_references(vpr_data, index, index_dir, tmp_path, caps
     assert "verdict" in printed and "| Δ Conv-AP (w/ − w/o BEV), mean ± std | 3 |" in printed
     assert "bev2pr report: --claim 'hard@1=lots'" in _fail(["report", str(order[0]), "--claim", "hard@1=lots",
                                                             "--out", str(tmp_path / "r3")], capsys)
+    # A Stage I run that started from ImageNet weights adds that trunk untrained, block 16 GeM-pooled: against timm's
+    # own features_only model of the same weights, the images as the run's transform gives them, GeM by numpy.
+    import timm
+
+    from bev2pr.backbone import create_timm_model
+    from bev2pr.data import BEVPretrainDataModule, ResizeCrop
+
+    cfg = yaml.safe_load((stage1 / "config.yaml").read_text())
+    cfg["model"] = {"trunk": "efficientnet_lite0", "weights": "imagenet"}
+    cfg["data"]["transform"] = {"size": [176, 64]}
+    (stage1 / "config.yaml").write_text(yaml.safe_dump(cfg))
+    refs, _ = load_references(runs[0], [load_stage1(stage1)])
+    assert refs[-1].name == "ImageNet trunk efficientnet_lite0, GeM of block 16 (no training)"
+    feats = timm.create_model("tf_efficientnet_lite0", features_only=True, out_indices=(4,)).eval()
+    feats.load_state_dict(create_timm_model("imagenet", "efficientnet_lite0").state_dict(), strict=False)
+    bdm = BEVPretrainDataModule(vpr_data.dataroot, index_dir=str(index_dir), transform=ResizeCrop((176, 64)),
+                                val_fraction=0, num_workers=0)
+    bdm.setup("predict")
+    row_of = {t: i for i, t in enumerate(bdm.samples.token)}
+    hand = []
+    with torch.no_grad():
+        for t in tokens:
+            x = bdm.images.item(row_of[t])["image"][None].float()
+            f = feats((x - 127.5) / 127.5)[0].numpy()[0].astype(np.float64)
+            g = np.mean(np.clip(f, 1e-6, None) ** 3, axis=(1, 2)) ** (1 / 3)
+            hand.append(g / np.linalg.norm(g))
+    want = brute_force(_make_run(tmp_path / "hand" / "imagenet", _config(vpr_data, index_dir, "gem", False, "h"),
+                                 tokens, np.stack(hand)), index)
+    for subset in ("whole", "easy", "hard"):
+        assert refs[-1].recall_at(subset, 1) == pytest.approx(want[subset, 1], abs=1e-9, nan_ok=True)
     # Predictions of part of the test split: the pooling is left out, with the command that predicts them all.
     (stage1 / "predictions" / "tokens.csv").write_text("token\n" + "\n".join(tokens[:3]) + "\n")
     refs, notes = load_references(runs[0], [load_stage1(stage1)])
-    assert [r.name.split(":")[0] for r in refs] == ["floor", "ceiling"]
+    assert [r.name.split(":")[0] for r in refs] == ["floor", "ceiling", refs[-1].name]
     assert f"hold 3 of the {len(tokens)} test samples" in notes[0] and "bev2pr bev predict" in notes[0]
 
 
@@ -494,6 +525,29 @@ def test_each_stream_alone_beside_the_fused_rows(vpr_data, index, index_dir, tmp
         assert cells[2] == "2"
         assert cells[3] == f"{want[:, 0].mean():.1f} ± {want[:, 0].std():.1f}"  # Whole R@1
         assert cells[8] == f"{want[:, 1].mean():.1f} ± {want[:, 1].std():.1f}"  # H R@1
+    # Which stream finds what: each query's first candidate by hand, for the fused descriptor and each stream.
+    from bev2pr.report import stream_overlap_table
+
+    pos = {(int(q), int(p)) for q, p in index.positives}
+    test_rows = [int(r) for r in test]
+    overlap = stream_overlap_table(runs).splitlines()
+    assert overlap[0] == "| Run | Whole | E | SH | H |"
+    for r, unit, line in zip(runs, parts, overlap[2:]):
+        descs = {"fused": dict(zip(test_rows, r.descriptors)), "visual": dict(zip(test_rows, unit[0])),
+                 "structural": dict(zip(test_rows, unit[1]))}
+        found = {n: {} for n in descs}
+        for q in test_rows:
+            if not any((q, c) in pos for c in test_rows):
+                continue
+            for n, d in descs.items():
+                found[n][q] = (q, _ranked_by_hand(d, index, q)[0]) in pos
+        cells = [c.strip() for c in line.split("|")[2:-1]]
+        for cell, subset in zip(cells, ("whole", "easy", "semi_hard", "hard")):
+            qs = [q for q in found["fused"] if subset in ("whole", str(index["difficulty"][q]))]
+            v, st = [found["visual"][q] for q in qs], [found["structural"][q] for q in qs]
+            both, either = sum(a and b for a, b in zip(v, st)), sum(a or b for a, b in zip(v, st))
+            fused = sum(found["fused"][q] for q in qs)
+            assert cell == f"{fused} / {sum(v)} / {sum(st)} / {both} / {either} of {len(qs)}"
     bad = _config(vpr_data, index_dir, "convap", True, "bad")
     bad["model"] |= {"descriptor_dim": 640, "structural_dim": 300}
     run = _make_run(root / "bad" / "version_0", bad, index.tokens[test], rng.standard_normal((len(test), 8)))

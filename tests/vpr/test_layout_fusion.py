@@ -133,3 +133,31 @@ def test_cli_fit_with_the_layout_stream_and_validated_fusion(tiny_root, vpr_data
     assert any(k.startswith("net.layout.residual.") for k in ckpt["state_dict"])
     assert float(ckpt["state_dict"]["net.w_s"]) in (0.5, 2.0)
     assert ckpt["hyper_parameters"]["structural_layout"] == {"grid": 2, "hidden": 4}
+
+
+def test_fusion_gate_starts_as_the_papers_fusion_and_scales_the_visual_part(stage1_ckpt, vpr_data):
+    """``fusion_gate``: at its start (zero weights) the fused descriptor is the paper's L2(concat(w_v·f_v, w_s·f_s));
+    with weights set, the visual part is scaled by 2·sigmoid(a·f_v + b) of each image, computed here by numpy."""
+    from bev2pr.vpr.checkpoint import load_stage1
+
+    stage1, _ = load_stage1(str(stage1_ckpt))
+    b = torch.utils.data.default_collate([vpr_data.test_set[k] for k in range(3)])
+    cams = [b[k] for k in ("intrinsics", "post_rot", "post_tran", "bev_from_camera")]
+    torch.manual_seed(0)
+    net = BEV2PRNet(stage1, **LAYOUT, fusion_gate=True).eval()
+    with torch.no_grad():
+        net.w_s.fill_(1.5)
+        out = net(b["image"], *cams)
+        f_v, f_s = out.visual.numpy(), out.structural.numpy()
+        paper = np.concatenate([f_v, 1.5 * f_s], axis=1)
+        np.testing.assert_allclose(out.fused.numpy(), paper / np.linalg.norm(paper, axis=1, keepdims=True), atol=1e-6)
+        a = torch.randn_like(net.fusion_gate.weight)
+        net.fusion_gate.weight.copy_(a)
+        net.fusion_gate.bias.fill_(-0.3)
+        gated = net(b["image"], *cams).fused.numpy()
+    g = 2.0 / (1.0 + np.exp(-(f_v @ a.numpy().T - 0.3)))  # (B, 1)
+    want = np.concatenate([g * f_v, 1.5 * f_s], axis=1)
+    np.testing.assert_allclose(gated, want / np.linalg.norm(want, axis=1, keepdims=True), atol=1e-5)
+    assert not np.allclose(g, 1.0)
+    with pytest.raises(Bev2prError, match="fusion_gate .* needs structural: true"):
+        BEV2PRNet(stage1, **{**LAYOUT, "structural": False}, fusion_gate=True)

@@ -44,7 +44,8 @@ def test_two_stage1_models_on_the_tiny_town(quality, tiny_root, vpr_data, stage1
     from bev2pr.data import RasterConfig
 
     torch.manual_seed(1)  # a second, other Stage I
-    other = BEVPretrainModule(RasterConfig().grid(vpr_data.index.config.ahead_m), **TINY_MODEL, pictures=0)
+    other = BEVPretrainModule(RasterConfig().grid(vpr_data.index.config.ahead_m), **TINY_MODEL, pictures=0,
+                              trunk="efficientnet_lite0")
     second = tmp_path / "second.ckpt"
     torch.save({**torch.load(stage1_ckpt, weights_only=True), "state_dict": other.state_dict()}, second)
     out = tmp_path / "quality.json"

@@ -342,6 +342,11 @@ def test_new_lr_groups_the_randomly_initialised_parts(stage1_ckpt):
     n_trainable = sum(1 for p in module.parameters() if p.requires_grad)
     assert sum(len(g["params"]) for g in groups) == n_trainable
     assert len(BEV2PRModule(str(stage1_ckpt), **TINY_VPR).configure_optimizers().param_groups) == 2
+    # fusion_lr: the two fusion scalars in a group of their own, every other parameter where it was.
+    groups = BEV2PRModule(str(stage1_ckpt), lr=1e-5, new_lr=1e-3, fusion_lr=1e-2,
+                          **TINY_VPR).configure_optimizers().param_groups
+    assert [g["lr"] for g in groups] == [1e-5, 1e-3, 1e-2] and len(groups[2]["params"]) == 2
+    assert sum(len(g["params"]) for g in groups) == n_trainable
 
 
 def test_cache_gives_the_same_loss(stage1_ckpt, vpr_data, tmp_path):

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bev2pr.backbone import BOTTOM_CHANNELS, BOTTOM_STRIDE, TOP_CHANNELS, EfficientNetTrunk
+from bev2pr.backbone import BOTTOM_CHANNELS, BOTTOM_STRIDE, DEFAULT_TRUNK, TOP_CHANNELS, EfficientNetTrunk
 from bev2pr.bev.lift import DepthBins, SplatPlan, VoxelPooling, frustum, lift
 from bev2pr.errors import Bev2prError
 from bev2pr.geometry import CLASSES, BEVGrid, check_classes
@@ -150,6 +150,8 @@ class CameraToBEV(nn.Module):
             cells without a point, and a denser frustum fills them at little cost.
         head_prior: the probability each map cell starts at (:class:`BEVHead`): the classes are thin
             lines, and a head that starts at 0.5 predicts nothing for its first epochs.
+        trunk: the image trunk, ``efficientnet_b0`` (the paper's) or ``efficientnet_lite0``
+            (:data:`bev2pr.backbone.TRUNKS`); Stage II reads it from Stage I's checkpoint.
 
     ``forward(image, intrinsics, post_rot, post_tran, bev_from_camera)``: ``image`` ``(B, 3, H, W)`` in
     ``[0, 255]`` (uint8), ``intrinsics`` ``(B, 3, 3)`` of the original image, ``post_rot`` ``(B, 3, 3)``
@@ -160,7 +162,8 @@ class CameraToBEV(nn.Module):
     def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
                  depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
                  encoder_channels: Sequence[int] = (32, 64, 128), z_range: tuple[float, float] = (-10.0, 10.0),
-                 ground_prior: bool = True, frustum_upsample: int = 2, head_prior: float | None = 0.02) -> None:
+                 ground_prior: bool = True, frustum_upsample: int = 2, head_prior: float | None = 0.02,
+                 trunk: str = DEFAULT_TRUNK) -> None:
         super().__init__()
         if frustum_upsample not in (1, 2, 4, 8, 16):
             raise Bev2prError(f"frustum_upsample must be one of 1, 2, 4, 8, 16 (a divisor of the feature stride "
@@ -173,7 +176,7 @@ class CameraToBEV(nn.Module):
                               f"got {splat_factor}")
         self.depth = depth
         self.register_buffer("depths", depth.values(), persistent=False)
-        self.trunk = EfficientNetTrunk(weights, with_head=False)
+        self.trunk = EfficientNetTrunk(weights, with_head=False, trunk=trunk)
         self.image_head = DepthContextHead(len(self.depths), context_channels)
         self.splat_grid = grid.coarsen(splat_factor)
         self.splat = VoxelPooling(self.splat_grid, z_range)

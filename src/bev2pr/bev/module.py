@@ -26,6 +26,7 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.classification import BinaryJaccardIndex, MultilabelJaccardIndex
 
+from bev2pr.backbone import DEFAULT_TRUNK
 from bev2pr.bev.lift import DepthBins
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.bev.visualize import draw_bev, draw_bev_on_image
@@ -51,7 +52,8 @@ class BEVPretrainModule(L.LightningModule):
     Args:
         grid: the BEV grid of the ground truth (the CLI links it to the DataModule's ``bev_grid``).
         classes: the classes to learn, any subset of lane_divider, ped_crossing, lane_boundary (Table 5).
-        weights: trunk weights: ``none``, ``imagenet`` or a path to a timm efficientnet_b0 file.
+        weights: trunk weights: ``none``, ``imagenet`` or a path to a weights file of the trunk
+            (:mod:`bev2pr.backbone`: timm's hub for B0, the ``lite0`` extra's file for Lite0).
         depth: the depth bins of the frustum, m.
         context_channels: feature channels lifted per frustum point.
         splat_factor: the splat grid is this many times coarser than ``grid``.
@@ -70,11 +72,15 @@ class BEVPretrainModule(L.LightningModule):
             CPUs together with coarser depth bins; the results are the same up to float rounding.
         lr_schedule: learning-rate schedule, e.g. ``{name: cosine, warmup_epochs: 1}``
             (:class:`~bev2pr.utils.schedule.LRSchedule`; ``None``: constant ``lr``).
+        trunk: the image trunk, ``efficientnet_b0`` (the paper's, default) or ``efficientnet_lite0``
+            (:data:`bev2pr.backbone.TRUNKS`).
+        trunk_lr: Adam learning rate of the trunk (``None``: ``lr``, as the paper), e.g. lower for ImageNet
+            weights that should move less than the randomly initialised BEV parts.
     """
 
     #: What a checkpoint's weights fix: ``--ckpt_path`` with another value of these is refused.
     fixed_by_checkpoint = ("classes", "depth", "context_channels", "splat_factor", "encoder_channels", "z_range",
-                           "frustum_upsample")
+                           "frustum_upsample", "trunk")
 
     def __init__(self, grid: BEVGrid = BEVGrid(), classes: Sequence[str] = CLASSES, weights: str = "none",
                  depth: DepthBins = DepthBins(), context_channels: int = 64, splat_factor: int = 2,
@@ -82,14 +88,16 @@ class BEVPretrainModule(L.LightningModule):
                  ground_prior: bool = True, frustum_upsample: int = 2, head_prior: float | None = 0.02,
                  pos_weight: float = 2.13, lr: float = 1e-3,
                  weight_decay: float = 1e-7, grad_clip_norm: float | None = 5.0, iou_threshold: float = 0.5,
-                 pictures: int = 4, channels_last: bool = False, lr_schedule: dict | None = None) -> None:
+                 pictures: int = 4, channels_last: bool = False, lr_schedule: dict | None = None,
+                 trunk: str = DEFAULT_TRUNK, trunk_lr: float | None = None) -> None:
         super().__init__()
         grid, depth = as_config(BEVGrid, grid, "grid"), as_config(DepthBins, depth, "depth")
         LRSchedule.from_options(lr_schedule)  # a bad schedule is said now, not after the first epoch
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
         self.model = CameraToBEV(grid, classes, weights, depth, context_channels, splat_factor,
-                                 tuple(encoder_channels), tuple(z_range), ground_prior, frustum_upsample, head_prior)
+                                 tuple(encoder_channels), tuple(z_range), ground_prior, frustum_upsample, head_prior,
+                                 trunk=trunk)
         if channels_last:
             self.model.to(memory_format=torch.channels_last)
         self.classes = self.model.classes
@@ -163,7 +171,13 @@ class BEVPretrainModule(L.LightningModule):
         return {"token": list(batch["token"]), "probabilities": self(batch).float().sigmoid()}
 
     def configure_optimizers(self):
-        optimizer = torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        trunk_lr = self.hparams.get("trunk_lr")
+        params = self.parameters()
+        if trunk_lr is not None:  # the trunk (ImageNet weights, say) at its own rate, the rest at lr
+            trunk = list(self.model.trunk.parameters())
+            ids = {id(p) for p in trunk}
+            params = [{"params": trunk, "lr": trunk_lr}, {"params": [p for p in self.parameters() if id(p) not in ids]}]
+        optimizer = torch.optim.Adam(params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
         if self.hparams.get("lr_schedule") is None:  # (no Trainer needed: tests and users call this bare)
             return optimizer
         return {"optimizer": optimizer,

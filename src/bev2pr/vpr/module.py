@@ -28,6 +28,7 @@ import torch
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 
+from bev2pr.backbone import DEFAULT_TRUNK
 from bev2pr.errors import Bev2prError
 from bev2pr.eval import FusionWeightSearch, Rankings, RecallAtK, RetrievalGroundTruth
 from bev2pr.eval.fusion import check_weights
@@ -46,7 +47,7 @@ from bev2pr.vpr.cache import (
     cache_key,
     view_folder,
 )
-from bev2pr.vpr.checkpoint import Stage2Checkpoint, check_stage1_carve, stage1_for_stage2
+from bev2pr.vpr.checkpoint import Stage2Checkpoint, check_stage1_carve, read_stage1_checkpoint, stage1_for_stage2
 from bev2pr.vpr.loss import MultiHeadTripletLoss, TripletFilter, TupleMiner, make_miner, mine, tuple_labels
 from bev2pr.vpr.mining import HardNegativeSampler, mining_options
 from bev2pr.vpr.net import BEV2PRNet, Descriptors
@@ -108,6 +109,11 @@ class BEV2PRModule(L.LightningModule):
         new_lr: learning rate of the parts that start from random weights — the aggregator, the refinement,
             the structural GeM, the fusion scalars and, with ``visual_weights: none``, ``conv_head`` (``None``:
             ``lr`` for everything, the paper's setting).
+        fusion_gate: a learned per-image gate on the visual descriptor (:class:`~bev2pr.vpr.BEV2PRNet`; a deviation
+            from the paper's two scalars).
+        fusion_lr: learning rate of the two fusion scalars ``w_v``, ``w_s`` and of the gate (``None``: as the other
+            new parts). At ``lr`` 1e-4 Adam moves a scalar by about 1e-4 a step, so in a short fit the learned
+            fusion stays at its start; a larger rate lets the paper's learned weighting actually learn.
         weight_decay: Adam weight decay (paper: 1e-3).
         k: the ranks of recall@k.
         feature_cache_dir: keep the frozen parts' outputs here and train from them (``None``: compute every step).
@@ -123,13 +129,17 @@ class BEV2PRModule(L.LightningModule):
             run's ``pictures/``; ``0``: none).
         lr_schedule: learning-rate schedule of both groups, e.g. ``{name: cosine, warmup_epochs: 1}``
             (:class:`~bev2pr.utils.schedule.LRSchedule`; ``None``: constant ``lr`` / ``new_lr``).
+        visual_trunk: the trunk of the parts the visual stream owns, ``efficientnet_b0`` or ``efficientnet_lite0``
+            (``None``: Stage I's, which its checkpoint records, also for a row without Stage I's model that names
+            a ``stage1_checkpoint``, e.g. Table 4 ①; else B0).
     """
 
     #: What a checkpoint's weights fix: ``--ckpt_path`` with another value of these is refused.
     fixed_by_checkpoint = ("aggregator", "aggregator_kwargs", "descriptor_dim",
                            "structural_dim", "structural", "share_bottom", "visual_head", "bev_tap",
                            "structural_aggregator", "structural_aggregator_kwargs", "structural_head",
-                           "refinement_strides", "structural_layout", "stage1_hparams")
+                           "refinement_strides", "structural_layout", "stage1_hparams", "visual_trunk",
+                           "fusion_gate")
 
     def __init__(self, stage1_checkpoint: str | None = None, aggregator: str = "convap",
                  aggregator_kwargs: dict | None = None, descriptor_dim: int = 640, structural_dim: int = 128,
@@ -146,7 +156,8 @@ class BEV2PRModule(L.LightningModule):
                  weight_decay: float = 1e-3, k: Sequence[int] = (1, 5, 10), feature_cache_dir: str | None = None,
                  feature_cache_dtype: str = "float16", netvlad_init_samples: int = 500,
                  stage1_hparams: dict | None = None, stage1_carve: dict | None = None,
-                 pictures: int = 4, lr_schedule: dict | None = None) -> None:
+                 pictures: int = 4, lr_schedule: dict | None = None, visual_trunk: str | None = None,
+                 fusion_lr: float | None = None, fusion_gate: bool = False) -> None:
         super().__init__()
         LRSchedule.from_options(lr_schedule)  # a bad schedule is said now, not after the first epoch
         # The frozen parts stay in eval mode by design (batch-norm statistics never move).
@@ -157,13 +168,16 @@ class BEV2PRModule(L.LightningModule):
         if structural or share_bottom:  # read from stage1_checkpoint, or shaped from stage1_hparams (restoring)
             stage1, stage1_checkpoint, stage1_hparams, stage1_carve = stage1_for_stage2(
                 stage1_checkpoint, stage1_hparams, stage1_carve)
+        elif visual_trunk is None and stage1_checkpoint is not None:
+            # A visual stream of its own and no Stage I model (Table 4 ①): Stage I's trunk all the same, recorded.
+            visual_trunk = read_stage1_checkpoint(stage1_checkpoint).hparams.get("trunk", DEFAULT_TRUNK)
         self.negative_mining = mining_options(negative_mining)
         args = locals()
         self.save_hyperparameters({k: plain(args[k]) for k in init_args(type(self))})
         self.net = BEV2PRNet(stage1, aggregator, aggregator_kwargs, descriptor_dim, structural_dim, structural,
                              share_bottom, visual_weights, visual_head, train_visual_bottom, bev_tap, normalize_fused,
                              structural_aggregator, structural_aggregator_kwargs, normalize_bev, structural_head,
-                             w_s_init, refinement_strides, structural_layout)
+                             w_s_init, refinement_strides, structural_layout, visual_trunk, fusion_gate)
         if fusion_weights is not None:
             check_weights(fusion_weights)
             if not structural:
@@ -460,11 +474,17 @@ class BEV2PRModule(L.LightningModule):
         return {"token": list(batch["token"]), "id": batch["id"], "descriptor": self(batch).fused.float()}
 
     def configure_optimizers(self):
-        lr, new_lr = self.hparams.lr, self.hparams.new_lr
+        lr, new_lr, fusion_lr = self.hparams.lr, self.hparams.new_lr, self.hparams.get("fusion_lr")
         new = {id(p) for p in self.net.new_parameters(random_head=self.hparams.visual_weights == "none")}
+        fusion = [getattr(self.net, w) for w in ("w_v", "w_s") if hasattr(self.net, w)]
+        if self.net.fusion_gate is not None:
+            fusion += list(self.net.fusion_gate.parameters())
+        fusion = {id(p) for p in fusion} if fusion_lr else set()
         params = [p for p in self.parameters() if p.requires_grad]
         groups = [{"params": [p for p in params if id(p) not in new], "lr": lr},
-                  {"params": [p for p in params if id(p) in new], "lr": lr if new_lr is None else new_lr}]
+                  {"params": [p for p in params if id(p) in new and id(p) not in fusion],
+                   "lr": lr if new_lr is None else new_lr},
+                  {"params": [p for p in params if id(p) in fusion], "lr": fusion_lr}]
         optimizer = torch.optim.Adam([g for g in groups if g["params"]], lr=lr, weight_decay=self.hparams.weight_decay)
         if self.hparams.get("lr_schedule") is None:  # (no Trainer needed: tests and users call this bare)
             return optimizer

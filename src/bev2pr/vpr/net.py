@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bev2pr.aggregators import create_aggregator
-from bev2pr.backbone import HEAD_CHANNELS, TOP_CHANNELS, EfficientNetTrunk, normalize_images
+from bev2pr.backbone import DEFAULT_TRUNK, HEAD_CHANNELS, TOP_CHANNELS, EfficientNetTrunk, check_trunk, normalize_images
 from bev2pr.bev.model import CameraToBEV
 from bev2pr.errors import Bev2prError
 from bev2pr.vpr.cache import tensors_sha256
@@ -104,6 +104,12 @@ class BEV2PRNet(nn.Module):
             these options (e.g. ``{grid: 10, hidden: 32}``): Stage I's map on a coarse grid plus a learned,
             zero-initialised residual, a descriptor that keeps where things lie and starts from Stage I's maps.
             Needs ``bev_tap: map`` and ``structural_dim`` = classes × grid cells (``None``: the paper's stream).
+        visual_trunk: the trunk (:data:`bev2pr.backbone.TRUNKS`) of the parts the visual stream owns (``None``:
+            Stage I's, else ``efficientnet_b0``); on the shared bottom only Stage I's own trunk fits.
+        fusion_gate: scale each image's visual descriptor by a learned gate ``g = 2·sigmoid(a·f_v + b)`` before the
+            concatenation, ``f = concat(g·w_v·f_v, w_s·f_s)`` (a deviation from the paper; ``a``, ``b`` start at 0,
+            so ``g`` starts at 1, the paper's fusion): an image whose appearance misleads (night against a day
+            database) can lean on its structure, and one whose appearance is sure on it.
     """
 
     def __init__(self, stage1: CameraToBEV | None = None, aggregator: str = "convap",
@@ -113,7 +119,8 @@ class BEV2PRNet(nn.Module):
                  normalize_fused: bool = True, structural_aggregator: str = "gem",
                  structural_aggregator_kwargs: dict | None = None, normalize_bev: bool = False,
                  structural_head: int = 0, w_s_init: float = 1.0,
-                 refinement_strides: Sequence[int] | None = None, structural_layout: dict | None = None) -> None:
+                 refinement_strides: Sequence[int] | None = None, structural_layout: dict | None = None,
+                 visual_trunk: str | None = None, fusion_gate: bool = False) -> None:
         super().__init__()
         if (structural or share_bottom) and stage1 is None:
             raise Bev2prError("the structural stream and the shared bottom need a Stage I model (stage1); for a "
@@ -125,7 +132,12 @@ class BEV2PRNet(nn.Module):
         self.structural, self.share_bottom, self.bev_tap = structural, share_bottom, bev_tap
         self.normalize_fused, self.normalize_bev = normalize_fused, normalize_bev
         self.stage1 = _freeze(stage1) if stage1 is not None else None
-        own = None if share_bottom and not visual_head else EfficientNetTrunk(visual_weights, with_head=visual_head)
+        stage1_trunk = stage1.trunk.name if stage1 is not None else DEFAULT_TRUNK
+        trunk = stage1_trunk if visual_trunk is None else check_trunk(visual_trunk)
+        if share_bottom and trunk != stage1_trunk:
+            raise Bev2prError(f"visual_trunk {visual_trunk!r} cannot sit on Stage I's shared bottom, which is "
+                              f"{stage1_trunk}: drop visual_trunk, or give share_bottom: false")
+        own = None if share_bottom and not visual_head else EfficientNetTrunk(visual_weights, visual_head, trunk)
         if share_bottom:
             self.own_bottom = None
             self.visual_top = copy.deepcopy(stage1.trunk.top)  # trainable copy of blocks 12–16
@@ -175,6 +187,13 @@ class BEV2PRNet(nn.Module):
                 raise err.within("structural_aggregator") from None
             except TypeError as err:
                 raise TypeError(f"structural_aggregator: {err}") from None
+        if fusion_gate and not structural:
+            raise Bev2prError("fusion_gate weighs the visual descriptor against the structural one: it needs "
+                              "structural: true")
+        self.fusion_gate = nn.Linear(visual_dim, 1) if fusion_gate else None
+        if self.fusion_gate is not None:
+            nn.init.zeros_(self.fusion_gate.weight)
+            nn.init.zeros_(self.fusion_gate.bias)
         if structural:
             self.w_v = nn.Parameter(torch.ones(()))
             self.w_s = nn.Parameter(torch.tensor(float(w_s_init)))
@@ -196,7 +215,7 @@ class BEV2PRNet(nn.Module):
         """The parameters of the parts that start from random weights (``BEV2PRModule``'s ``new_lr``): the
         aggregator, the refinement, the map layout, the structural head and pooling, the fusion scalars and, with
         ``random_head`` (a visual head of no pretrained weights, ``visual_weights: none``), ``conv_head`` + ``bn2``."""
-        parts = (self.aggregator, getattr(self, "refinement", None), self.layout,
+        parts = (self.aggregator, getattr(self, "refinement", None), self.layout, self.fusion_gate,
                  getattr(self, "structural_pool", None), getattr(self, "structural_head", None),
                  self.visual_head if random_head else None)
         scalars = [getattr(self, w) for w in ("w_v", "w_s") if hasattr(self, w)]
@@ -264,7 +283,10 @@ class BEV2PRNet(nn.Module):
             if self.structural_head is not None:
                 refined = self.structural_head(refined)
             f_s = self.structural_pool(refined)
-        fused = torch.cat([self.w_v * f_v, self.w_s * f_s], dim=1)
+        visual = self.w_v * f_v
+        if self.fusion_gate is not None:
+            visual = visual * 2.0 * torch.sigmoid(self.fusion_gate(f_v))
+        fused = torch.cat([visual, self.w_s * f_s], dim=1)
         if self.normalize_fused:
             fused = F.normalize(fused, dim=1)
         return Descriptors(fused, f_v, f_s)

@@ -40,7 +40,7 @@ from bev2pr.app.report.figures import (
     retrievals,
     save_figure,
 )
-from bev2pr.app.report.references import Reference, load_references
+from bev2pr.app.report.references import Reference, imagenet_gem_descriptors, load_references
 from bev2pr.app.report.runs import (
     RECALL_N,
     SUBSETS,
@@ -63,6 +63,7 @@ from bev2pr.app.report.tables import (
     results_csv,
     results_rows,
     results_table,
+    stream_overlap_table,
     summary_table,
 )
 from bev2pr.app.report.writing import default_out, report_markdown, write_report
@@ -70,7 +71,8 @@ from bev2pr.runs.layout import find_run, find_stage1_run, predict_command, read_
 
 __all__ = ["RECALL_N", "SUBSETS", "BEVExample", "Claim", "ExampleChoice", "Reference", "ReportError", "RunResult",
            "Stage1Run", "choice_lines", "choose_examples", "claim_lines", "default_name", "default_out", "delta_pairs",
-           "find_run", "find_stage1_run", "load_bev_examples", "load_references", "load_run", "load_runs",
-           "load_stage1", "plot_bev", "plot_recall_curves", "plot_retrievals", "predict_command", "read_config",
-           "recall_curves", "report_markdown", "row_name", "results_csv", "results_rows", "results_table", "retrievals",
-           "save_figure", "summary_table", "write_report"]
+           "find_run", "find_stage1_run", "imagenet_gem_descriptors", "load_bev_examples", "load_references",
+           "load_run", "load_runs", "load_stage1", "plot_bev", "plot_recall_curves", "plot_retrievals",
+           "predict_command", "read_config", "recall_curves", "report_markdown", "row_name", "results_csv",
+           "results_rows", "results_table", "retrievals", "save_figure", "stream_overlap_table", "summary_table",
+           "write_report"]

@@ -6,7 +6,10 @@ On the test split of the first run's index, scored with the same recall as the r
 - **floor**: each image as a 32×18 grey thumbnail (:func:`bev2pr.eval.references.thumbnail_descriptor`);
 - **pooling**: each Stage I run's predicted maps (``predictions/`` of ``bev2pr bev predict``, the whole test split)
   pooled to 3×10×10, untrained (:func:`~bev2pr.eval.references.pooled_map_descriptor`): what Stage II starts from;
-- **ceiling**: the ground-truth rasters pooled alike: what a perfect Stage I would give this descriptor.
+- **ceiling**: the ground-truth rasters pooled alike: what a perfect Stage I would give this descriptor;
+- **ImageNet trunk**, where a Stage I run started from ImageNet weights (``model.weights: imagenet``): that trunk
+  as it was before any training, block 16 GeM-pooled (p = 3) and L2-normalised
+  (:func:`imagenet_gem_descriptors`), on the images at the run's input size: what appearance alone gives.
 """
 from __future__ import annotations
 
@@ -15,14 +18,44 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
 
+from bev2pr.aggregators.gem import gem_pool
 from bev2pr.app.report.runs import ReportError, RunResult, Stage1Run, class_titles, split_recall
+from bev2pr.backbone import DEFAULT_TRUNK, EfficientNetTrunk, WeightsError
 from bev2pr.eval.references import MAP_GRID, l2_rows, pooled_map_descriptor, thumbnail_descriptor
 from bev2pr.geometry import CLASSES
+from bev2pr.runs.layout import config_section
 from bev2pr.runs.predictions import read_bev_map, read_tokens
 
 FLOOR = "floor: 32×18 grey thumbnail (no training)"
 CEILING = "ceiling: ground-truth BEV 3×10×10 (no training)"
+#: The ImageNet reference's row, by trunk.
+IMAGENET_GEM = "ImageNet trunk {trunk}, GeM of block 16 (no training)"
+
+
+def imagenet_gem_descriptors(trunk: str, images: Sequence[torch.Tensor], batch_size: int = 16,
+                             p: float = 3.0) -> np.ndarray:
+    """``(N, 320)`` L2-normalised GeM (``p``) of block 16 of ``trunk`` with its ImageNet weights, untrained, for
+    ``(3, H, W)`` uint8 images (one size): the appearance reference. Raises WeightsError where the weights
+    cannot be had."""
+    model = EfficientNetTrunk("imagenet", with_head=False, trunk=trunk).eval()
+    out = []
+    with torch.no_grad():
+        for start in range(0, len(images), batch_size):
+            f16 = model(torch.stack(list(images[start:start + batch_size])))["block16"]
+            out.append(gem_pool(f16.float(), p).numpy())
+    return l2_rows(np.concatenate(out))
+
+
+def imagenet_trunks(stage1: Sequence[Stage1Run]) -> list[str]:
+    """The trunks of the Stage I runs that started from ImageNet weights (``model.weights: imagenet``), once each."""
+    out = []
+    for s in stage1:
+        model = config_section(s.config, "model")
+        if str(model.get("weights", "none")) == "imagenet":
+            out.append(str(model.get("trunk") or DEFAULT_TRUNK))
+    return list(dict.fromkeys(out))
 
 
 def pooling_name(stage1: Stage1Run) -> str:
@@ -51,8 +84,9 @@ def _score(name: str, run: RunResult, desc: np.ndarray) -> Reference:
 
 def load_references(run: RunResult, stage1: Sequence[Stage1Run] = ()) -> tuple[list[Reference], list[str]]:
     """The floor, then each Stage I's pooling, then (with a Stage I run, whose rasters are the ground truth) the
-    ceiling, on ``run``'s test split; and a note for each pooling left out because its Stage I predicted part of
-    the test split only (it says the command that predicts the whole).
+    ceiling and the ImageNet trunk of each Stage I that started from one, on ``run``'s test split; and a note for
+    each pooling left out because its Stage I predicted part of the test split only (it says the command that
+    predicts the whole), and for an ImageNet trunk whose weights cannot be had.
 
     Raises:
         ReportError: an unreadable image; a Stage I run whose index lacks a test sample of ``run``.
@@ -84,7 +118,17 @@ def load_references(run: RunResult, stage1: Sequence[Stage1Run] = ()) -> tuple[l
             raise ReportError(f"--stage1 {gt.path}: its index lacks test sample {absent[0]} of run {run.path}: give "
                               f"a Stage I run of the same data")
         out.append(_score(CEILING, run, np.stack([pooled_map_descriptor(gt.ground_truth(t)) for t in tokens])))
+        trunks = imagenet_trunks(stage1)
+        if trunks:
+            images = [gt.datamodule.images.item(gt.row_of[t])["image"] for t in tokens]
+            for trunk in trunks:
+                name = IMAGENET_GEM.format(trunk=trunk)
+                try:
+                    out.append(_score(name, run, imagenet_gem_descriptors(trunk, images)))
+                except WeightsError as err:  # B0's weights come from the hub: a report offline goes on without
+                    notes.append(f"{name}: left out, {err}")
     return out, notes
 
 
-__all__ = ["CEILING", "FLOOR", "Reference", "load_references", "pooling_name"]
+__all__ = ["CEILING", "FLOOR", "IMAGENET_GEM", "Reference", "imagenet_gem_descriptors", "imagenet_trunks",
+           "load_references", "pooling_name"]

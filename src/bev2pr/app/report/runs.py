@@ -71,6 +71,7 @@ class RunResult:
         row: the row (kind of run) it belongs to: the name given to :func:`load_run`, else :func:`row_name` of its
             config. Runs of one row are its seeds: tables give their mean ± std.
         share_bottom: ``model.share_bottom`` (the visual stream on Stage I's frozen bottom; else its own trunk).
+        stream_rankings: the :class:`Rankings` behind ``streams``, by stream (which queries each finds).
     """
 
     path: Path
@@ -89,6 +90,7 @@ class RunResult:
     streams: dict[str, dict[str, float]] = field(default_factory=dict)
     row: str = ""
     share_bottom: bool = True
+    stream_rankings: dict[str, Rankings] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.row = self.row or self.name  # a run built without a row is a row of its own name
@@ -231,7 +233,7 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
     seed = cfg.get("seed_everything")
     stage1 = None if model.get("stage1_checkpoint") is None else str(model["stage1_checkpoint"])
     try:
-        streams = {k: split_recall(index, rows, d)[0] for k, d in stream_descriptors(desc, model).items()} \
+        scored = {k: split_recall(index, rows, d) for k, d in stream_descriptors(desc, model).items()} \
             if structural else {}
     except ReportError as err:
         raise ReportError(f"{desc_path}: {err}; {fix}") from None
@@ -239,8 +241,8 @@ def load_run(path: str | Path, name: str | None = None) -> RunResult:
     row = name or row_name(aggregator, structural, share_bottom, model.get("visual_weights"),
                            _stage1_classes(stage1, run, cfg) if structural else None)
     return RunResult(run, row, aggregator, structural, cfg, dataroot, index, rows, desc, recall, rankings,
-                     seed if isinstance(seed, int) else None, stage1, streams, row,
-                     share_bottom)
+                     seed if isinstance(seed, int) else None, stage1, {k: v[0] for k, v in scored.items()}, row,
+                     share_bottom, {k: v[1] for k, v in scored.items()})
 
 
 def stream_descriptors(fused: np.ndarray, model: dict) -> dict[str, np.ndarray]:

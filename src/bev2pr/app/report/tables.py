@@ -14,6 +14,7 @@ import numpy as np
 from bev2pr.aggregators.registry import aggregator_title
 from bev2pr.app.report.references import CEILING, Reference
 from bev2pr.app.report.runs import SUBSETS, ReportError, RunResult, run_label
+from bev2pr.eval.streams import stream_overlap
 
 #: Column groups of the paper's Table 3, in its order, with their short names.
 TABLE_SUBSETS: tuple[tuple[str, str], ...] = (("whole", "Whole"), ("easy", "E"), ("hard", "H"), ("semi_hard", "SH"))
@@ -212,5 +213,22 @@ def claim_lines(runs: Sequence[RunResult], claims: Sequence[Claim]) -> list[str]
     return out
 
 
+def stream_overlap_table(runs: Sequence[RunResult], k: int = 1) -> str:
+    """Which stream finds what, per two-stream run (:func:`bev2pr.eval.stream_overlap` at ``k``): for Whole, E, SH
+    and H, the queries found by the fused descriptor / its visual stream alone / its structural stream alone / both
+    streams / either (the oracle), of how many; ``""`` without a two-stream run."""
+    runs = [r for r in runs if r.rankings is not None and set(r.stream_rankings) == {"visual", "structural"}]
+    if not runs:
+        return ""
+    subsets = (("whole", "Whole"), ("easy", "E"), ("semi_hard", "SH"), ("hard", "H"))
+    lines = ["| Run | " + " | ".join(short for _, short in subsets) + " |", "|---|" + "---:|" * len(subsets)]
+    for r in runs:
+        counts = stream_overlap(r.rankings, r.stream_rankings["visual"], r.stream_rankings["structural"], k)
+        cells = [f"{c['fused']} / {c['visual']} / {c['structural']} / {c['both']} / {c['either']} of {c['queries']}"
+                 for c in (counts[s] for s, _ in subsets)]
+        lines.append(f"| {r.name.replace('|', chr(92) + '|')} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 __all__ = ["SUMMARY_COLUMNS", "TABLE_K", "TABLE_SUBSETS", "Claim", "claim_lines", "delta_pairs", "group_runs",
-           "results_csv", "results_rows", "results_table", "summary_table"]
+           "results_csv", "results_rows", "results_table", "stream_overlap_table", "summary_table"]

@@ -15,6 +15,7 @@ from bev2pr.app.report.tables import (
     group_runs,
     results_csv,
     results_table,
+    stream_overlap_table,
     summary_table,
 )
 from bev2pr.runs.layout import RunFolderError, run_summary
@@ -66,6 +67,11 @@ def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None,
         counts = ", ".join(f"{short} {r.queries(s)}" for s, short in TABLE_SUBSETS[1:])
         lines.append(f"- {r.name}: {r.queries()} ({counts}); run `{r.path}`, aggregator `{r.aggregator}`, "
                      f"structural `{str(r.structural).lower()}`")
+    overlap = stream_overlap_table(runs)
+    if overlap:
+        lines += ["", "Which stream finds what: test queries found at R@1 by the fused descriptor / its visual stream "
+                  "alone / its structural stream alone / both streams / either stream (an oracle that picks the "
+                  "better stream for each query), of the queries of each difficulty:", "", overlap]
     lines += ["", "![Recall@N](recall_at_n.png)", "", *examples, "" if examples else None,
               "![Retrieval examples](retrieval_examples.png)", ""]
     lines = [x for x in lines if x is not None]

@@ -13,8 +13,9 @@ trainer:
   log_every_n_steps: 10
 model:
   stage1_checkpoint: runs/bev_synthetic  # the best checkpoint of its newest version_<n>/ (make passes last.ckpt)
-  visual_weights: none                  # no ImageNet weights offline: rows with their own trunk (Table 4 ①, ③)
-                                        # start it from random weights
+  visual_weights: imagenet              # the ImageNet weights of Stage I's trunk (Lite0: the lite0 extra's file,
+                                        # no network): conv_head, and the whole trunk of the rows with a trunk
+                                        # of their own (Table 4 ①, ③), as the paper's
   bev_tap: map                          # the synthetic structural stream (configs/README.md): Stage I's map on a
   structural_dim: 300                   # 10×10 grid plus a learned residual, 3 classes × 100 = 300-d
   structural_layout: {grid: 10, hidden: 32}

@@ -1,8 +1,8 @@
 # Stage II, Conv-AP without BEV, on the default synthetic town, sized for a CPU (2 cores).
 #   bev2pr bev fit --config configs/synthetic/bev_pretrain.yaml          (Stage I first)
 #   bev2pr vpr fit --config configs/synthetic/vpr_convap.yaml
-# Without ImageNet weights the baseline sits on the Stage I bottom (paper Table 4 ②): the same visual
-# stream as vpr_convap_bev.yaml, without the structural stream.
+# The baseline on the Stage I bottom (paper Table 4 ②): the same visual stream as vpr_convap_bev.yaml, without
+# the structural stream.
 # The frozen parts' outputs are cached once (model.feature_cache_dir), so an epoch trains only the visual top,
 # and the aggregator. Numbers on this town say the pipeline works, not how
 # bev2pr does on real roads.
@@ -24,7 +24,9 @@ model:
   aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 160·4 = 640-d
   structural: false
   share_bottom: true
-  visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
+  visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch): the paper's §IV-B
+  visual_weights: imagenet          # conv_head from the trunk's ImageNet weights, as the paper's (Stage I's Lite0:
+                                    # the lite0 extra's file, no network); blocks 12–16 are Stage I's
   bev_tap: map                          # as vpr_convap_bev.yaml: the pair shares one feature cache
   lr: 1.0e-4                            # the paper's 1e-5 is for 40 epochs of real nuScenes
   new_lr: null                          # lr for every part, as the paper: at 1e-3 the randomly initialised

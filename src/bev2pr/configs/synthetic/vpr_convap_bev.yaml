@@ -22,7 +22,9 @@ model:
   aggregator_kwargs: {s1: 2, s2: 2}     # 4×11 block-16 map at 352×128 → 85·4 = 340-d + 300-d structural
   structural: true
   share_bottom: true
-  visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch, SiLU): the paper's §IV-B
+  visual_head: true                 # blocks 12–16 + conv_head/bn2 (1280 ch): the paper's §IV-B
+  visual_weights: imagenet          # conv_head from the trunk's ImageNet weights, as the paper's (Stage I's Lite0:
+                                    # the lite0 extra's file, no network); blocks 12–16 are Stage I's
   # Synthetic-town deviations from the paper (configs/vpr/ keeps the paper's; configs/README.md says what each
   # bought): the structural stream reads Stage I's predicted map and keeps where its lines lie (MapLayout: the
   # map on a 10×10 grid, blurred, plus a learned residual that starts at zero; the paper's refinement → GeM
