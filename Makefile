@@ -68,10 +68,10 @@ DEMO ?= runs/demo
 DEMO_STAGE1_SEED ?= 31
 DEMO_SEEDS ?= 41 42 43
 # The README's claim, the Δ (w/ − w/o BEV) as SUBSET@K=MEAN:STD over make reproduce's 3 × 3 held-out runs
-# (docs/results.md, 2026-12-22). On another CPU float rounding makes each Stage I another draw, so a run is checked
+# (docs/results.md, 2026-12-25, Lite0 from ImageNet). On another CPU float rounding makes each Stage I another draw, so a run is checked
 # against the spread of such draws, not against one machine's digits. The report says whether the measured mean
 # lies within the claim's std.
-CLAIM ?= hard@1=-0.9:2.0 whole@1=1.2:1.3
+CLAIM ?= hard@1=7.8:5.5 whole@1=3.8:2.6
 BEV2PR := $(VENV)/bin/bev2pr
 SYNTH := configs/synthetic
 STAGE2_CONFIGS := vpr_convap vpr_convap_bev

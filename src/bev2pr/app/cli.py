@@ -244,7 +244,8 @@ def _add_report(sub) -> None:
                         "truth and gives the ceiling (its ground-truth rasters pooled), each gives the untrained "
                         "pooling of its maps")
     p.add_argument("--no-references", dest="references", action="store_false",
-                   help="leave out the training-free references (the thumbnail, the map poolings, the ceiling)")
+                   help="leave out the training-free references (the thumbnail, the map poolings, the ceiling, the "
+                        "untrained ImageNet trunk)")
     p.add_argument("--claim", nargs="+", metavar="SUBSET@K=MEAN:STD", default=[],
                    help="claimed Δ (w/ − w/o BEV) to check, e.g. hard@1=23.5:6.0: results.md and the output give "
                         "the measured mean ± std over every pair of runs and whether it lies within the claim's std")
