@@ -11,6 +11,7 @@ import torch
 
 from bev2pr.aggregators import GeM
 from bev2pr.app.cli import main as cli_main
+from bev2pr.backbone import TRUNKS
 from bev2pr.vpr import BEV2PRModule, BEV2PRNet, MultiHeadTripletLoss, TripletFilter, TupleMiner, tuple_labels
 from bev2pr.vpr.loss import make_miner, mine
 from helpers import ROOT, SIZE, TINY_VPR, _cli_args, _timm_name
@@ -39,7 +40,7 @@ def test_split_faithfulness(stage1_ckpt, visual_head):
     trunk = stage1.trunk
     state = {_timm_name(f"bottom.{k}"): v for k, v in trunk.bottom.state_dict().items()}
     state |= {_timm_name(f"top.{k}"): v for k, v in net.visual_top.state_dict().items()}
-    full = timm.create_model("efficientnet_b0", pretrained=False).eval()
+    full = timm.create_model(TRUNKS[trunk.name], pretrained=False).eval()  # Stage I's trunk
     if visual_head:
         state |= {_timm_name(f"head.{k}"): v for k, v in net.visual_head.state_dict().items()}
     missing = full.load_state_dict(state, strict=False).missing_keys
@@ -55,7 +56,7 @@ def test_split_faithfulness(stage1_ckpt, visual_head):
         else:
             ref = full.forward_intermediates(ref_in, indices=[4], intermediates_only=True)[0]
     assert ours.shape == ref.shape
-    assert torch.allclose(ours, ref, atol=1e-5)
+    torch.testing.assert_close(ours, ref, atol=1e-4, rtol=1e-4)  # float32 rounding of activations up to ~10
 
 
 def test_descriptors_and_ablations(stage1_ckpt, vpr_data):
