@@ -229,6 +229,8 @@ OPTIONS: dict[str, dict[str, Any]] = {
                              "(default: %(default)s)"},
     # The fresh-process memory probe of bev.py and vpr.py: the script runs itself with --mode infer|train.
     "mode": {"help": argparse.SUPPRESS},
+    "memory": {"action": argparse.BooleanOptionalAction, "default": True,
+               "help": "measure peak memory, each in a fresh process (default: %(default)s)"},
 }
 
 

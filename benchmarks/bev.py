@@ -1,6 +1,6 @@
 """Stage I cost: CameraToBEV against plain timm efficientnet_b0, per part, in one run.
 
-    python benchmarks/bev.py [--batch 4] [--size 704x256] [--device cpu|cuda] [--threads 2]
+    python benchmarks/bev.py [--batch 4] [--size 704x256] [--device cpu|cuda] [--threads 2] [--no-memory]
 
     python benchmarks/bev.py --recipes [--size 256x96]    # (5) only
 
@@ -94,7 +94,7 @@ def recipes(args) -> None:
 
 
 def main() -> None:
-    ap = _common.argument_parser(__doc__, "batch", "size", "device", "threads", "mode")
+    ap = _common.argument_parser(__doc__, "batch", "size", "device", "threads", "mode", "memory")
     ap.add_argument("--recipes", action="store_true", help="only (5), the speed options of a short recipe")
     args = _common.apply_common_arguments(ap.parse_args())
     if args.mode:
@@ -154,12 +154,12 @@ def main() -> None:
     print(f"(frustum: {P.shape[1]:,} points per image; splat grid {model.splat_grid.shape}; the splat and the lift "
           f"are gathers and scatters, no multiply-adds)")
 
-    # Peak memory, each in a fresh process.
-    print(f"\n{'peak memory (MiB)':<22}{'forward':>10}{'train step':>12}")
-    peaks = [_common.fresh_process_peak_memory([__file__, "--mode", mode, "--batch", str(B), "--size", f"{w}x{h}",
-                                                "--device", dev, "--threads", str(args.threads)])
-             for mode in ("infer", "train")]
-    print(f"{'CameraToBEV':<22}{peaks[0]:>10.0f}{peaks[1]:>12.0f}")
+    if args.memory:  # peak memory, each in a fresh process
+        print(f"\n{'peak memory (MiB)':<22}{'forward':>10}{'train step':>12}")
+        peaks = [_common.fresh_process_peak_memory([__file__, "--mode", mode, "--batch", str(B), "--size",
+                                                    f"{w}x{h}", "--device", dev, "--threads", str(args.threads)])
+                 for mode in ("infer", "train")]
+        print(f"{'CameraToBEV':<22}{peaks[0]:>10.0f}{peaks[1]:>12.0f}")
 
     # VoxelPooling against the per-point reference.
     rng = np.random.default_rng(0)

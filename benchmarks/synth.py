@@ -1,6 +1,6 @@
 """Renderer throughput of the synthetic town: images per second at 800x450 and 1600x900, per condition.
 
-    python benchmarks/synth.py [--frames 8] [--seed 0]
+    python benchmarks/synth.py [--frames 8] [--seed 0] [--sizes 800x450 1600x900]
 
 One process, one core's worth of work per image (``bev2pr synth`` renders with one process per core).
 Also prints the time to build the town and its ground raster, paid once per world.
@@ -19,6 +19,8 @@ from bev2pr.synth.nuscenes_format import CAM_MOUNT, camera_mount_rotation
 def main() -> None:
     ap = _common.argument_parser(__doc__)
     ap.add_argument("--frames", type=int, default=8, help="poses per size and condition (default: %(default)s)")
+    ap.add_argument("--sizes", type=_common.parse_size, nargs="+", default=[(800, 450), (1600, 900)],
+                    metavar="WxH", help="image sizes (default: 800x450 1600x900, the default town's and nuScenes')")
     _common.add_common_arguments(ap, "seed")
     args = ap.parse_args()
 
@@ -32,7 +34,7 @@ def main() -> None:
     mount = camera_mount_rotation(1.2)
     print(f"town + ground raster: {setup:.2f} s; {len(poses)} poses per cell")
     print(f"{'size':<10}" + "".join(f"{c:>12}" for c in CONDITIONS) + f"{'mean img/s':>12}")
-    for size in [(800, 450), (1600, 900)]:
+    for size in args.sizes:
         K = scaled_intrinsics(*size)
         rates = []
         for cond in CONDITIONS:

@@ -44,6 +44,7 @@ from bev2pr.eval.references import l2_rows, pooled_map_descriptor, thumbnail_des
 from bev2pr.geometry import CAMERA_KEYS
 from bev2pr.protocol import TABLE6_SEQUENCES
 from bev2pr.synth.config import parse_sequence_values
+from bev2pr.utils.io import write_text_atomic
 from bev2pr.vpr import BEV2PRModule, read_stage2_checkpoint
 
 ROWS = [("MixVPR, vision", "table3_mixvpr"), ("MixVPR, vision + structure", "table3_mixvpr_bev"),
@@ -211,7 +212,7 @@ def main() -> None:
         for name in names:
             print(f"| {name} | " + " | ".join(mean_std(per_pitch[d][name][key]) for d in per_pitch) + " |")
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
+        write_text_atomic(Path(args.json), json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Stage II cost: BEV2PRNet against the single-stream network and plain timm efficientnet_b0, in one run.
 
     python benchmarks/vpr.py [--batch 4] [--size 704x256] [--device cpu|cuda] [--threads 2] [--tuples 2]
-                             [--rounds 9]
+                             [--rounds 9] [--no-memory]
 
 Prints (1) descriptor extraction time of BEV²PR (Conv-AP, two streams), of the single-stream network (the
 same visual stream on the same bottom, no structural stream) and of timm ``efficientnet_b0.forward_features``
@@ -143,7 +143,7 @@ def peak_memory_child(args) -> None:
 
 
 def main() -> None:
-    ap = _common.argument_parser(__doc__, "batch", "size", "device", "threads", "mode")
+    ap = _common.argument_parser(__doc__, "batch", "size", "device", "threads", "mode", "memory")
     ap.add_argument("--tuples", type=int, default=2, help="tuples (of 8 images) per training batch")
     ap.add_argument("--train-rows", type=int, default=480, help="training samples that mining re-describes")
     ap.add_argument("--queries", type=int, default=337, help="training tuples of an epoch (one per query)")
@@ -245,13 +245,14 @@ def main() -> None:
         print(f"(the feature cache holds block 11 and the tap: {(f11[0].numel() + bev[0].numel()) * 2 / 1024:.0f} KiB "
               f"per image in float16)")
 
-    # Peak memory, each in a fresh process.
-    print(f"\n{'peak memory (MiB)':<34}{'extraction':>12}{'train step':>12}")
-    for name in nets:
-        peaks = [_common.fresh_process_peak_memory([__file__, "--mode", mode, "--net", name, "--batch", str(B),
-                                            "--tuples", str(args.tuples), "--size", f"{w}x{h}", "--device", dev,
-                                            "--threads", str(args.threads)]) for mode in ("infer", "train")]
-        print(f"{name:<34}{peaks[0]:>12.0f}{peaks[1]:>12.0f}")
+    if args.memory:  # peak memory, each in a fresh process
+        print(f"\n{'peak memory (MiB)':<34}{'extraction':>12}{'train step':>12}")
+        for name in nets:
+            peaks = [_common.fresh_process_peak_memory([__file__, "--mode", mode, "--net", name, "--batch", str(B),
+                                                        "--tuples", str(args.tuples), "--size", f"{w}x{h}",
+                                                        "--device", dev, "--threads", str(args.threads)])
+                     for mode in ("infer", "train")]
+            print(f"{name:<34}{peaks[0]:>12.0f}{peaks[1]:>12.0f}")
 
     # Training step: from images and from cached frozen features.
     n = args.tuples * TUPLE

@@ -46,9 +46,11 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 
 from bev2pr.aggregators import PAPER_640
 from bev2pr.app.report.references import IMAGENET_GEM, imagenet_gem_descriptors
+from bev2pr.backbone import imagenet_trunk
 from bev2pr.data import BEVPretrainDataModule, ResizeCrop, VPRDataModule
 from bev2pr.eval import RecallAtK, RetrievalGroundTruth
 from bev2pr.eval.references import l2_rows, pooled_map_descriptor, thumbnail_descriptor
+from bev2pr.utils.io import write_text_atomic
 from bev2pr.vpr import BEV2PRModule
 
 COLUMNS = [("recall@1", "R@1"), ("recall@5", "R@5"), ("recall@10", "R@10"), ("easy/recall@1", "E@1"),
@@ -163,7 +165,7 @@ def train_and_test(args, stage1: str, variant: str, seed: int, workdir: Path,
     print(f"[seed {seed}] {variant}: {history.line()}", flush=True)
     out = trainer.test(module, datamodule=dm, ckpt_path=ckpt.best_model_path, verbose=False, weights_only=False)[0]
     res = {k.removeprefix("test/"): float(v) for k, v in out.items()}
-    res["epoch"] = float(torch.load(ckpt.best_model_path, map_location="cpu", weights_only=False)["epoch"])
+    res["epoch"] = float(torch.load(ckpt.best_model_path, map_location="cpu", weights_only=True)["epoch"])
     if structural:  # each stream on its own, and the fusion's learned weights
         streams = stream_descriptors(module, dm)
         rows = np.concatenate([b.numpy() for b in streams.pop("id")])
@@ -281,6 +283,7 @@ def main() -> None:
     dm.setup("test")
     rows = dm.rows("test")
     gt = dm.retrieval_ground_truth()
+    stage1_info = [read_stage1_info(path) for path in args.stage1]
     shared: dict[str, dict[str, float]] = {}
     refs: list[dict[str, dict[str, float]]] = [{} for _ in args.stage1]  # per Stage I
     if not args.no_references:
@@ -291,14 +294,13 @@ def main() -> None:
                   CEILING: recall_of(bev_rasters(bdm, rows), rows, gt)}
         for j, path in enumerate(args.stage1):
             refs[j] = {POOLED: recall_of(predicted_bev(path, bdm, rows), rows, gt)}
-        for trunk in imagenet_trunks(args.stage1):
+        for trunk in dict.fromkeys(i["imagenet_trunk"] for i in stage1_info if i["imagenet_trunk"]):
             images = [bdm.images.item(int(i))["image"] for i in rows]
             shared[IMAGENET_GEM.format(trunk=trunk)] = recall_of(imagenet_gem_descriptors(trunk, images), rows, gt)
         for name, res in [*shared.items(), *((f"{n} (Stage I {j})", r) for j, d in enumerate(refs)
                                              for n, r in d.items())]:
             print(f"{name}: " + row("", res).strip(), flush=True)  # now, too: the runs take long
 
-    stage1_info = [read_stage1_info(path) for path in args.stage1]
     # results[variant][j][i]: Stage I j, Stage II seed i
     results: dict[str, list[list[dict[str, float]]]] = {v: [[] for _ in args.stage1] for v in args.variants}
     minutes: dict[str, list[float]] = {v: [] for v in args.variants}
@@ -358,9 +360,9 @@ def main() -> None:
         for line in target_lines(results, refs, shared):
             print(line)
     if args.json:
-        Path(args.json).write_text(json.dumps({"args": {k: v for k, v in vars(args).items()}, "references": shared,
-                                               "stage1_references": refs, "stage1": stage1_info,
-                                               "results": results}, indent=1, default=str))
+        record = {"args": dict(vars(args)), "references": shared, "stage1_references": refs, "stage1": stage1_info,
+                  "results": results}
+        write_text_atomic(Path(args.json), json.dumps(record, indent=1, default=str))
 
 
 FLOOR, POOLED, CEILING = ("floor: 32×18 grey thumbnail", "Stage I's predicted BEV 3×10×10 (untrained)",
@@ -368,26 +370,18 @@ FLOOR, POOLED, CEILING = ("floor: 32×18 grey thumbnail", "Stage I's predicted B
 
 
 def read_stage1_info(path: str) -> dict:
-    """A Stage I checkpoint's val mIoU (of the epoch it holds), its epoch, and the wall minutes of its run: from
-    the run folder's ``config.yaml`` (written as the fit starts) to the checkpoint file (NaN outside a run folder)."""
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    """A Stage I checkpoint's val mIoU (of the epoch it holds), its epoch, the wall minutes of its run (from the run
+    folder's ``config.yaml``, written as the fit starts, to the checkpoint file; NaN outside a run folder) and the
+    trunk it started from ImageNet weights (``None``: it did not)."""
+    ck = torch.load(path, map_location="cpu", weights_only=True)
     miou = float("nan")
     for state in ck.get("callbacks", {}).values():
         if isinstance(state, dict) and state.get("monitor") == "val/miou" and state.get("current_score") is not None:
             miou = float(state["current_score"])
     config = Path(path).parent.parent / "config.yaml"
     minutes = (Path(path).stat().st_mtime - config.stat().st_mtime) / 60 if config.is_file() else float("nan")
-    return {"miou": miou, "epoch": int(ck.get("epoch", -1)) + 1, "minutes": minutes}
-
-
-def imagenet_trunks(paths: list[str]) -> list[str]:
-    """The trunks of the Stage I checkpoints that started from ImageNet weights (``weights: imagenet``), once each."""
-    out = []
-    for path in paths:
-        hp = torch.load(path, map_location="cpu", weights_only=True).get("hyper_parameters", {})
-        if str(hp.get("weights", "none")) == "imagenet":
-            out.append(str(hp.get("trunk") or "efficientnet_b0"))
-    return list(dict.fromkeys(out))
+    return {"miou": miou, "epoch": int(ck.get("epoch", -1)) + 1, "minutes": minutes,
+            "imagenet_trunk": imagenet_trunk(ck.get("hyper_parameters", {}))}
 
 
 def summarise(per_stage1: list[list[dict[str, float]]],

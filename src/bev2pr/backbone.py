@@ -67,6 +67,15 @@ def check_trunk(trunk: str) -> str:
     return trunk
 
 
+def imagenet_trunk(options: Mapping) -> str | None:
+    """The trunk that a Stage I model with these options (its ``model:`` config section or its checkpoint's
+    ``hyper_parameters``) started from ImageNet weights, or ``None`` when it did not (``weights`` not
+    ``imagenet``)."""
+    if str(options.get("weights", "none")) != "imagenet":
+        return None
+    return str(options.get("trunk") or DEFAULT_TRUNK)
+
+
 def _imagenet_model(timm) -> nn.Module:
     """timm's own pretrained ``efficientnet_b0``: its hub handling (the huggingface_hub cache, ``HF_ENDPOINT``,
     proxies, ``HF_HUB_OFFLINE`` with a warm cache), with bounded waits; one :class:`WeightsError` otherwise."""

@@ -13,6 +13,7 @@ from bev2pr.app.cli import main as cli_main
 from bev2pr.bev import BEVPretrainModule
 from bev2pr.data import ResizeCrop
 from bev2pr.export import (
+    CHECK_CAMERAS,
     INPUT_NAMES,
     TOLERANCE,
     TRACE_BATCH,
@@ -132,6 +133,45 @@ def test_structural_export_equals_eager_at_other_batches(structural_export, stag
     moved[4][:, 2, 3] += 0.5  # the camera 0.5 m higher
     assert (run_export(path, moved) - run_export(path, x)).abs().max() > 1e-3
     assert (run_export(path, moved) - _eager(module, moved)).abs().max() <= TOLERANCE
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_export_equals_eager_on_every_run(structural_export, stage2, fmt):
+    """Exported once, run 20 times (ONNX: each a fresh onnxruntime session on 2 threads) on batches 5 and 1 with
+    cameras unlike the traced ones: within TOLERANCE of eager every time, and the same bits every time (issue 54:
+    the splat's ScatterND add raced on onnxruntime's threads, one session in a few gave other descriptors)."""
+    if fmt == "onnx":
+        pytest.importorskip("onnxruntime")
+    module = stage2[True][1]
+    path = structural_export.files[fmt]
+    inputs = [example_inputs(True, batch, SIZE, seed=30 + batch, **CHECK_CAMERAS) for batch in (5, 1)]
+    refs = [_eager(module, x) for x in inputs]
+    first = None
+    for _ in range(20):
+        outs = [run_export(path, x, threads=2) for x in inputs]
+        assert max(float((o - r).abs().max()) for o, r in zip(outs, refs)) <= TOLERANCE
+        first = first or outs
+        assert all(torch.equal(o, f) for o, f in zip(outs, first))
+
+
+def test_onnx_graph_has_no_scatter_that_adds(structural_export):
+    """The ONNX splat is a sort, a running sum and a scatter to distinct cells: no Scatter node reduces (the
+    onnx file itself, its functions included)."""
+    onnx = pytest.importorskip("onnx")
+    model = onnx.load(str(structural_export.files["onnx"]))
+
+    def nodes(graph_nodes):
+        for node in graph_nodes:
+            yield node
+            for attr in node.attribute:
+                if attr.type == onnx.AttributeProto.GRAPH:
+                    yield from nodes(attr.g.node)
+
+    every = list(nodes(model.graph.node)) + [n for f in model.functions for n in nodes(f.node)]
+    scatters = [(n.op_type, {a.name: a.s.decode() for a in n.attribute if a.name == "reduction"}) for n in every
+                if n.op_type.startswith("Scatter")]
+    assert scatters and all(r.get("reduction", "none") == "none" for _, r in scatters), scatters
+    assert any(n.op_type == "CumSum" for n in every)
 
 
 def test_map_tap_with_conv_ap_pooling_exports(stage1_file, tmp_path):

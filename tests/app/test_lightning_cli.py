@@ -1,5 +1,6 @@
 """LightningCLI conventions hold for ``bev2pr bev|vpr``: ``-c`` is ``--config``, command-line options win over a
 checkpoint's hyper-parameters (except those its weights fix), schedulers work, ``fast_dev_run`` runs."""
+import json
 import math
 
 import pytest
@@ -33,7 +34,12 @@ def test_short_config_option_picks_the_data_class_and_names_the_run(tiny_root, v
     assert args[0] == "--config"
     cli_main(["vpr", "fit", "-c", "my_experiment.yaml", *args[2:], "--trainer.max_epochs=1",
               "--trainer.limit_val_batches=0", "--trainer.limit_train_batches=1"])
-    assert (tmp_path / "runs" / "my_experiment" / "version_0" / "config.yaml").is_file()
+    run = tmp_path / "runs" / "my_experiment" / "version_0"
+    assert (run / "config.yaml").is_file()
+    # The run records the threads its seconds a step were measured on (issue 54).
+    machine = json.loads((run / "machine.json").read_text())
+    assert machine["torch_threads"] == torch.get_num_threads() and machine["torch"] == torch.__version__
+    assert machine["cpus"] >= 1 and machine["torch_interop_threads"] == torch.get_num_interop_threads()
 
 
 @pytest.fixture(scope="module")
@@ -150,9 +156,9 @@ def test_validate_in_a_run_folder_keeps_the_fits_config(tiny_root, vpr_data, sta
 
     run = fitted.parent.parent
     monkeypatch.chdir(run.parent.parent.parent)  # where the fit ran: runs/vpr_convap_bev/version_0 below it
-    before = (run / "config.yaml").read_bytes()
+    before = (run / "config.yaml").read_bytes(), (run / "machine.json").read_bytes()
     cli_main(["vpr", "validate", *_cli_args(tiny_root, vpr_data, stage1_ckpt), f"--ckpt_path={fitted}",
               "--trainer.logger.init_args.name=vpr_convap_bev", "--trainer.logger.init_args.version=0",
               "--seed_everything=123"])
-    assert (run / "config.yaml").read_bytes() == before
+    assert ((run / "config.yaml").read_bytes(), (run / "machine.json").read_bytes()) == before
     assert yaml.safe_load((run / "config_validate.yaml").read_text())["seed_everything"] == 123

@@ -1,6 +1,7 @@
 """``bev2pr report``: the table's numbers against a brute-force recall, the Δ row, the pictures, bad input."""
 import csv
 import dataclasses
+import json
 from pathlib import Path
 
 import cv2
@@ -473,7 +474,8 @@ def test_run_summary_reads_the_checkpoint_and_the_run_folders_times(tmp_path):
 
     import torch
 
-    from bev2pr.runs.layout import run_summary
+    from bev2pr.app.report.writing import fit_phrase, timing
+    from bev2pr.runs.layout import run_summary, write_machine_record
 
     run = _make_run(tmp_path / "runs" / "bev" / "version_0", {"model": {}})
     (run / "checkpoints").mkdir()
@@ -485,7 +487,16 @@ def test_run_summary_reads_the_checkpoint_and_the_run_folders_times(tmp_path):
     info = run_summary(run)
     assert (info["epochs"], info["steps"], info["monitor"]) == (8, 1040, "val/miou")
     assert info["score"] == pytest.approx(0.25) and info["minutes"] == pytest.approx(13.0)
-    assert info["seconds_per_step"] == pytest.approx(0.75)
+    assert info["seconds_per_step"] == pytest.approx(0.75) and info["torch_threads"] is None
+    assert timing(info) == "in 13.0 minutes, 0.75 s a step (threads not recorded)"
+    # machine.json, as fit writes it: the threads beside the seconds a step.
+    record = write_machine_record(run)
+    assert json.loads(record.read_text())["torch_threads"] == torch.get_num_threads()
+    info = run_summary(run)
+    assert info["torch_threads"] == torch.get_num_threads()
+    threads = torch.get_num_threads()
+    assert timing(info).endswith(f"0.75 s a step on {threads} torch thread{'s' if threads != 1 else ''}")
+    assert fit_phrase(run) == f"; fit: 8 epochs, 1040 steps {timing(info)}"
     with pytest.raises(RunFolderError, match="holds no checkpoint"):
         run_summary(_make_run(tmp_path / "runs" / "bev" / "version_1", {"model": {}}))
 

@@ -44,6 +44,30 @@ def naive_splat(points: np.ndarray, feats: np.ndarray, grid: BEVGrid, z_range) -
     return out
 
 
+
+def test_onnx_splat_sums_match_naive_reference(monkeypatch):
+    """Under ONNX export VoxelPooling sums by sort and running sum (``segment_sum``, no scatter that adds): the
+    naive reference's sums, float32 in, on points that share cells; and ``segment_sum`` itself against a loop,
+    empty and one-row inputs included."""
+    from bev2pr.bev.lift import segment_sum
+
+    rng = np.random.default_rng(5)
+    points = np.concatenate([rng.uniform(-2, 4, (2, 300, 2)), rng.uniform(-1, 1, (2, 300, 1))], axis=2)
+    points[:, 150:] = points[:, :150]  # every cell of the second half holds a point twice
+    feats = rng.normal(size=(2, 300, 3))
+    pool = VoxelPooling(SMALL_GRID, (-0.5, 0.5))
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
+    out = pool(torch.tensor(points, dtype=torch.float32), torch.tensor(feats, dtype=torch.float32))
+    assert out.dtype == torch.float32
+    assert np.allclose(out.numpy(), naive_splat(points, feats, SMALL_GRID, (-0.5, 0.5)), atol=1e-5)
+    for k, size in ((0, 4), (1, 4), (500, 7)):
+        index = torch.from_numpy(rng.integers(0, size, k))
+        values = torch.from_numpy(rng.normal(size=(k, 2)))
+        ref = np.zeros((size, 2))
+        for i, v in zip(index.tolist(), values.numpy()):
+            ref[i] += v
+        assert np.allclose(segment_sum(index, values, size).numpy(), ref, atol=1e-12)
+
 EDGES_X = [SMALL_GRID.x_min, SMALL_GRID.x_max, SMALL_GRID.x_min - 1e-4, SMALL_GRID.x_max - 1e-4, 0.0, 1.5, -0.25]
 EDGES_Y = [-SMALL_GRID.y_half, SMALL_GRID.y_half, -SMALL_GRID.y_half - 1e-4, SMALL_GRID.y_half - 1e-4, 0.0, 0.5]
 # Exact edges, points a hair inside/outside them, and a fine lattice (values whose arithmetic is exact, so

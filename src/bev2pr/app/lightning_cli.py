@@ -23,7 +23,7 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveCon
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from bev2pr.app.arguments import one_line_errors
-from bev2pr.runs.layout import CONFIG_FILE, predictions_dir, stage_config_file
+from bev2pr.runs.layout import CONFIG_FILE, predictions_dir, stage_config_file, write_machine_record
 from bev2pr.runs.predictions import write_bev_map, write_descriptors, write_tokens
 from bev2pr.utils.config import init_args, plain
 from bev2pr.utils.io import write_bytes_atomic
@@ -279,6 +279,8 @@ class RunConfigCallback(SaveConfigCallback):
         name = str(getattr(stage, "value", stage))  # Lightning passes a TrainerFn ("fit", "validate", …)
         self.config_filename = stage_config_file(name, bool(log_dir) and (Path(log_dir) / CONFIG_FILE).is_file())
         super().setup(trainer, pl_module, stage)
+        if name == "fit" and log_dir and trainer.is_global_zero:  # its seconds a step mean nothing without it
+            write_machine_record(log_dir)
 
 
 def run(stage: str, argv: Sequence[str]) -> None:

@@ -107,12 +107,19 @@ class VoxelPooling(nn.Module):
         return flat, keep
 
     def forward(self, points: Tensor, features: Tensor) -> Tensor:
-        """``(B, N, 3)`` BEV-frame points and their ``(B, N, C)`` features → ``(B, C, H, W)`` BEV map."""
+        """``(B, N, 3)`` BEV-frame points and their ``(B, N, C)`` features → ``(B, C, H, W)`` BEV map.
+
+        Under ONNX export the sums are :func:`segment_sum`'s, not ``index_add_``'s: onnxruntime runs a
+        ``ScatterND(reduction="add")`` over duplicate indices in threads that race, so one run in a few
+        returned other sums (issue 54; onnxruntime#18048)."""
         B, N, C = features.shape
         H, W = self.grid.shape
         flat, keep = self.cells(points)
-        out = features.new_zeros(B * H * W, C)
-        out.index_add_(0, flat, features.reshape(B * N, C)[keep])
+        kept = features.reshape(B * N, C)[keep]
+        if torch.onnx.is_in_onnx_export():
+            out = segment_sum(flat, kept, B * H * W)
+        else:
+            out = features.new_zeros(B * H * W, C).index_add_(0, flat, kept)
         return out.view(B, H, W, C).permute(0, 3, 1, 2).contiguous()
 
     def plan(self, points: Tensor, hw: tuple[int, int]) -> list[SplatPlan]:
@@ -174,6 +181,28 @@ class VoxelPooling(nn.Module):
                     matrix = torch.sparse_csr_tensor(crow, pix, vals, (B * H * W, B * n_pix), check_invariants=False)
                     out = matrix @ rows
         return out.view(B, H, W, C).permute(0, 3, 1, 2).contiguous()
+
+
+def segment_sum(index: Tensor, values: Tensor, size: int) -> Tensor:
+    """``out[i] = Σ values[k] over index[k] = i``, ``(size, C)``, without a scatter that adds: the same sums as
+    ``zeros(size, C).index_add_(0, index, values)`` (to float rounding), in a graph whose every run gives the
+    same bits on any number of threads.
+
+    The rows are sorted by ``index`` and summed by one float64 running sum, whose differences at the last row of
+    each run of equal indices are the runs' sums; those are written to distinct rows (a scatter without
+    reduction, which no two threads write to the same place).
+
+    Args:
+        index: ``(K,)`` int64 rows of ``out``, each in ``[0, size)``, repeats allowed.
+        values: ``(K, C)`` the rows to sum.
+        size: rows of ``out``.
+    """
+    order = torch.argsort(index)
+    index, running = index[order], values[order].double().cumsum(0)
+    last = torch.cat([index[1:] != index[:-1], torch.ones_like(index[:1], dtype=torch.bool)]).nonzero().squeeze(1)
+    totals = running[last]
+    sums = torch.cat([totals[:1], totals[1:] - totals[:-1]]).to(values.dtype)
+    return values.new_zeros(size, values.shape[1]).index_put_((index[last],), sums)
 
 
 @dataclass(frozen=True)

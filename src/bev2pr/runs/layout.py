@@ -1,7 +1,8 @@
 """Run folders: where ``bev2pr bev|vpr`` write, and how every other command finds what they wrote.
 
 A run is ``<save_dir>/<name>/version_<n>/``, the folder of its TensorBoard logger (default ``runs/<config file
-name>/``): ``config.yaml`` (the LightningCLI's whole config), ``hparams.yaml``, the event log, ``checkpoints/``
+name>/``): ``config.yaml`` (the LightningCLI's whole config), ``machine.json`` (the threads and CPUs ``fit`` ran
+on: :func:`machine_record`), ``hparams.yaml``, the event log, ``checkpoints/``
 (the best by the monitored metric and ``last.ckpt``), ``pictures/`` and, after ``predict``, ``predictions/``
 and ``config_predict.yaml`` (likewise ``config_validate.yaml``, ``config_test.yaml``: :func:`stage_config_file`)
 (:mod:`bev2pr.runs.predictions`). A command given ``runs/<name>/`` takes its newest ``version_<n>/``, preferring
@@ -10,6 +11,9 @@ from the folder the run was launched from (:func:`resolve_path`).
 """
 from __future__ import annotations
 
+import json
+import os
+import platform
 import re
 from pathlib import Path
 
@@ -17,6 +21,7 @@ import yaml
 
 from bev2pr.errors import Bev2prError
 from bev2pr.runs.predictions import DESCRIPTORS_FILE, TOKENS_FILE
+from bev2pr.utils.io import write_text_atomic
 
 #: The LightningCLI's config of the run: how ``fit`` trained it (validate, test and predict leave it as it is).
 CONFIG_FILE = "config.yaml"
@@ -27,6 +32,39 @@ def stage_config_file(stage: str, run_has_config: bool) -> str:
     folder without one (a predict of its own); beside a fit's ``config.yaml``, ``config_<stage>.yaml``, so that
     the run's record of how it was trained is never replaced by a later validate, test or predict."""
     return CONFIG_FILE if stage == "fit" or not run_has_config else f"config_{stage}.yaml"
+#: What ``fit`` records of the machine it trains on, beside ``config.yaml`` (:func:`write_machine_record`).
+MACHINE_FILE = "machine.json"
+
+
+def machine_record() -> dict[str, int | str]:
+    """What a run's speed depends on besides its config: ``torch_threads`` (intra-op, what a step runs on) and
+    ``torch_interop_threads``, ``cpus`` (the cores this process may use), the torch version and the platform.
+    A seconds-a-step measured on 2 threads is not one measured on 16."""
+    import torch
+
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 0
+    return {"torch_threads": torch.get_num_threads(), "torch_interop_threads": torch.get_num_interop_threads(),
+            "cpus": cpus, "torch": torch.__version__, "platform": platform.platform()}
+
+
+def write_machine_record(run: str | Path) -> Path:
+    """Write :func:`machine_record` to ``run/machine.json`` (atomically; a resumed fit writes its own, as it
+    writes ``config.yaml`` again). Returns the file."""
+    path = Path(run) / MACHINE_FILE
+    write_text_atomic(path, json.dumps(machine_record(), indent=2) + "\n")
+    return path
+
+
+def read_machine_record(run: str | Path) -> dict | None:
+    """``run/machine.json`` (:func:`write_machine_record`), or ``None`` for a run without one (trained by bev2pr
+    before 0.1.0) or one that is not JSON."""
+    try:
+        record = json.loads((Path(run) / MACHINE_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
 #: Checkpoints of the run (``last.ckpt`` and the best).
 CHECKPOINTS_DIR = "checkpoints"
 #: What ``predict`` writes by default.
@@ -186,7 +224,8 @@ def run_summary(run: str | Path) -> dict[str, float | int | str | None]:
     trained, ``monitor`` and ``score`` (the metric its ``ModelCheckpoint`` watches and the best value it saw,
     ``None`` without one), ``minutes`` (wall time from ``config.yaml``, which ``fit`` writes as it starts, to
     the checkpoint: validation included; a resumed run counts from its last start; NaN when ``config.yaml`` is
-    not older than the checkpoint) and ``seconds_per_step``.
+    not older than the checkpoint), ``seconds_per_step`` and ``torch_threads`` (from ``machine.json``, ``None``
+    without one: :func:`write_machine_record`).
 
     Raises:
         RunFolderError: no checkpoint, or one that is not a Lightning checkpoint.
@@ -209,8 +248,10 @@ def run_summary(run: str | Path) -> dict[str, float | int | str | None]:
     minutes = (ckpt.stat().st_mtime - config.stat().st_mtime) / 60 if config.is_file() else float("nan")
     if not minutes > 0:  # a config.yaml rewritten after the fit (bev2pr before 0.1.0 let predict do so)
         minutes = float("nan")
+    machine = read_machine_record(run) or {}
     return {"epochs": epochs, "steps": steps, "monitor": monitor, "score": score, "minutes": minutes,
-            "seconds_per_step": minutes * 60 / steps if steps else float("nan")}
+            "seconds_per_step": minutes * 60 / steps if steps else float("nan"),
+            "torch_threads": machine.get("torch_threads")}
 
 
 def predictions_dir(output_dir: str | Path | None, log_dir: str | Path | None) -> Path:
@@ -227,7 +268,7 @@ def predict_command(run: str | Path, stage: str = "vpr") -> str:
             f"--prediction_writer.output_dir {run / PREDICTIONS_DIR}")
 
 
-__all__ = ["CHECKPOINTS_DIR", "CONFIG_FILE", "PICTURES_DIR", "PREDICTIONS_DIR", "RunFolderError", "best_checkpoint",
-           "checkpoint_of",
-           "config_section", "find_run", "find_stage1_run", "launch_dir", "predict_command", "predictions_dir",
-           "read_config", "resolve_path", "run_summary", "stage_config_file", "version_dirs"]
+__all__ = ["CHECKPOINTS_DIR", "CONFIG_FILE", "MACHINE_FILE", "PICTURES_DIR", "PREDICTIONS_DIR", "RunFolderError",
+           "best_checkpoint", "checkpoint_of", "config_section", "find_run", "find_stage1_run", "launch_dir",
+           "machine_record", "predict_command", "predictions_dir", "read_config", "read_machine_record",
+           "resolve_path", "run_summary", "stage_config_file", "version_dirs", "write_machine_record"]

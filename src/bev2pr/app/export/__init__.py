@@ -38,11 +38,16 @@ Export decisions:
   without reduction, so of several frustum points in one BEV cell only one survives (descriptors off by ~0.5).
   Neither exporter has ``linalg_inv`` / ``inverse``, which the lift uses on the 3 × 3 intrinsics and
   ``post_rot``: here those two ops are translated to a closed-form 3 × 3 inverse (adjugate over determinant,
-  from cross products of the rows); every other op, the splat's boolean mask and ``index_add`` (a
-  ``ScatterND`` with ``add``) included, exports as it is. It takes ~10–40 s on two CPU cores.
+  from cross products of the rows); every other op, the splat's boolean mask included, exports as it is. The
+  splat's sums do not export as ``index_add`` (a ``ScatterND`` with ``add``): onnxruntime runs that over
+  duplicate indices in threads that race, and one session in a few gave other descriptors (issue 54). Under
+  ONNX export :class:`~bev2pr.bev.VoxelPooling` sums by sorting, a float64 running sum and a scatter to
+  distinct cells (:func:`bev2pr.bev.lift.segment_sum`), which gives the same bits on every run and any
+  number of threads. It takes ~10–40 s on two CPU cores.
 * The check: the exported model and the eager ``BEV2PRNet.embed`` (float32, CPU, eval mode) on one batch of
-  ``batch`` images with plausible cameras (:func:`example_inputs`: a front camera 1.5 m above a flat road,
-  whose frustum falls in the BEV grid); ONNX runs in onnxruntime on the CPU. It passes when the largest
+  ``batch`` images with cameras unlike the traced ones (:func:`example_inputs` with :data:`CHECK_CAMERAS`:
+  other turns, pitches, rolls, heights and focal length, whose frustum still falls in the BEV grid); ONNX
+  runs in onnxruntime on the CPU, on its default threads. It passes when the largest
   absolute difference is at most :data:`TOLERANCE` (1e-4) times the largest descriptor row norm (1 for the
   default L2-normalised descriptors): float32 kernels differ in summation order, and the closed-form
   inverse moves frustum points by ~1e-6 m, which can carry a point across a splat-cell edge; measured
@@ -69,10 +74,15 @@ from bev2pr.app.export.constants import (
     ExportError,
 )
 from bev2pr.app.export.formats import export_onnx, export_torchscript, require_onnx, run_export
-from bev2pr.app.export.inputs import DescriptorExport, example_inputs, load_descriptor_model
+from bev2pr.app.export.inputs import (
+    CHECK_CAMERAS,
+    DescriptorExport,
+    example_inputs,
+    load_descriptor_model,
+)
 
-__all__ = ["DEFAULT_INPUT_SIZE", "DescriptorExport", "EXPORT_FORMATS", "EXPORT_JSON_VERSION", "ExportCheck",
-           "ExportCheckError", "ExportError", "ExportResult", "FILES", "INPUT_NAMES", "ONNX_EXTRA",
+__all__ = ["CHECK_CAMERAS", "DEFAULT_INPUT_SIZE", "DescriptorExport", "EXPORT_FORMATS", "EXPORT_JSON_VERSION",
+           "ExportCheck", "ExportCheckError", "ExportError", "ExportResult", "FILES", "INPUT_NAMES", "ONNX_EXTRA",
            "ONNX_OPSET", "OUTPUT_NAME", "TOLERANCE", "TRACE_BATCH", "check_export", "example_inputs",
-           "export_descriptor_model", "export_metadata", "export_onnx", "export_torchscript",
-           "load_descriptor_model", "parse_formats", "require_onnx", "run_export", "tolerance_for"]
+           "export_descriptor_model", "export_metadata", "export_onnx", "export_torchscript", "load_descriptor_model",
+           "parse_formats", "require_onnx", "run_export", "tolerance_for"]

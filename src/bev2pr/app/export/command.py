@@ -22,7 +22,7 @@ from bev2pr.app.export.constants import (
     ExportError,
 )
 from bev2pr.app.export.formats import export_onnx, export_torchscript, require_onnx
-from bev2pr.app.export.inputs import DescriptorExport, example_inputs
+from bev2pr.app.export.inputs import CHECK_CAMERAS, DescriptorExport, example_inputs
 from bev2pr.errors import first_line
 from bev2pr.utils.io import atomic_output_dir, write_text_atomic
 from bev2pr.utils.warn import warn
@@ -128,7 +128,9 @@ def export_metadata(ckpt: Stage2Checkpoint, net: BEV2PRNet, input_size: tuple[in
                                          "structural_layout", "normalize_fused")},
         "source_checkpoint": {"path": str(ckpt.path.absolute()), "sha256": ckpt.file_sha256},
         "check": {"reference": "BEV2PRNet.embed, eager, float32, CPU; onnx in onnxruntime (CPU)",
-                  "inputs": "example_inputs: random uint8 images, front cameras 1.5 m above a flat road",
+                  "inputs": "example_inputs: random uint8 images; front cameras unlike the traced ones (turned up "
+                            "to 10 deg, pitched up to 5, rolled up to 3, 1.1-1.9 m above a flat road, focal "
+                            "0.65 x width)",
                   "batch": checks[0].batch if checks else None,
                   "tolerance": checks[0].tolerance if checks else TOLERANCE,
                   "tolerance_rule": f"max |exported - eager| <= {TOLERANCE:g} x max(1, largest descriptor row norm)",
@@ -177,7 +179,7 @@ def export_descriptor_model(checkpoint: str | Path, out: str | Path, fmt: str = 
         size, size_source = _input_size(ckpt, input_size)
         model = DescriptorExport(net)
         trace_inputs = example_inputs(model.structural, TRACE_BATCH, size, seed=0)
-        check_inputs = example_inputs(model.structural, batch, size, seed=1)
+        check_inputs = example_inputs(model.structural, batch, size, seed=1, **CHECK_CAMERAS)  # not as traced
         try:
             with torch.no_grad():
                 reference = model(*check_inputs)

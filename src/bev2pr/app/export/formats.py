@@ -99,15 +99,18 @@ def export_onnx(model: DescriptorExport, inputs: Sequence[Tensor], path: str | P
     return path
 
 
-def run_export(path: str | Path, inputs: Sequence[Tensor]) -> Tensor:
-    """Run an exported model on ``inputs``: ``.pt`` with ``torch.jit.load``, ``.onnx`` with onnxruntime (CPU).
-    Returns its ``(B, D)`` float32 descriptors."""
+def run_export(path: str | Path, inputs: Sequence[Tensor], threads: int | None = None) -> Tensor:
+    """Run an exported model on ``inputs``: ``.pt`` with ``torch.jit.load``, ``.onnx`` with onnxruntime (CPU, on
+    ``threads`` intra-op threads; its default when ``None``). Returns its ``(B, D)`` float32 descriptors."""
     path = Path(path)
     if path.suffix == ".onnx":
         require_onnx(exporting=False)
         import onnxruntime as ort
 
-        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        options = ort.SessionOptions()
+        if threads is not None:
+            options.intra_op_num_threads = threads
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         names = [i.name for i in session.get_inputs()]
         return torch.from_numpy(session.run(None, {n: t.numpy() for n, t in zip(names, inputs)})[0])
     with torch.no_grad(), warnings.catch_warnings():

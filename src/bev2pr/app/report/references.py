@@ -22,7 +22,7 @@ import torch
 
 from bev2pr.aggregators.gem import gem_pool
 from bev2pr.app.report.runs import ReportError, RunResult, Stage1Run, class_titles, split_recall
-from bev2pr.backbone import DEFAULT_TRUNK, EfficientNetTrunk, WeightsError
+from bev2pr.backbone import EfficientNetTrunk, WeightsError, imagenet_trunk
 from bev2pr.eval.references import MAP_GRID, l2_rows, pooled_map_descriptor, thumbnail_descriptor
 from bev2pr.geometry import CLASSES
 from bev2pr.runs.layout import config_section
@@ -50,12 +50,8 @@ def imagenet_gem_descriptors(trunk: str, images: Sequence[torch.Tensor], batch_s
 
 def imagenet_trunks(stage1: Sequence[Stage1Run]) -> list[str]:
     """The trunks of the Stage I runs that started from ImageNet weights (``model.weights: imagenet``), once each."""
-    out = []
-    for s in stage1:
-        model = config_section(s.config, "model")
-        if str(model.get("weights", "none")) == "imagenet":
-            out.append(str(model.get("trunk") or DEFAULT_TRUNK))
-    return list(dict.fromkeys(out))
+    trunks = (imagenet_trunk(config_section(s.config, "model")) for s in stage1)
+    return list(dict.fromkeys(t for t in trunks if t))
 
 
 def pooling_name(stage1: Stage1Run) -> str:

@@ -28,9 +28,19 @@ def default_out(run: str | Path) -> Path:
     return Path(run).parent.parent / "report"
 
 
+def timing(info: dict) -> str:
+    """``in M minutes, S s a step on T torch threads`` of a :func:`~bev2pr.runs.layout.run_summary` (the threads
+    as ``machine.json`` records them, "(threads not recorded)" without it); ``""`` without the minutes."""
+    if not math.isfinite(info["minutes"]):
+        return ""
+    threads = info.get("torch_threads")
+    on = f"on {threads} torch thread{'s' if threads != 1 else ''}" if threads else "(threads not recorded)"
+    return f"in {info['minutes']:.1f} minutes, {info['seconds_per_step']:.2f} s a step {on}"
+
+
 def stage1_lines(stage1: Sequence[Stage1Run]) -> list[str]:
-    """One line per Stage I run: its monitored score, epochs, steps, minutes and seconds a step
-    (:func:`bev2pr.runs.layout.run_summary`)."""
+    """One line per Stage I run: its monitored score, epochs, steps, minutes and seconds a step and the torch
+    threads it ran on (:func:`bev2pr.runs.layout.run_summary`)."""
     out = []
     for s in stage1:
         try:
@@ -39,11 +49,22 @@ def stage1_lines(stage1: Sequence[Stage1Run]) -> list[str]:
             out.append(f"Stage I {s.path}: {err}")
             continue
         score = f"best {info['monitor']} {info['score']:.3f}, " if info["score"] is not None else ""
-        timing = (f" in {info['minutes']:.1f} minutes, {info['seconds_per_step']:.2f} s a step (validation included; "
-                  f"scale the demo's minutes by it on another machine)" if math.isfinite(info["minutes"]) else "")
+        when = timing(info)
+        when = f" {when} (validation included; scale the demo's minutes by it on another machine)" if when else ""
         out.append(f"Stage I {s.path.parent.name}/{s.path.name}: {score}{info['epochs']} epochs, {info['steps']} "
-                   f"training steps{timing}")
+                   f"training steps{when}")
     return out
+
+
+def fit_phrase(run: Path) -> str:
+    """``; fit: E epochs, N steps in M minutes, S s a step on T torch threads`` of a Stage II run folder, ``""``
+    for one without a finished fit."""
+    try:
+        info = run_summary(run)
+    except RunFolderError:
+        return ""
+    when = timing(info)
+    return f"; fit: {info['epochs']} epochs, {info['steps']} steps" + (f" {when}" if when else "")
 
 
 def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None,
@@ -66,7 +87,7 @@ def report_markdown(runs: Sequence[RunResult], bev_note: str | None = None,
     for r in runs:
         counts = ", ".join(f"{short} {r.queries(s)}" for s, short in TABLE_SUBSETS[1:])
         lines.append(f"- {r.name}: {r.queries()} ({counts}); run `{r.path}`, aggregator `{r.aggregator}`, "
-                     f"structural `{str(r.structural).lower()}`")
+                     f"structural `{str(r.structural).lower()}`{fit_phrase(r.path)}")
     overlap = stream_overlap_table(runs)
     if overlap:
         lines += ["", "Which stream finds what: test queries found at R@1 by the fused descriptor / its visual stream "
