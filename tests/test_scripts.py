@@ -52,16 +52,24 @@ def test_help_prints_usage_and_exits_0(script, monkeypatch, capsys):
 # --- each benchmark the docs name, one tiny step --------------------------------------------------------------
 
 def _run(script: str, *args: str, monkeypatch, capsys) -> str:
-    """``python benchmarks/<script> ARGS`` in this process; its stdout."""
+    """``python benchmarks/<script> ARGS`` in this process; its stdout. What a script may set for its whole process
+    (torch's and faiss's threads, torch's grad mode) is put back, so the tests after it run as before."""
+    import faiss
+
     path = ROOT / "benchmarks" / script
     monkeypatch.setattr(sys, "argv", [str(path), *args])
     monkeypatch.syspath_prepend(str(path.parent))
-    with warnings.catch_warnings():
+    threads, faiss_threads = torch.get_num_threads(), faiss.omp_get_max_threads()
+    with warnings.catch_warnings(), torch.enable_grad():  # table6.py turns grad off for its process
         warnings.filterwarnings("ignore", "huggingface_hub was imported before", RuntimeWarning)
         try:
             runpy.run_path(str(path), run_name="__main__")
         except SystemExit as stop:
             assert stop.code in (0, None), stop.code
+        finally:
+            torch.set_num_threads(threads)
+            faiss.omp_set_num_threads(faiss_threads)
+    assert torch.is_grad_enabled()
     return capsys.readouterr().out
 
 
