@@ -137,18 +137,28 @@ def test_structural_export_equals_eager_at_other_batches(structural_export, stag
 
 @pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
 def test_export_equals_eager_on_every_run(structural_export, stage2, fmt):
-    """Exported once, run 20 times (ONNX: each a fresh onnxruntime session on 2 threads) on batches 5 and 1 with
-    cameras unlike the traced ones: within TOLERANCE of eager every time, and the same bits every time (issue 54:
-    the splat's ScatterND add raced on onnxruntime's threads, one session in a few gave other descriptors)."""
+    """Exported once, run 20 times (ONNX: each a fresh onnxruntime session on 2 threads; TorchScript: one load) on
+    batches 5 and 1 with cameras unlike the traced ones: within TOLERANCE of eager every time, and the same bits
+    every time (issue 54: the splat's ScatterND add raced on onnxruntime's threads, one session in a few gave other
+    descriptors)."""
     if fmt == "onnx":
         pytest.importorskip("onnxruntime")
     module = stage2[True][1]
     path = structural_export.files[fmt]
     inputs = [example_inputs(True, batch, SIZE, seed=30 + batch, **CHECK_CAMERAS) for batch in (5, 1)]
     refs = [_eager(module, x) for x in inputs]
+    if fmt == "torchscript":  # loaded once (a load is most of a run's time), run 20 times
+        loaded = torch.jit.load(str(path), map_location="cpu")
+
+        def run(x):
+            with torch.no_grad():
+                return loaded(*x)
+    else:
+        def run(x):
+            return run_export(path, x, threads=2)  # a fresh session each time
     first = None
     for _ in range(20):
-        outs = [run_export(path, x, threads=2) for x in inputs]
+        outs = [run(x) for x in inputs]
         assert max(float((o - r).abs().max()) for o, r in zip(outs, refs)) <= TOLERANCE
         first = first or outs
         assert all(torch.equal(o, f) for o, f in zip(outs, first))
