@@ -147,6 +147,7 @@ def kitti_frames(root: str, sequences: list[str], size: tuple[int, int],
     return dm, rows, thumbs
 
 
+@torch.no_grad()  # evaluation only; grad comes back when main returns
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", default="runs/tables3", help="make table3's run folders (TABLES)")
@@ -167,7 +168,6 @@ def main() -> None:
     p.add_argument("--pitch-sequence", default="06")
     p.add_argument("--json", help="write every number here")
     args = p.parse_args()
-    torch.set_grad_enabled(False)
     models = load_models(Path(args.runs), args.seeds, args.rows, args.checkpoint)
     out: dict = {"seeds": args.seeds}
     splits = {"split_points": parse_sequence_values(args.split_points, "--split-points")}

@@ -52,15 +52,16 @@ def test_help_prints_usage_and_exits_0(script, monkeypatch, capsys):
 # --- each benchmark the docs name, one tiny step --------------------------------------------------------------
 
 def _run(script: str, *args: str, monkeypatch, capsys) -> str:
-    """``python benchmarks/<script> ARGS`` in this process; its stdout. What a script may set for its whole process
-    (torch's and faiss's threads, torch's grad mode) is put back, so the tests after it run as before."""
+    """``python benchmarks/<script> ARGS`` in this process; its stdout. The threads a script sets for its process
+    (``--threads``: torch's and faiss's) are put back, so the tests after it run as before; grad mode it must
+    leave as it found it."""
     import faiss
 
     path = ROOT / "benchmarks" / script
     monkeypatch.setattr(sys, "argv", [str(path), *args])
     monkeypatch.syspath_prepend(str(path.parent))
     threads, faiss_threads = torch.get_num_threads(), faiss.omp_get_max_threads()
-    with warnings.catch_warnings(), torch.enable_grad():  # table6.py turns grad off for its process
+    with warnings.catch_warnings():
         warnings.filterwarnings("ignore", "huggingface_hub was imported before", RuntimeWarning)
         try:
             runpy.run_path(str(path), run_name="__main__")

@@ -108,6 +108,7 @@ def example_inputs(structural: bool, batch: int, input_size: tuple[int, int], se
     cams = []
     for _ in range(batch):
         yaw, pitch = rng.uniform(-1, 1) * math.radians(yaw_deg), rng.uniform(-1, 1) * math.radians(pitch_deg)
+        # No draw without a roll: the default cameras keep the random stream, and the values, they always had.
         rotation = _camera_rotation(yaw, pitch, rng.uniform(-1, 1) * math.radians(roll_deg) if roll_deg else 0.0)
         translation = np.array([0.0, 0.0, rng.uniform(*height_m)])
         cams.append(camera_tensors(K, rotation, translation, post_rot, post_tran))
