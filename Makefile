@@ -64,14 +64,16 @@ test-floors: $(FLOORS_VENV)/.installed
 # seed's row, mean ± std, Δ per seed, the training-free references and the verdict against CLAIM. The demo is the
 # first Stage I of make reproduce's 3 × 3 (same seeds, same folders' layout). Every step leaves a stamp when it
 # finishes, so a second `make demo` redoes nothing; an interrupted training resumes from its last.ckpt.
-DEMO ?= runs/demo
+DEMO ?= runs/demo$(TOWN_SUFFIX)
 DEMO_STAGE1_SEED ?= 31
 DEMO_SEEDS ?= 41 42 43
 # The README's claim, the Δ (w/ − w/o BEV) as SUBSET@K=MEAN:STD over make reproduce's 3 × 3 held-out runs
 # (docs/results.md, 2026-12-25, Lite0 from ImageNet). On another CPU float rounding makes each Stage I another draw, so a run is checked
 # against the spread of such draws, not against one machine's digits. The report says whether the measured mean
 # lies within the claim's std.
-CLAIM ?= hard@1=7.8:5.5 whole@1=3.8:2.6
+CLAIM_default := hard@1=7.8:5.5 whole@1=3.8:2.6
+CLAIM_large := hard@1=7.8:5.5 whole@1=3.8:2.6
+CLAIM ?= $(CLAIM_$(TOWN))
 BEV2PR := $(VENV)/bin/bev2pr
 SYNTH := configs/synthetic
 STAGE2_CONFIGS := vpr_convap vpr_convap_bev
@@ -87,15 +89,35 @@ minutes_of = awk -F'\t' '{ if (!($$1 in m)) order[++n] = $$1; m[$$1] = ($$3 - $$
 	END { for (i = 1; i <= n; i++) { t += m[order[i]]; printf "  %-60s %5.1f min\n", order[i], m[order[i]] } \
 	      printf "  %-60s %5.1f min\n", "all steps above", t }' $(1)
 
-$(MADE)/town: | $(STAMP)
-	@echo "== the synthetic town (bev2pr synth): the default world, 800×450"
-	@mkdir -p $(MADE) $(DEMO)
-	@$(call timed,$(DEMO),town (bev2pr synth),$(BEV2PR) synth --out data/synth --preview $(DEMO)/town.png --overwrite)
+# --- the town: TOWN=default (data/synth: 24 scenes in Table 2's mix, 3 of them at night and 3 at night in rain) or
+# TOWN=large (data/synth-large: 48 scenes, 10 at night and 10 at night in rain, so that Stage I and Stage II train on
+# 6 of each; docs/results.md). Another town's runs go to folders of their own (runs/demo-large, runs/reproduce-large,
+# runs/tables-large) and its paths reach every command (the configs read data/synth).
+TOWN ?= default
+TOWNS := default large
+ifeq ($(filter $(TOWN),$(TOWNS)),)
+$(error TOWN=$(TOWN) is not a town of this Makefile; valid: $(TOWNS))
+endif
+TOWN_SYNTH_default :=
+TOWN_SYNTH_large := --scenes 48 --conditions day=20,day_rain=8,night=10,night_rain=10
+TOWN_SUFFIX := $(if $(filter-out default,$(TOWN)),-$(TOWN))
+TOWN_ROOT := data/synth$(TOWN_SUFFIX)
+TOWN_INDEX := data/synth$(TOWN_SUFFIX)-index
+TOWN_DATA := $(if $(TOWN_SUFFIX),--data.dataroot=$(TOWN_ROOT) --data.index_dir=$(TOWN_INDEX))
+# The town's and the index's minutes: runs/demo/minutes.tsv for the default town (make demo builds it), the large
+# town's make reproduce folder for the large one.
+TOWN_LOG = $(if $(TOWN_SUFFIX),$(REPRODUCE),$(DEMO))
+
+$(MADE)/town$(TOWN_SUFFIX): | $(STAMP)
+	@echo "== the synthetic town (bev2pr synth): the $(TOWN) world, 800×450$(if $(TOWN_SYNTH_$(TOWN)), ($(TOWN_SYNTH_$(TOWN))))"
+	@mkdir -p $(MADE) $(TOWN_LOG)
+	@$(call timed,$(TOWN_LOG),town (bev2pr synth),$(BEV2PR) synth --out $(TOWN_ROOT)$(if $(TOWN_SYNTH_$(TOWN)), $(TOWN_SYNTH_$(TOWN))) \
+		--preview $(TOWN_LOG)/town.png --overwrite)
 	@touch $@
 
-$(MADE)/index: $(MADE)/town
+$(MADE)/index$(TOWN_SUFFIX): $(MADE)/town$(TOWN_SUFFIX)
 	@echo "== its VPR-NuScenes index (bev2pr index)"
-	@$(call timed,$(DEMO),index (bev2pr index),$(BEV2PR) index --dataroot data/synth --out data/synth-index --overwrite)
+	@$(call timed,$(TOWN_LOG),index (bev2pr index),$(BEV2PR) index --dataroot $(TOWN_ROOT) --out $(TOWN_INDEX) --overwrite)
 	@touch $@
 
 # $(call recipe_guard,FOLDER,FILES,VARIABLE): refuse FOLDER when it holds runs of other recipe FILES than today's
@@ -116,15 +138,15 @@ $(eval $(call recipe_guard,$(DEMO)))
 # named ARGS (make table5's class subsets: a name, so that their commas reach the command), then its BEV maps of
 # the whole test split (the report pools them, untrained).
 define stage1
-$(1)/.done/stage1$(if $(3),-$(3))-$(or $(2),0): $(MADE)/index $(1)/.done/recipe
+$(1)/.done/stage1$(if $(3),-$(3))-$(or $(2),0): $(MADE)/index$(TOWN_SUFFIX) $(1)/.done/recipe
 	@echo "== Stage I, camera to BEV ($(SYNTH)/bev_pretrain.yaml$(if $(2),$(comma) seed $(2))$(if $(4), $$($(4)))), then its BEV maps of the test split"
-	@$$(call timed,$(1),Stage I $(if $(3),$(3) )$(or $(2),0) (bev2pr bev fit),$(BEV2PR) bev fit --config $(SYNTH)/bev_pretrain.yaml$(if $(4), $$($(4))) \
+	@$$(call timed,$(1),Stage I $(if $(3),$(3) )$(or $(2),0) (bev2pr bev fit),$(BEV2PR) bev fit --config $(SYNTH)/bev_pretrain.yaml$(if $(4), $$($(4)))$(if $(TOWN_DATA), $(TOWN_DATA)) \
 		--trainer.logger.init_args.save_dir=$(1)$(if $(3), --trainer.logger.init_args.name=$(3)) --trainer.logger.init_args.version=$(or $(2),0) \
 		$(if $(2),--seed_everything=$(2) --data.seed=$(2)) \
 		$$$$(test -f $(1)/$(or $(3),bev_synthetic)/version_$(or $(2),0)/checkpoints/last.ckpt && \
 		     echo --ckpt_path=$(1)/$(or $(3),bev_synthetic)/version_$(or $(2),0)/checkpoints/last.ckpt))
 	@$$(call timed,$(1),Stage I $(if $(3),$(3) )$(or $(2),0) maps of the test split (bev2pr bev predict),$(BEV2PR) bev predict \
-		--config $(SYNTH)/bev_pretrain.yaml$(if $(4), $$($(4))) --trainer.logger.init_args.save_dir=$(1)$(if $(3), --trainer.logger.init_args.name=$(3)) \
+		--config $(SYNTH)/bev_pretrain.yaml$(if $(4), $$($(4)))$(if $(TOWN_DATA), $(TOWN_DATA)) --trainer.logger.init_args.save_dir=$(1)$(if $(3), --trainer.logger.init_args.name=$(3)) \
 		--trainer.logger.init_args.version=$(or $(2),0) --ckpt_path=$(1)/$(or $(3),bev_synthetic)/version_$(or $(2),0)/checkpoints/last.ckpt)
 	@touch $$@
 endef
@@ -137,14 +159,14 @@ comma := ,
 define stage2
 $(1)/.done/$(3)-$(or $(2),0)-$(4): $(1)/.done/stage1-$(or $(2),0)
 	@echo "== Stage II, $(3), seed $(4)"
-	@$$(call timed,$(1),$(3) seed $(4)$(if $(2), on Stage I $(2)) (bev2pr vpr fit),$(BEV2PR) vpr fit --config $(SYNTH)/$(3).yaml \
+	@$$(call timed,$(1),$(3) seed $(4)$(if $(2), on Stage I $(2)) (bev2pr vpr fit),$(BEV2PR) vpr fit --config $(SYNTH)/$(3).yaml$(if $(TOWN_DATA), $(TOWN_DATA)) \
 		--trainer.logger.init_args.save_dir=$(1) --trainer.logger.init_args.name=$(3)$(if $(2),-stage1_$(2)) \
 		--trainer.logger.init_args.version=$(4) --seed_everything=$(4) --data.seed=$(4) \
 		--model.stage1_checkpoint=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt --checkpoint.filename=best \
 		$$$$(test -f $(1)/$(3)$(if $(2),-stage1_$(2))/version_$(4)/checkpoints/last.ckpt && \
 		     echo --ckpt_path=$(1)/$(3)$(if $(2),-stage1_$(2))/version_$(4)/checkpoints/last.ckpt))
 	@$$(call timed,$(1),$(3) seed $(4)$(if $(2), on Stage I $(2)) test descriptors (bev2pr vpr predict),$(BEV2PR) vpr predict \
-		--config $(SYNTH)/$(3).yaml --trainer.logger.init_args.save_dir=$(1) \
+		--config $(SYNTH)/$(3).yaml$(if $(TOWN_DATA), $(TOWN_DATA)) --trainer.logger.init_args.save_dir=$(1) \
 		--trainer.logger.init_args.name=$(3)$(if $(2),-stage1_$(2)) --trainer.logger.init_args.version=$(4) \
 		--model.stage1_checkpoint=$(1)/bev_synthetic/version_$(or $(2),0)/checkpoints/last.ckpt \
 		--ckpt_path=$(1)/$(3)$(if $(2),-stage1_$(2))/version_$(4)/checkpoints/best.ckpt --data.predict_split=test)
@@ -172,7 +194,7 @@ demo: $(DEMO)/report/results.md
 # --- make reproduce: the README's headline, 3 Stage I seeds × 3 Stage II seeds of the same recipe -------------
 # Same steps as make demo, in runs/reproduce/; the report checks CLAIM and says whether the measured mean lies
 # within the claim's std. None of these seeds was used while the recipe was tuned (docs/experiments.md).
-REPRODUCE ?= runs/reproduce
+REPRODUCE ?= runs/reproduce$(TOWN_SUFFIX)
 REPRODUCE_STAGE1_SEEDS ?= 31 32 33
 REPRODUCE_SEEDS ?= 41 42 43
 $(eval $(call recipe_guard,$(REPRODUCE)))
@@ -203,7 +225,7 @@ reproduce: $(REPRODUCE)/report/results.md
 # Conv-AP runs (the same options as make demo's), Table 5's ① is Table 4's ① and its ⑧ Table 3's Conv-AP with BEV
 # (their first seed).
 # docs/results.md gives each table with its minutes.
-TABLES ?= runs/tables
+TABLES ?= runs/tables$(TOWN_SUFFIX)
 TABLE_SEEDS ?= $(DEMO_SEEDS)
 TABLE5_SEEDS ?= $(firstword $(TABLE_SEEDS))
 TABLE_STAGE1 := $(DEMO)/bev_synthetic/version_$(DEMO_STAGE1_SEED)
@@ -229,14 +251,14 @@ row_configs = --config configs/vpr/$(1).yaml --config $(SYNTH)/table.yaml$(if $(
 define table_row
 $(TABLES)/.done/$(1)-$(2): $(4) $(TABLES)/.done/recipe
 	@echo "== $(1), seed $(2) (the synthetic town)"
-	@$$(call timed,$(TABLES),$(1) seed $(2) (bev2pr vpr fit),$(BEV2PR) vpr fit $(strip $(call row_configs,$(1)))$(if $(5), $(5)) \
+	@$$(call timed,$(TABLES),$(1) seed $(2) (bev2pr vpr fit),$(BEV2PR) vpr fit $(strip $(call row_configs,$(1)))$(if $(5), $(5))$(if $(TOWN_DATA), $(TOWN_DATA)) \
 		--trainer.logger.init_args.save_dir=$(TABLES) --trainer.logger.init_args.name=$(1) \
 		--trainer.logger.init_args.version=$(2) --seed_everything=$(2) --data.seed=$(2) \
 		--model.stage1_checkpoint=$(3)/checkpoints/last.ckpt --checkpoint.filename=best \
 		$$$$(test -f $(TABLES)/$(1)/version_$(2)/checkpoints/last.ckpt && \
 		     echo --ckpt_path=$(TABLES)/$(1)/version_$(2)/checkpoints/last.ckpt))
 	@$$(call timed,$(TABLES),$(1) seed $(2) test descriptors (bev2pr vpr predict),$(BEV2PR) vpr predict \
-		$(strip $(call row_configs,$(1)))$(if $(5), $(5)) --trainer.logger.init_args.save_dir=$(TABLES) \
+		$(strip $(call row_configs,$(1)))$(if $(5), $(5))$(if $(TOWN_DATA), $(TOWN_DATA)) --trainer.logger.init_args.save_dir=$(TABLES) \
 		--trainer.logger.init_args.name=$(1) --trainer.logger.init_args.version=$(2) \
 		--model.stage1_checkpoint=$(3)/checkpoints/last.ckpt \
 		--ckpt_path=$(TABLES)/$(1)/version_$(2)/checkpoints/best.ckpt --data.predict_split=test)

@@ -36,24 +36,26 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     ap.add_argument("--limit", type=int, default=200)
     args = ap.parse_args()
-    tmp = Path(tempfile.mkdtemp(prefix="bev2pr-loading-"))
-    root = args.dataroot
-    if root is None:
-        from bev2pr.synth import WorldConfig, generate_world
+    # The world and the caches are the benchmark's own: removed when it ends, also on an error or Ctrl-C.
+    with tempfile.TemporaryDirectory(prefix="bev2pr-loading-") as folder:
+        tmp = Path(folder)
+        root = args.dataroot
+        if root is None:
+            from bev2pr.synth import WorldConfig, generate_world
 
-        root = generate_world(tmp / "world", WorldConfig(scenes=5, frames_per_scene=40, image_size=(1600, 900)))
-    samples = read_front_camera(root, args.version)
-    rows = np.arange(min(args.limit, len(samples)))
-    print(f"{len(rows)} samples of {samples.width[0]}x{samples.height[0]} → 704x256")
-    print(f"{'workers':<9}{'no cache':>12}{'cache cold':>12}{'cache warm':>12}{'warm/none':>11}")
-    for w in args.workers:
-        plain = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop())), w)
-        cache = tmp / f"cache{w}"
-        cold = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache)), w)
-        warm = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache)), w)
-        print(f"{w:<9}{plain:>12.1f}{cold:>12.1f}{warm:>12.1f}{warm / plain:>11.2f}")
-    print("(samples per second)")
-    formats(FrontCameraImages(samples, ResizeCrop(), tmp / "cache0"), rows)
+            root = generate_world(tmp / "world", WorldConfig(scenes=5, frames_per_scene=40, image_size=(1600, 900)))
+        samples = read_front_camera(root, args.version)
+        rows = np.arange(min(args.limit, len(samples)))
+        print(f"{len(rows)} samples of {samples.width[0]}x{samples.height[0]} → 704x256")
+        print(f"{'workers':<9}{'no cache':>12}{'cache cold':>12}{'cache warm':>12}{'warm/none':>11}")
+        for w in args.workers:
+            plain = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop())), w)
+            cache = tmp / f"cache{w}"
+            cold = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache)), w)
+            warm = rate(EvalImages(rows, FrontCameraImages(samples, ResizeCrop(), cache)), w)
+            print(f"{w:<9}{plain:>12.1f}{cold:>12.1f}{warm:>12.1f}{warm / plain:>11.2f}")
+        print("(samples per second)")
+        formats(FrontCameraImages(samples, ResizeCrop(), tmp / "cache0"), rows)
 
 
 def formats(images: FrontCameraImages, rows: np.ndarray) -> None:

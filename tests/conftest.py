@@ -21,6 +21,7 @@ if WORKERS > 1:
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
 
+import fcntl  # noqa: E402
 import textwrap  # noqa: E402
 import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -34,17 +35,30 @@ from helpers import SIZE, TINY, TINY_MODEL  # noqa: E402
 torch.set_num_threads(1 if WORKERS > 1 else min(2, torch.get_num_threads()))
 
 
+def _world_once(tmp_path_factory, name: str, config: WorldConfig) -> Path:
+    """``config``'s world, generated once a session: the pytest-xdist workers share the first one's (a world is
+    byte for byte the same however often it is generated, and the tests only read it)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return generate_world(tmp_path_factory.mktemp(name) / "root", config, progress=False)
+    shared = tmp_path_factory.getbasetemp().parent / f"world-{name}"  # the session's folder, above each worker's
+    shared.mkdir(exist_ok=True)
+    with open(shared / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the others wait for the first
+        if not (shared / "root").is_dir():  # generate_world renames a finished world into place
+            generate_world(shared / "root", config, progress=False)
+    return shared / "root"
+
+
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory) -> Path:
     """8 scenes × 6 frames at 480×270: every condition, quick to load."""
-    return generate_world(tmp_path_factory.mktemp("tiny") / "root", TINY, progress=False)
+    return _world_once(tmp_path_factory, "tiny", TINY)
 
 
 @pytest.fixture(scope="session")
 def default_poses_root(tmp_path_factory) -> Path:
     """The default world (scenes, seed, frames) with tiny images: poses do not depend on image size."""
-    return generate_world(tmp_path_factory.mktemp("default") / "root", WorldConfig(image_size=(96, 54)),
-                          progress=False)
+    return _world_once(tmp_path_factory, "default", WorldConfig(image_size=(96, 54)))
 
 
 @pytest.fixture

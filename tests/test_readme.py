@@ -21,6 +21,7 @@ import yaml
 
 from bev2pr.app.cli import main as cli_main
 from bev2pr.data import RasterConfig, build_index, read_front_camera
+from bev2pr.synth import WorldConfig, generate_world
 from helpers import TINY_MODEL, bev2pr_commands, make_n, write_tiny_stage2
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,8 +137,9 @@ def test_bash_command_runs(workdir, command, tmp_path, capsys):
             if layout == "kitti":
                 argv += ["--sequences", "06", "--sequence-frames", "06:4", "--split-points", "06:2", "--image-size",
                          "64x20", "--no-progress"]  # one short sequence (the town is built all the same)
-            else:
-                argv += ["--scenes", "2", "--frames", "2", "--image-size", "96x54", "--no-progress"]
+            else:  # a mix of scene counts says how many scenes; shares keep the default 24
+                argv += [*([] if "--conditions" in argv else ["--scenes", "2"]), "--frames", "2", "--image-size",
+                         "96x54", "--no-progress"]
         elif argv[0] == "index":
             argv[argv.index("--out") + 1] = str(tmp_path / "index")
             if not Path(argv[argv.index("--dataroot") + 1]).exists():
@@ -234,6 +236,30 @@ def test_demo_and_reproduce_run_the_configs_recipe(target, stage1_seeds, seeds):
         assert f"{signed} ± {std} {subset}" in section, f"--claim {claim} is not the README's"
 
 
+def test_reproduce_on_the_large_town_reads_that_town_into_its_own_folders():
+    """``make reproduce TOWN=large`` (issue 53): the large town with its condition mix, its own index, every
+    training and prediction pointed at them, every run in runs/reproduce-large; the default town's commands name
+    no data path (the configs' own)."""
+    cmds = bev2pr_commands(make_n("reproduce", "TOWN=large"))
+    synth = next(c for c in cmds if c[0] == "synth")
+    assert synth[synth.index("--out") + 1] == "data/synth-large"
+    assert synth[synth.index("--conditions") + 1] == "day=20,day_rain=8,night=10,night_rain=10"
+    assert synth[synth.index("--scenes") + 1] == "48"
+    index = next(c for c in cmds if c[0] == "index")
+    assert index[index.index("--dataroot") + 1:index.index("--dataroot") + 4] == ["data/synth-large", "--out",
+                                                                                  "data/synth-large-index"]
+    runs = [c for c in cmds if c[0] in ("bev", "vpr")]
+    assert len(runs) == 3 * 2 + 18 * 2
+    for c in runs:
+        assert "--data.dataroot=data/synth-large" in c and "--data.index_dir=data/synth-large-index" in c, c
+        assert "--trainer.logger.init_args.save_dir=runs/reproduce-large" in c, c
+    report = next(c for c in cmds if c[0] == "report")
+    assert report[report.index("--out") + 1] == "runs/reproduce-large/report"
+    assert not any(a.startswith("--data.dataroot") for c in bev2pr_commands(make_n("reproduce")) for a in c)
+    run = subprocess.run(["make", "-n", "reproduce", "TOWN=big"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert run.returncode != 0 and "TOWN=big is not a town of this Makefile; valid: default large" in run.stderr
+
+
 def test_the_demo_refuses_runs_of_another_recipe(tmp_path):
     """A folder whose runs were trained by other config files is refused in one line, never resumed."""
     import os
@@ -264,7 +290,6 @@ def test_real_nuscenes_section_runs_as_written(tmp_path):
     warm huggingface_hub cache. Only image size, epoch length, workers and the device's precision (the configs'
     16-mixed is a GPU's; a CPU would run it as slow, emulated bf16) are changed. Each line runs in its own
     process, as a user's shell would."""
-    from bev2pr.synth import WorldConfig, generate_world
     from helpers import warm_hub_cache
 
     section = README.split("## Train on nuScenes", 1)[1].split("\n## ", 1)[0]

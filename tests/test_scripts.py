@@ -5,6 +5,7 @@ import json
 import re
 import runpy
 import sys
+import tempfile
 import warnings
 
 import pytest
@@ -130,9 +131,11 @@ def test_model_benchmarks_run_one_tiny_step(monkeypatch, capsys):
 def test_town_benchmarks_run_one_tiny_step(tiny_root, vpr_data, tiny_runs, tmp_path, monkeypatch, capsys):
     """loading.py, bev_quality.py and table6.py on the tiny town: one epoch's worth of seconds, one seed."""
     index = str(vpr_data.index_dir)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where loading.py's own folder goes
     out = _run("loading.py", "--dataroot", str(tiny_root), "--limit", "3", "--workers", "0",
                monkeypatch=monkeypatch, capsys=capsys)
     assert "3 samples of 480x270" in out and "PNG / JPEG" in out
+    assert not list(tmp_path.glob("bev2pr-loading-*")), "loading.py left its caches behind"
     out = _run("bev_quality.py", "--dataroot", str(tiny_root), "--index", index, "--cache", str(tmp_path / "cache"),
                "--minutes", "0.01", "--size", "176x64", "--batch", "2", "--context", "8", "--encoder", "8,8,16",
                "--upsample", "1", "--depth-step", "4", "--val-fraction", "0", "--threads", "1",

@@ -27,6 +27,25 @@ SYNTH_FLAGS = [
     (["--version", "maps"], "version 'maps' is not a table folder name"),
     (["--version", "/tmp/elsewhere"], "version '/tmp/elsewhere' is not a table folder name"),
     (["--version", ""], "version '' is not a table folder name"),
+    # --conditions: each bad value gets its own line
+    (["--conditions", "day=0.5,dusk=0.5"], "unknown condition 'dusk' in --conditions; valid: day, night, day_rain, "
+                                            "night_rain"),
+    (["--conditions", "day=30,night=-6"], "--conditions night=-6: a share or a scene count is ≥ 0"),
+    (["--conditions", "day=0.5,night=0.4"], "--conditions shares sum to 0.9, not 1 (day=0.5, night=0.4)"),
+    (["--scenes", "24", "--conditions", "day=12,night=6,night_rain=3"],
+     "--conditions counts add up to 21 scenes, not --scenes 24; give --scenes 21 or change the counts"),
+    (["--conditions", "day=0.5,night=12"], "--conditions mixes shares (day=0.5) and scene counts (night=12)"),
+    (["--conditions", "day=20,night=2"], "--conditions night=2: an asked condition needs at least 3 scenes (train, "
+                                         "the validation carve and test); give it 3 or more, or 0"),
+    (["--scenes", "10", "--conditions", "day=0.25,night=0.25,day_rain=0.25,night_rain=0.25"],
+     "--conditions asks for 4 conditions (day, night, day_rain, night_rain): that needs at least 12 scenes (3 of "
+     "each: train, the validation carve and test), not --scenes 10"),
+    (["--conditions", "day=0,night=0"], "--conditions asks for no scene"),
+    (["--conditions", "day"], "--conditions takes NAME=VALUE pairs joined by commas"),
+    (["--conditions", "day=lots"], "--conditions day=lots: not a number"),
+    (["--conditions", "day=nan"], "--conditions day=nan: not a finite number"),
+    (["--conditions", "day=0.5,day=0.5"], "--conditions names day twice"),
+    (["--format", "kitti", "--conditions", "day=1.0"], "--conditions belong to the nuScenes town"),
 ]
 
 
@@ -49,7 +68,9 @@ INDEX_FLAGS = [
 @pytest.mark.parametrize("flags,message", SYNTH_FLAGS, ids=[" ".join(f) for f, _ in SYNTH_FLAGS])
 def test_synth_flags(flags, message, tmp_path, capsys):
     msg = run_cli(["synth", "--out", str(tmp_path / "w"), "--no-progress", *flags], capsys)
-    assert message in msg
+    assert message in msg, msg
+    if "--conditions" in flags:  # one line, not argparse's usage
+        assert msg.startswith("bev2pr synth") and "\n" not in msg.strip(), msg
     assert listing(tmp_path) == []
 
 

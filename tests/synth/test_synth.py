@@ -248,6 +248,67 @@ def test_cli_synth_and_preview(tmp_path, capsys):
         cli_main(["synth", "--out", str(tmp_path / "y"), "--image-size", "big"])
 
 
+#: The default town's condition counts before --conditions existed (main at 6eda706), by number of scenes.
+TABLE2_COUNTS_BEFORE = {
+    1: (1, 0, 0, 0), 2: (2, 0, 0, 0), 3: (2, 1, 0, 0), 4: (1, 1, 1, 1), 7: (4, 1, 1, 1), 8: (2, 2, 2, 2),
+    11: (5, 2, 2, 2), 12: (3, 3, 3, 3), 24: (14, 4, 3, 3), 48: (33, 9, 3, 3), 100: (73, 18, 6, 3),
+    400: (295, 74, 26, 5),
+}  # (day, day_rain, night, night_rain)
+#: sha256 of the tables that carry the conditions (scene names, descriptions, logs, samples: no floats) of
+#: `bev2pr synth --scenes N --frames 2 --image-size 64x36`, written by main at 6eda706.
+DEFAULT_TABLES_BEFORE = {
+    24: {"scene.json": "5a954ffa0d3d07f26c924671a912ce10b3fa2afc9a253ca1da07b785b7851882",
+         "log.json": "885fcf58753712d10b94620c07f1ff9dbdc59578b6d635e4ce9f306c65cf8cc3",
+         "sample.json": "f06a0863a65d31c3c31ea589640ca01371925568fbdf0ba86ad639020120f293"},
+    10: {"scene.json": "d1c79111edbe6bbfd144d1550e78ff3bff3f0a42ed920a2f8de0d34c4c54bb00"},
+}
+TINY_CLI = ["--frames", "2", "--image-size", "64x36", "--workers", "1", "--no-progress"]
+
+
+def _written_conditions(root: Path) -> dict[str, int]:
+    """Scenes per condition as the devkit reads the descriptions."""
+    nusc = NuScenes("v1.0-trainval", str(root), verbose=False)
+    conds = [_condition(s["description"]) for s in nusc.scene]
+    return {c: conds.count(c) for c in CONDITIONS}
+
+
+def test_default_conditions_unchanged_by_the_option(tmp_path, capsys):
+    """Without --conditions the town is the one main wrote before the option: the same counts for every size, the
+    same tables; and Table 2's own shares, asked for, write that town byte for byte."""
+    for n, (day, day_rain, night, night_rain) in TABLE2_COUNTS_BEFORE.items():
+        assert condition_counts(n) == {"day": day, "day_rain": day_rain, "night": night, "night_rain": night_rain}
+    for n, tables in DEFAULT_TABLES_BEFORE.items():
+        assert cli_main(["synth", "--out", str(tmp_path / f"w{n}"), "--scenes", str(n), *TINY_CLI]) == 0
+        for name, digest in tables.items():
+            assert hashlib.sha256((tmp_path / f"w{n}" / "v1.0-trainval" / name).read_bytes()).hexdigest() == digest
+    assert cli_main(["synth", "--out", str(tmp_path / "asked"), "--scenes", "24", "--conditions",
+                     "day=0.737,day_rain=0.184,night=0.065,night_rain=0.014", *TINY_CLI]) == 0
+    assert _digest(tmp_path / "asked") == _digest(tmp_path / "w24")
+    assert "24 scenes: day 14, night 3, day_rain 4, night_rain 3" in capsys.readouterr().out
+
+
+def test_conditions_counts_and_shares_are_written(tmp_path, capsys):
+    """Counts are written as given (their sum is the town's size); shares give every asked condition three scenes
+    and the rest by largest remainder: 12 scenes at 0.5 / 0.25 / 0.25 are 3 each plus 3 for day (quotas 6, 3, 3).
+    `bev2pr index` then prints that town's Table 2."""
+    assert cli_main(["synth", "--out", str(tmp_path / "counts"), "--conditions", "day=3,night=3,night_rain=4",
+                     *TINY_CLI]) == 0
+    assert _written_conditions(tmp_path / "counts") == {"day": 3, "night": 3, "day_rain": 0, "night_rain": 4}
+    assert cli_main(["synth", "--out", str(tmp_path / "shares"), "--scenes", "12", "--conditions",
+                     "night_rain=0.25,day=0.5,night=0.25", *TINY_CLI]) == 0
+    assert _written_conditions(tmp_path / "shares") == {"day": 6, "night": 3, "day_rain": 0, "night_rain": 3}
+    capsys.readouterr()
+    assert cli_main(["index", "--dataroot", str(tmp_path / "counts"), "--out", str(tmp_path / "idx")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    head = lines[0].split()
+    samples = np.zeros(4, int)  # D, N, D&R, N&R over the splits' rows
+    for line in lines[2:]:
+        cells = line.split()
+        if cells and cells[0] in ("train", "test", "bev_only"):
+            samples += [int(v) for v in cells[1:5]]
+    assert head[1:5] == ["D", "N", "D&R", "N&R"] and samples.tolist() == [3 * 2, 3 * 2, 0, 4 * 2], lines
+
+
 def test_night_is_dark_and_rain_is_soft(tiny_root):
     """Coarse sanity of the conditions on real frames: night frames are darker, rain has less contrast."""
     nusc = NuScenes(TINY.version, str(tiny_root), verbose=False)

@@ -30,8 +30,15 @@ def _add_synth(sub) -> None:
                                  "with --overwrite")
     p.add_argument("--format", choices=("nuscenes", "kitti"), default="nuscenes",
                    help="nuscenes: a nuScenes dataroot (default); kitti: KITTI Odometry sequences")
-    p.add_argument("--scenes", type=int_in(1, 10_000), default=d.scenes,
-                   help=f"number of ~20 s scenes, 1 to 10000 (default {d.scenes})")
+    p.add_argument("--scenes", type=int_in(1, 10_000), default=None,
+                   help=f"number of ~20 s scenes, 1 to 10000 (default {d.scenes}; with --conditions counts, their "
+                        f"sum)")
+    p.add_argument("--conditions", default=None, metavar="NAME=SHARE,…|NAME=COUNT,…",
+                   help="the condition mix: shares summing to 1 (day=0.4,day_rain=0.2,night=0.25,night_rain=0.15) "
+                        "or scene counts adding up to --scenes (day=20,day_rain=8,night=10,night_rain=10); unnamed "
+                        "conditions get no scene, each named one at least 3 (train, the validation carve, test). "
+                        "Default: the paper's Table 2 (Day 73.7 %%, Day&Rain 18.4 %%, Night 6.5 %%, Night&Rain "
+                        "1.4 %%), at least 3 scenes of each from 12 scenes on")
     p.add_argument("--seed", type=int_in(0), default=None,
                    help=f"world seed, ≥ 0 (default {d.seed}; {k.seed} with --format kitti, another town)")
     p.add_argument("--image-size", type=image_size, default=None, metavar="WxH",
@@ -76,6 +83,9 @@ def _run_synth(args: argparse.Namespace) -> int:
             return _run_synth_kitti(args)
     if not args.out and not args.preview:
         raise SystemExit("bev2pr synth: give --out DIR (the dataroot to write), --preview PNG, or both")
+    from bev2pr.synth.config import parse_conditions
+    from bev2pr.synth.drive import condition_counts
+
     kitti_only = [flag for flag, given in (("--sequences", args.sequences != list(KittiLayoutConfig().sequences)),
                                            ("--sequence-frames", args.sequence_frames),
                                            ("--split-points", args.split_points), ("--pitch", args.pitch != 0))
@@ -85,17 +95,24 @@ def _run_synth(args: argparse.Namespace) -> int:
                          f"sequences); the nuScenes town takes --scenes and --frames")
     d = WorldConfig()
     size = args.image_size or ((1241, 376) if args.camera == "kitti" else d.image_size)
-    cfg = WorldConfig(scenes=args.scenes, seed=d.seed if args.seed is None else args.seed, image_size=size,
-                      location=args.location or d.location, version=args.version, frames_per_scene=args.frames,
-                      camera=args.camera)
     with one_line_errors("synth"):
+        mix = None if args.conditions is None else parse_conditions(args.conditions)
+        scenes = args.scenes
+        if scenes is None:  # counts alone say how many scenes
+            counted = mix is not None and all(isinstance(v, int) for v in mix.values())
+            scenes = sum(mix.values()) if counted and sum(mix.values()) > 0 else d.scenes
+        cfg = WorldConfig(scenes=scenes, seed=d.seed if args.seed is None else args.seed, image_size=size,
+                          location=args.location or d.location, version=args.version, frames_per_scene=args.frames,
+                          camera=args.camera, conditions=mix)
         cfg.validate()
         if args.preview:
             check_preview_path(args.preview, args.overwrite)  # before minutes of rendering, not after
         if args.out:
             root = generate_world(args.out, cfg, overwrite=args.overwrite, workers=args.workers,
                                   progress=not args.no_progress)
-            print(f"wrote {root} (version {cfg.version}, location {cfg.location}, {cfg.scenes} scenes)")
+            counts = condition_counts(cfg.scenes, cfg.conditions)
+            print(f"wrote {root} (version {cfg.version}, location {cfg.location}, {cfg.scenes} scenes: "
+                  f"{', '.join(f'{c} {k}' for c, k in counts.items())})")
         if args.preview:
             print(f"wrote {render_preview(args.preview, cfg, width=args.preview_width, overwrite=args.overwrite)}")
     return 0
@@ -114,7 +131,8 @@ def _run_synth_kitti(args: argparse.Namespace) -> int:
         raise SystemExit("bev2pr synth --format kitti: the KITTI layout always has KITTI's camera; --camera is for "
                          "the nuScenes town")
     w = WorldConfig()
-    town_only = [flag for flag, given in (("--scenes", args.scenes != w.scenes),
+    town_only = [flag for flag, given in (("--scenes", args.scenes is not None),
+                                          ("--conditions", args.conditions is not None),
                                           ("--frames", args.frames != w.frames_per_scene),
                                           ("--version", args.version != w.version)) if given]
     if town_only:

@@ -2,6 +2,7 @@
 to read its defaults."""
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -9,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bev2pr.errors import Bev2prError
-from bev2pr.protocol import BEVPLACE_SPLIT_POINTS, KITTI_SEQUENCE_FRAMES, TABLE6_SEQUENCES
+from bev2pr.protocol import BEVPLACE_SPLIT_POINTS, CONDITIONS, KITTI_SEQUENCE_FRAMES, TABLE6_SEQUENCES
 
 #: The four map names nuscenes-devkit's ``NuScenesMap`` accepts.
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
@@ -20,6 +21,9 @@ RESERVED_FOLDERS = ("maps", "samples", "sweeps")  # the dataroot's other folders
 #: The cameras a town can be rendered with: nuScenes' CAM_FRONT, or KITTI's image_2 (level, 1.65 m high).
 CAMERAS = ("nuscenes", "kitti")
 KITTI00_IMAGE_SIZE = (1241, 376)  # KITTI Odometry's sequences 00–02
+#: Scenes that an asked condition needs: one each for train, the validation carve and test (``bev2pr index``'s
+#: test_fraction 0.3 and the datamodules' val_fraction 0.15 take one of three).
+SCENES_PER_ASKED_CONDITION = 3
 
 
 @dataclass(frozen=True)
@@ -34,6 +38,10 @@ class WorldConfig:
     grid: tuple[int, int] = (4, 3)  # column streets, row streets
     frames_per_scene: int = 40
     camera: str = "nuscenes"  # CAMERAS: whose intrinsics and mount (KITTI's: use image_size 1241x376)
+    #: The condition mix (:func:`parse_conditions`): ``None`` is Table 2's (:func:`~bev2pr.synth.drive.
+    #: condition_counts`); floats are shares summing to 1, integers scene counts adding up to ``scenes``; unnamed
+    #: conditions get none.
+    conditions: Mapping[str, float | int] | None = None
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first invalid field and what would be valid."""
@@ -55,9 +63,86 @@ class WorldConfig:
                               f"{self.scenes * self.frames_per_scene:,} images is more than {MAX_IMAGES:,}; ask for "
                               f"fewer scenes or frames")
         _check_grid(self.grid)
+        if self.conditions is not None:
+            check_conditions(self.conditions, self.scenes)
         if not VERSION_NAME.fullmatch(self.version) or self.version in (".", "..", *RESERVED_FOLDERS):
             raise Bev2prError(f"version {self.version!r} is not a table folder name; use letters, digits, '.', '_' "
                               f"and '-' (e.g. v1.0-trainval), not {', '.join(RESERVED_FOLDERS)}")
+
+
+def parse_conditions(text: str) -> dict[str, float | int]:
+    """``"day=0.4,night=0.6"`` (shares) or ``"day=12,night=6"`` (scene counts) → ``{"day": 0.4, "night": 0.6}``.
+
+    A value written with a point or an exponent is a share (float), one without is a count (int). Only the form
+    is checked here; :func:`check_conditions` checks the values against the number of scenes.
+    """
+    mix: dict[str, float | int] = {}
+    for item in str(text).split(","):
+        name, sep, value = item.strip().partition("=")
+        name, value = name.strip(), value.strip()
+        if not sep or not name or not value:
+            raise Bev2prError(f"--conditions takes NAME=VALUE pairs joined by commas, e.g. day=0.5,night=0.5 "
+                              f"(shares) or day=12,night=6 (scene counts), got {item.strip()!r}")
+        _check_condition_name(name)
+        if name in mix:
+            raise Bev2prError(f"--conditions names {name} twice")
+        try:
+            mix[name] = int(value) if re.fullmatch(r"[+-]?\d+", value) else float(value)
+        except ValueError:
+            raise Bev2prError(f"--conditions {name}={value}: not a number; give a share such as {name}=0.25 or a "
+                              f"scene count such as {name}=6") from None
+    return mix
+
+
+def _check_condition_name(name: str) -> None:
+    if name not in CONDITIONS:
+        raise Bev2prError(f"unknown condition {name!r} in --conditions; valid: {', '.join(CONDITIONS)}")
+
+
+def check_conditions(mix: Mapping[str, float | int], scenes: int) -> None:
+    """Raise :class:`~bev2pr.errors.Bev2prError` unless ``mix`` is a valid condition mix for ``scenes`` scenes.
+
+    Valid: known names; numbers ≥ 0; all shares (floats summing to 1) or all counts (integers adding up to
+    ``scenes``); and every asked condition (one above 0) with :data:`SCENES_PER_ASKED_CONDITION` scenes, one
+    each for train, the validation carve and test.
+    """
+    if not isinstance(mix, Mapping) or not mix:
+        raise Bev2prError(f"conditions must map condition names ({', '.join(CONDITIONS)}) to shares or scene "
+                          f"counts, got {mix!r}")
+    for name, v in mix.items():
+        _check_condition_name(name)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+            raise Bev2prError(f"--conditions {name}={v!r}: not a finite number")
+        if v < 0:
+            raise Bev2prError(f"--conditions {name}={v}: a share or a scene count is ≥ 0")
+    shares = {n: v for n, v in mix.items() if not _is_int(v)}
+    counts = {n: v for n, v in mix.items() if _is_int(v) and v != 0}
+    if shares and counts:
+        raise Bev2prError(f"--conditions mixes shares ({', '.join(f'{n}={v}' for n, v in shares.items())}) and "
+                          f"scene counts ({', '.join(f'{n}={v}' for n, v in counts.items())}); give every value as "
+                          f"a share (with a point, summing to 1) or every one as a count (adding up to --scenes)")
+    asked = [n for n, v in mix.items() if v > 0]
+    if not asked:
+        raise Bev2prError("--conditions asks for no scene: give at least one condition a share or a count above 0")
+    need = SCENES_PER_ASKED_CONDITION
+    if shares:
+        total = math.fsum(float(v) for v in mix.values())
+        if abs(total - 1.0) > 1e-6:
+            given = ", ".join(f"{n}={v}" for n, v in mix.items())
+            raise Bev2prError(f"--conditions shares sum to {total:g}, not 1 ({given})")
+        if scenes < need * len(asked):
+            raise Bev2prError(f"--conditions asks for {len(asked)} conditions ({', '.join(asked)}): that needs at "
+                              f"least {need * len(asked)} scenes ({need} of each: train, the validation carve and "
+                              f"test), not --scenes {scenes}")
+        return
+    total = sum(int(v) for v in mix.values())
+    if total != scenes:
+        raise Bev2prError(f"--conditions counts add up to {total} scenes, not --scenes {scenes}; give --scenes "
+                          f"{total} or change the counts")
+    few = [f"{n}={v}" for n, v in mix.items() if 0 < v < need]
+    if few:
+        raise Bev2prError(f"--conditions {', '.join(few)}: an asked condition needs at least {need} scenes (train, "
+                          f"the validation carve and test); give it {need} or more, or 0")
 
 
 def _is_int(v) -> bool:

@@ -5,11 +5,13 @@ the traffic side; corners are rounded. Positions are the ego-vehicle origin (rea
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from bev2pr.protocol import CONDITIONS
+from bev2pr.synth.config import SCENES_PER_ASKED_CONDITION, check_conditions
 from bev2pr.synth.world import LANE_WIDTH, Town, densify
 
 KEYFRAME_DT_US = 500_000  # 2 Hz
@@ -242,21 +244,34 @@ class ScenePlan:
     headings: np.ndarray  # (F, 2) unit heading
 
 
-def condition_counts(n: int) -> dict[str, int]:
-    """Scenes per condition in Table 2's proportions; at least three of each when ``n ≥ 12`` (one each for
-    train, the validation carve and test), two when ``n ≥ 8``, one when ``n ≥ 4``.
+def condition_counts(n: int, mix: Mapping[str, float | int] | None = None) -> dict[str, int]:
+    """Scenes per condition (every name of :data:`~bev2pr.protocol.CONDITIONS`, in that order) of an ``n``-scene town.
 
-    With two, test and the carve left Stage I one night scene to train on; three leave it two, one per night
-    condition. Largest-remainder rounding keeps the order Day > Day&Rain > Night ≥ Night&Rain.
+    ``mix`` ``None``: Table 2's proportions, at least three of each when ``n ≥ 12`` (one each for train, the
+    validation carve and test), two when ``n ≥ 8``, one when ``n ≥ 4``. With two, test and the carve left Stage I
+    one night scene to train on; three leave it two, one per night condition.
+
+    ``mix`` (``bev2pr synth --conditions``, checked by :func:`~bev2pr.synth.config.check_conditions`): scene
+    counts are taken as they are; shares give each asked condition (share above 0) three scenes and the rest in
+    proportion. Largest-remainder rounding keeps the order of the shares.
     """
-    total = sum(TABLE2_SHARE.values())
-    minimum = 3 if n >= 12 else (2 if n >= 8 else (1 if n >= 4 else 0))
-    counts = {c: minimum for c in TABLE2_SHARE}
+    if mix is None:
+        minimum = 3 if n >= 12 else (2 if n >= 8 else (1 if n >= 4 else 0))
+        return {c: _allot(n, TABLE2_SHARE, minimum).get(c, 0) for c in CONDITIONS}
+    check_conditions(mix, n)
+    if all(isinstance(v, (int, np.integer)) for v in mix.values()):
+        return {c: int(mix.get(c, 0)) for c in CONDITIONS}
+    asked = {c: float(v) for c, v in mix.items() if v > 0}
+    return {c: _allot(n, asked, SCENES_PER_ASKED_CONDITION).get(c, 0) for c in CONDITIONS}
+
+
+def _allot(n: int, shares: Mapping[str, float], minimum: int) -> dict[str, int]:
+    """``n`` scenes over ``shares``' names: ``minimum`` each, the rest by their shortfall from their share of ``n``
+    (largest remainder; ties go to the earlier name)."""
+    total = sum(shares.values())
+    counts = {c: minimum for c in shares}
     rest = n - minimum * len(counts)
-    if rest < 0:  # fewer than four scenes: Day first, then by share
-        order = sorted(TABLE2_SHARE, key=lambda c: -TABLE2_SHARE[c])
-        return {c: int(k < n) for k, c in enumerate(order)}
-    quotas = {c: TABLE2_SHARE[c] / total * n for c in TABLE2_SHARE}
+    quotas = {c: shares[c] / total * n for c in shares}
     deficits = {c: max(0.0, quotas[c] - minimum) for c in counts}
     dsum = sum(deficits.values()) or 1.0
     add = {c: deficits[c] / dsum * rest for c in counts}
@@ -272,9 +287,11 @@ def condition_counts(n: int) -> dict[str, int]:
 
 
 def plan_scenes(town: Town, n_scenes: int, seed: int, drive_left: bool = False,
-                frames: int = FRAMES_PER_SCENE) -> list[ScenePlan]:
+                frames: int = FRAMES_PER_SCENE, conditions: Mapping[str, float | int] | None = None
+                ) -> list[ScenePlan]:
     """Plan ``n_scenes`` drives: a few loops shared by all scenes, so streets are revisited under
-    every condition, in the same and in the opposite direction."""
+    every condition, in the same and in the opposite direction. ``conditions``: the mix of
+    :func:`condition_counts` (``None``: Table 2's)."""
     rng = np.random.default_rng(seed + 101)
     nx, ny = len(town.xs), len(town.ys)
     rects = [(i0, j0, i1, j1) for i0 in range(nx) for i1 in range(i0 + 1, nx)
@@ -283,7 +300,7 @@ def plan_scenes(town: Town, n_scenes: int, seed: int, drive_left: bool = False,
     n_loops = int(np.clip(round(n_scenes / 6), 1, min(4, len(rects))))
     weights = np.array([1.0 / ((i1 - i0) * (j1 - j0)) for i0, j0, i1, j1 in rects])
     chosen = rng.choice(len(rects), size=n_loops, replace=False, p=weights / weights.sum())
-    counts = condition_counts(n_scenes)
+    counts = condition_counts(n_scenes, conditions)
     conditions = [c for c in CONDITIONS for _ in range(counts[c])]
     conditions = [conditions[k] for k in rng.permutation(len(conditions))]
     plans = []

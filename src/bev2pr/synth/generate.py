@@ -91,7 +91,8 @@ def _town_and_drives(cfg: WorldConfig) -> tuple[Town, list[ScenePlan], bool]:
     # keep to that side, so the ego drives along its lanes.
     drive_left = cfg.location.startswith("singapore")
     town = build_town(cfg.seed, *cfg.grid, drive_left=drive_left)
-    return town, plan_scenes(town, cfg.scenes, cfg.seed, drive_left=drive_left, frames=cfg.frames_per_scene), drive_left
+    return town, plan_scenes(town, cfg.scenes, cfg.seed, drive_left=drive_left, frames=cfg.frames_per_scene,
+                             conditions=cfg.conditions), drive_left
 
 
 def _write(root: Path, cfg: WorldConfig, workers: int | None, progress: bool) -> None:
