@@ -72,7 +72,8 @@ DEMO_SEEDS ?= 41 42 43
 # against the spread of such draws, not against one machine's digits. The report says whether the measured mean
 # lies within the claim's std.
 CLAIM_default := hard@1=7.8:5.5 whole@1=3.8:2.6
-CLAIM_large := hard@1=7.8:5.5 whole@1=3.8:2.6
+# TOWN=large's: make reproduce TOWN=large's own 3 × 3 of 2026-12-25 (docs/results.md, the larger town).
+CLAIM_large := hard@1=7.7:5.3 whole@1=2.3:3.2
 CLAIM ?= $(CLAIM_$(TOWN))
 BEV2PR := $(VENV)/bin/bev2pr
 SYNTH := configs/synthetic
