@@ -83,7 +83,7 @@ def _run_synth(args: argparse.Namespace) -> int:
             return _run_synth_kitti(args)
     if not args.out and not args.preview:
         raise SystemExit("bev2pr synth: give --out DIR (the dataroot to write), --preview PNG, or both")
-    from bev2pr.synth.config import parse_conditions
+    from bev2pr.synth.config import is_count_mix, parse_conditions
     from bev2pr.synth.drive import condition_counts
 
     kitti_only = [flag for flag, given in (("--sequences", args.sequences != list(KittiLayoutConfig().sequences)),
@@ -99,8 +99,8 @@ def _run_synth(args: argparse.Namespace) -> int:
         mix = None if args.conditions is None else parse_conditions(args.conditions)
         scenes = args.scenes
         if scenes is None:  # counts alone say how many scenes
-            counted = mix is not None and all(isinstance(v, int) for v in mix.values())
-            scenes = sum(mix.values()) if counted and sum(mix.values()) > 0 else d.scenes
+            counted = sum(mix.values()) if mix is not None and is_count_mix(mix) else 0
+            scenes = counted or d.scenes
         cfg = WorldConfig(scenes=scenes, seed=d.seed if args.seed is None else args.seed, image_size=size,
                           location=args.location or d.location, version=args.version, frames_per_scene=args.frames,
                           camera=args.camera, conditions=mix)

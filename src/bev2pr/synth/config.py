@@ -149,6 +149,11 @@ def _is_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
 
+def is_count_mix(mix: Mapping[str, float | int]) -> bool:
+    """Whether a condition mix gives scene counts (every value an integer), not shares."""
+    return all(_is_int(v) for v in mix.values())
+
+
 def _check_location(location: str) -> None:
     if location not in LOCATIONS:
         raise Bev2prError(f"unknown location {location!r}; nuScenes maps are: {', '.join(LOCATIONS)}")

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bev2pr.protocol import CONDITIONS
-from bev2pr.synth.config import SCENES_PER_ASKED_CONDITION, check_conditions
+from bev2pr.synth.config import SCENES_PER_ASKED_CONDITION, check_conditions, is_count_mix
 from bev2pr.synth.world import LANE_WIDTH, Town, densify
 
 KEYFRAME_DT_US = 500_000  # 2 Hz
@@ -259,7 +259,7 @@ def condition_counts(n: int, mix: Mapping[str, float | int] | None = None) -> di
         minimum = 3 if n >= 12 else (2 if n >= 8 else (1 if n >= 4 else 0))
         return {c: _allot(n, TABLE2_SHARE, minimum).get(c, 0) for c in CONDITIONS}
     check_conditions(mix, n)
-    if all(isinstance(v, (int, np.integer)) for v in mix.values()):
+    if is_count_mix(mix):
         return {c: int(mix.get(c, 0)) for c in CONDITIONS}
     asked = {c: float(v) for c, v in mix.items() if v > 0}
     return {c: _allot(n, asked, SCENES_PER_ASKED_CONDITION).get(c, 0) for c in CONDITIONS}
