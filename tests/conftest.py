@@ -61,6 +61,13 @@ def default_poses_root(tmp_path_factory) -> Path:
     return _world_once(tmp_path_factory, "default", WorldConfig(image_size=(96, 54)))
 
 
+@pytest.fixture(scope="session")
+def default_scenes_root(tmp_path_factory) -> Path:
+    """The default world's 24 scenes (their roads, conditions and splits) with 12 frames each and tiny images: the
+    default town's layout at a third of its samples, for the tests that train or evaluate on it whole."""
+    return _world_once(tmp_path_factory, "default-12", WorldConfig(frames_per_scene=12, image_size=(96, 54)))
+
+
 @pytest.fixture
 def fake_plugins(tmp_path, monkeypatch):
     """``make(entries, modules)``: a fake installed distribution ``badplugins`` on sys.path, i.e. modules plus a

@@ -143,6 +143,7 @@ def trained_runs(tiny_root, vpr_data, tmp_path_factory) -> dict:
     return {"RUNS": runs, "STAGE1_RUN": str(stage1)}
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, tiny_root, shared_index, tmp_path, request):

@@ -1,12 +1,15 @@
 """Every command of the README and of the pages of docs/ (but DESIGN.md) is run, so that none goes stale.
 
-* ``python`` blocks run as written, in a folder whose ``data/synth`` is the default town (tiny images),
-  ``data/synth-index`` its index and ``runs/bev_synthetic/…/last.ckpt`` a tiny Stage I checkpoint; the
-  Trainer is cut to one training batch per fit (validation and test run whole: recall needs their queries).
+* ``python`` blocks run as written, in a folder whose ``data/synth`` is the default town's 24 scenes with 12
+  frames each (tiny images), ``data/synth-index`` its index and ``runs/bev_synthetic/…/last.ckpt`` a tiny Stage I
+  checkpoint; the Trainer is cut to one training batch per fit (validation and test run whole: recall needs
+  their queries).
 * ``bash`` lines: ``bev2pr synth`` runs on a tiny world (a few scenes and frames appended), ``bev2pr index`` and
-  ``bev2pr configs`` run as written; the LightningCLI commands (``bev2pr bev|vpr …``) run with
-  ``--print_config`` appended, which parses the config and every option (their training is what ``make demo``
-  and tests/vpr/test_vpr.py run); the lines ``make demo`` runs must appear in its recipe (``make -n demo``).
+  ``bev2pr configs`` run as written; an image or token of the default town that ``bev2pr query`` names must be one
+  of that town's, and is read as the folder's town's sample of the same split and condition; the LightningCLI
+  commands (``bev2pr bev|vpr …``) run with ``--print_config`` appended, which parses the config and every option
+  (their training is what ``make demo`` and tests/vpr/test_vpr.py run); the lines ``make demo`` runs must appear in
+  its recipe (``make -n demo``).
 * The option table of docs/configs.md matches the CLI's own defaults.
 """
 import re
@@ -15,13 +18,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
 
 from bev2pr.app.cli import main as cli_main
-from bev2pr.data import RasterConfig, build_index, read_front_camera
-from bev2pr.synth import WorldConfig, generate_world
+from bev2pr.data import RasterConfig, VPRIndex, build_index, read_front_camera
 from helpers import TINY_MODEL, bev2pr_commands, make_n, write_tiny_stage2
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,14 +41,14 @@ ELSEWHERE = ("make ", "pip ", "python -m build", "tensorboard ", "python benchma
 
 
 @pytest.fixture(scope="module")
-def workdir(default_poses_root, tmp_path_factory):
+def workdir(default_scenes_root, tmp_path_factory):
     """A user's folder: data/synth, data/synth-index and a Stage I checkpoint where the README says."""
     from bev2pr.bev import BEVPretrainModule
 
     work = tmp_path_factory.mktemp("readme")
     (work / "data").mkdir()
-    (work / "data" / "synth").symlink_to(default_poses_root)
-    index = build_index(read_front_camera(str(default_poses_root), "v1.0-trainval"))
+    (work / "data" / "synth").symlink_to(default_scenes_root)
+    index = build_index(read_front_camera(str(default_scenes_root), "v1.0-trainval"))
     index.save(work / "data" / "synth-index")
     torch.manual_seed(0)
     module = BEVPretrainModule(RasterConfig().grid(index.config.ahead_m), **TINY_MODEL, pictures=0)
@@ -97,6 +100,7 @@ def test_readme_has_commands():
     assert len(PYTHON) >= 3 and len(BASH) >= 15
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("k", range(len(PYTHON)))
 def test_python_block_runs(workdir, k):
     code = PYTHON[k]
@@ -111,8 +115,30 @@ def _demo_recipe() -> str:
     return " ".join(run.stdout.replace("\\\n", " ").split())
 
 
+@pytest.fixture(scope="module")
+def default_town_index(default_poses_root):
+    """The index of the default town itself (40 frames a scene): the town whose files the docs name."""
+    return build_index(read_front_camera(str(default_poses_root), "v1.0-trainval"))
+
+
+def _stand_in(arg: str, default_index, work_index) -> str:
+    """``arg`` when it names no sample; else the workdir town's first sample of the same split and condition as the
+    default town's sample that ``arg`` names (its image path or token), named the same way."""
+    for key, value in (("image", arg.removeprefix("data/synth/")), ("sample_data_token", arg), ("sample_token", arg)):
+        hits = np.nonzero(default_index[key] == value)[0]
+        if hits.size:
+            row = hits[0]
+            like = np.nonzero((work_index["split"] == default_index["split"][row])
+                              & (work_index["condition"] == default_index["condition"][row]))[0]
+            return f"data/synth/{work_index[key][like[0]]}" if key == "image" else str(work_index[key][like[0]])
+    assert not (arg.startswith("data/synth/") or re.fullmatch(r"[0-9a-f]{32}", arg)), \
+        f"{arg} is no sample of the default town (bev2pr synth --out data/synth)"
+    return arg
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("command", [c for c in BASH if c.startswith("bev2pr ")])
-def test_bash_command_runs(workdir, command, tmp_path, capsys):
+def test_bash_command_runs(workdir, command, tmp_path, capsys, request):
     argv = shlex.split(command)[1:]
     if argv[0] in ("bev", "vpr"):
         with pytest.raises(SystemExit) as stop:  # jsonargparse ends --print_config with exit 0
@@ -144,6 +170,9 @@ def test_bash_command_runs(workdir, command, tmp_path, capsys):
             argv[argv.index("--out") + 1] = str(tmp_path / "index")
             if not Path(argv[argv.index("--dataroot") + 1]).exists():
                 pytest.skip(f"{command}: a real nuScenes dataroot (not on this machine)")
+        elif argv[0] == "query":  # the default town's image or token, checked there, read in the workdir's town
+            default, work = request.getfixturevalue("default_town_index"), VPRIndex.load("data/synth-index")
+            argv = [_stand_in(a, default, work) for a in argv]
         elif argv[0] == "export":
             argv[argv.index("--out") + 1] = str(tmp_path / "export")
             argv += ["--format", "torchscript", "--no-progress"]
@@ -154,6 +183,7 @@ def test_bash_command_runs(workdir, command, tmp_path, capsys):
         os.chdir(ROOT)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", [c for c in BASH if c.startswith("python examples/")])
 def test_example_command_runs(workdir, command, tmp_path):
     """An example script the README runs, as written but for its --out (a new folder here: the workdir has the
@@ -283,9 +313,10 @@ def test_the_demo_refuses_runs_of_another_recipe(tmp_path):
     assert "bev_pretrain.yaml" in (demo / ".done" / "recipe").read_text()
 
 
-def test_real_nuscenes_section_runs_as_written(tmp_path):
+@pytest.mark.slow
+def test_real_nuscenes_section_runs_as_written(default_scenes_root, tmp_path):
     """The README's "Train on nuScenes" lines, one after another, on a world in ``v1.0-trainval`` form at
-    ``data/nuscenes`` (the default town's 24 scenes, 8 frames each: enough validation scenes for a recall), with
+    ``data/nuscenes`` (the default town's 24 scenes, 12 frames each: enough validation scenes for a recall), with
     the shipped configs (``configs copy`` writes the paths the next lines use) and ``weights: imagenet`` from a
     warm huggingface_hub cache. Only image size, epoch length, workers and the device's precision (the configs'
     16-mixed is a GPU's; a CPU would run it as slow, emulated bf16) are changed. Each line runs in its own
@@ -297,8 +328,8 @@ def test_real_nuscenes_section_runs_as_written(tmp_path):
              if lang == "bash" for line in b.splitlines() if line.strip()]
     assert [c.split()[:3] for c in lines] == [["bev2pr", "index", "--dataroot"], ["bev2pr", "configs", "copy"],
                                               ["bev2pr", "bev", "fit"], ["bev2pr", "vpr", "fit"]]
-    generate_world(tmp_path / "data" / "nuscenes", WorldConfig(frames_per_scene=8, image_size=(96, 54)),
-                   progress=False)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "nuscenes").symlink_to(default_scenes_root)
     warm_hub_cache(tmp_path / "hf")
     small = ["--data.transform.size=[176, 64]", "--data.num_workers=0", "--trainer.max_epochs=1",
              "--trainer.limit_train_batches=2", "--trainer.precision=32-true"]

@@ -93,6 +93,7 @@ def tiny_runs(vpr_data, stage1_ckpt, tmp_path_factory):
     return runs
 
 
+@pytest.mark.slow
 def test_small_benchmarks_run_one_tiny_step(monkeypatch, capsys):
     """The benchmarks of synthetic data, at their smallest: each prints its table and, where it has one, its own
     check (the fast path equal to the brute force)."""
@@ -111,6 +112,7 @@ def test_small_benchmarks_run_one_tiny_step(monkeypatch, capsys):
     assert all(m in out for m in ("flat", "ivf8,flat", "ivf8,pq4", "hnsw8")) and "peak RSS" in out
 
 
+@pytest.mark.slow
 def test_model_benchmarks_run_one_tiny_step(monkeypatch, capsys):
     """bev.py and vpr.py at a tiny input and batch 1, every table once; their fresh-process memory probe is the
     script's own ``--mode`` run, here in this process."""
@@ -128,6 +130,7 @@ def test_model_benchmarks_run_one_tiny_step(monkeypatch, capsys):
                            monkeypatch=monkeypatch, capsys=capsys).splitlines()[-1])["peak_mib"] >= 0
 
 
+@pytest.mark.slow
 def test_town_benchmarks_run_one_tiny_step(tiny_root, vpr_data, tiny_runs, tmp_path, monkeypatch, capsys):
     """loading.py, bev_quality.py and table6.py on the tiny town: one epoch's worth of seconds, one seed."""
     index = str(vpr_data.index_dir)

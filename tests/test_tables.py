@@ -80,6 +80,7 @@ def _fitted(base, row: str) -> dict:
     return yaml.safe_load((run / "config.yaml").read_text())["model"]
 
 
+@pytest.mark.slow
 def test_table3_trains_every_aggregator_without_and_with_bev(tiny_root, vpr_data, folders, monkeypatch):
     """Table 3: the six aggregators, each without BEV (on the frozen Stage I bottom) and with BEV, from their
     configs/vpr/ rows under the synthetic layer; MixVPR built for the 4 × 11 map; NetVLAD's 8 × 64 projected to
@@ -102,6 +103,7 @@ def test_table3_trains_every_aggregator_without_and_with_bev(tiny_root, vpr_data
         assert desc.shape[1] == 640 and np.isfinite(desc).all(), row
 
 
+@pytest.mark.slow
 def test_table4_trains_the_four_bottoms_and_reports_them_as_rows(tiny_root, vpr_data, folders, monkeypatch):
     """Table 4: ① and ③ with their own trunk from ImageNet (Stage I's Lite0, the lite0 extra's file), ② and ④
     Table 3's Conv-AP runs; the report keeps the four apart and pairs ③ with ①, ④ with ②."""
@@ -123,6 +125,7 @@ def test_table4_trains_the_four_bottoms_and_reports_them_as_rows(tiny_root, vpr_
     assert "Δ Conv-AP, own trunks (w/ − w/o BEV)" in table and "| Δ Conv-AP (w/ − w/o BEV) |" in table
 
 
+@pytest.mark.slow
 def test_table5_trains_stage1_on_each_class_subset(tiny_root, vpr_data, folders, monkeypatch):
     """Table 5: a Stage I model per class subset (`--model.classes`), each Stage II row on its own with 100
     structural dimensions per class; ① is Table 4's ①, ⑧ Table 3's Conv-AP with BEV."""

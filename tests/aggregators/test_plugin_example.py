@@ -75,6 +75,7 @@ def test_the_plugin_authors_tests_pass_against_the_installed_package(plugin_site
     assert " passed" in out.stdout and "failed" not in out.stdout and "skipped" not in out.stdout, out.stdout
 
 
+@pytest.mark.slow
 def test_cli_fit_step_with_the_plugin(tiny_root, vpr_data, stage1_ckpt, plugin_site, tmp_path):
     config = tmp_path / "vpr_plugin.yaml"
     config.write_text(PLUGIN_CONFIG)

@@ -115,6 +115,7 @@ def test_example_cameras_follow_resizecrop_and_reach_the_grid(stage2):
 
 # --- the export ---------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
 def test_structural_export_equals_eager_at_other_batches(structural_export, stage2, fmt):
     if fmt == "onnx":
@@ -135,6 +136,7 @@ def test_structural_export_equals_eager_at_other_batches(structural_export, stag
     assert (run_export(path, moved) - _eager(module, moved)).abs().max() <= TOLERANCE
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
 def test_export_equals_eager_on_every_run(structural_export, stage2, fmt):
     """Exported once, run 20 times (ONNX: each a fresh onnxruntime session on 2 threads; TorchScript: one load) on
@@ -164,6 +166,7 @@ def test_export_equals_eager_on_every_run(structural_export, stage2, fmt):
         assert all(torch.equal(o, f) for o, f in zip(outs, first))
 
 
+@pytest.mark.slow
 def test_onnx_graph_has_no_scatter_that_adds(structural_export):
     """The ONNX splat is a sort, a running sum and a scatter to distinct cells: no Scatter node reduces (the
     onnx file itself, its functions included)."""
@@ -184,6 +187,7 @@ def test_onnx_graph_has_no_scatter_that_adds(structural_export):
     assert any(n.op_type == "CumSum" for n in every)
 
 
+@pytest.mark.slow
 def test_map_tap_with_conv_ap_pooling_exports(stage1_file, tmp_path):
     """The structural stream of the synthetic config (predicted map, normalised, layout-keeping pooling) exports like
     the default one (ONNX, the stricter of the two formats: sigmoid, area pooling, the map's normalisation and
@@ -200,6 +204,7 @@ def test_map_tap_with_conv_ap_pooling_exports(stage1_file, tmp_path):
     assert (run_export(result.files[fmt], x) - _eager(module, x)).abs().max() <= TOLERANCE
 
 
+@pytest.mark.slow
 def test_layout_stream_exports(stage1_file, tmp_path):
     """The synthetic configs' structural stream (predicted map → MapLayout: residual, area pooling, blur) exports and
     matches eager (ONNX, the stricter format)."""
@@ -217,6 +222,7 @@ def test_layout_stream_exports(stage1_file, tmp_path):
     assert (run_export(result.files["onnx"], x) - _eager(module, x)).abs().max() <= TOLERANCE
 
 
+@pytest.mark.slow
 def test_export_json(structural_export, stage2):
     out = structural_export.out
     meta = json.loads((out / "export.json").read_text())
@@ -262,6 +268,7 @@ def test_export_json(structural_export, stage2):
         assert [(o.name, o.shape) for o in session.get_outputs()] == [("descriptor", ["batch", 48])]
 
 
+@pytest.mark.slow
 def test_cli_exports_the_visual_only_network(stage2, tmp_path, capsys):
     """Without the structural stream the export takes the image only; --input-size gives the size the checkpoint
     does not record; --overwrite replaces an earlier export, and nothing else does."""

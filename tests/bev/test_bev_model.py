@@ -328,6 +328,7 @@ def _trunk_in_a_fresh_process(hf_home, out):
                           timeout=300)
 
 
+@pytest.mark.slow
 def test_imagenet_weights_come_through_timm_and_its_hub_cache(tmp_path):
     """``weights: imagenet`` is timm's own download: offline, a warm huggingface_hub cache (timm's layout, here
     holding a random state dict) is read; a cold one gives one line naming the file option."""

@@ -115,6 +115,7 @@ def test_eval_loader_and_metric(vpr_dm):
     assert out["recall@1"] > 90.0
 
 
+@pytest.mark.slow
 def test_validation_split_is_carved_from_train(default_poses_root, tmp_path):
     from bev2pr.data.index import carve_validation
 

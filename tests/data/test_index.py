@@ -275,6 +275,7 @@ def test_no_positives_is_an_error(tmp_path):
         build_index(read_front_camera(root, "v1.0-trainval"))
 
 
+@pytest.mark.slow
 def test_default_town_index(default_poses_root, tmp_path, capsys):
     rc = cli_main(["index", "--dataroot", str(default_poses_root), "--out", str(tmp_path / "idx")])
     assert rc == 0

@@ -135,6 +135,7 @@ def _worker(rank, world, init_file, desc, ids, gt, out_file):
         dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_two_process_ddp_equals_one_process(tmp_path):
     rng = np.random.default_rng(11)
     gt, desc = random_case(rng, 41, 9)  # odd size: uneven shards

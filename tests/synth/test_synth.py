@@ -153,6 +153,7 @@ def test_conditions_present_and_proportions(tiny_root):
     assert abs(big["day"] / 400 - 0.742) < 0.02 and big["night_rain"] < big["night"]
 
 
+@pytest.mark.slow
 def test_default_world_revisits(default_poses_root):
     """≥ 60 % of samples have a sample of another scene within 10 m and 30° (image positions 25 m ahead)."""
     nusc = NuScenes(WorldConfig().version, str(default_poses_root), verbose=False)
@@ -272,6 +273,7 @@ def _written_conditions(root: Path) -> dict[str, int]:
     return {c: conds.count(c) for c in CONDITIONS}
 
 
+@pytest.mark.slow
 def test_default_conditions_unchanged_by_the_option(tmp_path, capsys):
     """Without --conditions the town is the one main wrote before the option: the same counts for every size, the
     same tables; and Table 2's own shares, asked for, write that town byte for byte."""

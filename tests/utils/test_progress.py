@@ -103,6 +103,7 @@ def _run_to_file(args, tmp_path, name):
     return log.read_text()
 
 
+@pytest.mark.slow
 def test_commands_with_output_in_a_file_write_plain_lines(tiny_root, tmp_path):
     text = _run_to_file(["synth", "--out", str(tmp_path / "town"), "--scenes", "2", "--frames", "10",
                          "--image-size", "64x36"], tmp_path, "synth")

@@ -20,6 +20,7 @@ def _bev2pr(args, cwd, **kwargs) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True, **kwargs)
 
 
+@pytest.mark.slow
 def test_sigkill_mid_epoch_then_resume_ends_as_an_uninterrupted_run(tiny_root, vpr_data, stage1_ckpt, tmp_path):
     args = ["vpr", "fit", *_cli_args(tiny_root, vpr_data, stage1_ckpt, cache=tmp_path / "cache"),
             "--trainer.max_epochs=2", "--trainer.limit_train_batches=6"]
@@ -59,6 +60,7 @@ def test_sigkill_mid_epoch_then_resume_ends_as_an_uninterrupted_run(tiny_root, v
     assert not [p for p in (killed / "runs").rglob("*") if p.name.endswith((".part", ".tmp"))]
 
 
+@pytest.mark.slow
 def test_two_fits_on_one_feature_cache_build_it_once(tiny_root, vpr_data, stage1_ckpt, tmp_path):
     cache = tmp_path / "cache"
     args = ["vpr", "fit", *_cli_args(tiny_root, vpr_data, stage1_ckpt, cache=cache), "--trainer.max_epochs=1",

@@ -10,8 +10,8 @@ from bev2pr.vpr.mining import mining_options
 
 
 @pytest.fixture(scope="module")
-def default_dm(default_poses_root, tmp_path_factory):
-    dm = VPRDataModule(str(default_poses_root), index_dir=str(tmp_path_factory.mktemp("mine") / "index"),
+def default_dm(default_scenes_root, tmp_path_factory):
+    dm = VPRDataModule(str(default_scenes_root), index_dir=str(tmp_path_factory.mktemp("mine") / "index"),
                        transform=ResizeCrop((96, 48)), batch_size=4, n_negatives=6, num_workers=0, pin_memory=False,
                        val_fraction=0.15, load_images=False)
     dm.setup("fit")
@@ -34,6 +34,7 @@ def test_sampler_picks_the_hardest_of_its_pool():
         candidates[:2][np.argsort(((desc[candidates[:2]] - desc[3]) ** 2).sum(1))].tolist()
 
 
+@pytest.mark.slow
 def test_mined_tuples_never_hold_a_forbidden_negative_and_are_harder(default_dm):
     """Mined negatives obey the data's rule (not a positive, not the query's scene) and lie nearer the query than
     uniform ones, with descriptors that know the place (the image position)."""
@@ -83,14 +84,15 @@ class _SeenRows(L.Callback):
         self.rows += batch["id"].tolist()
 
 
-def test_no_checkpoint_choice_reads_a_test_sample(default_poses_root, default_dm, tmp_path):
+@pytest.mark.slow
+def test_no_checkpoint_choice_reads_a_test_sample(default_scenes_root, default_dm, tmp_path):
     """Stage I and Stage II select checkpoints on validation batches that hold no test-split sample, and Stage II
     mines its negatives from the training samples alone."""
     from bev2pr.bev import BEVPretrainModule, DepthBins
     from bev2pr.data import BEVPretrainDataModule
 
     test_rows = set(np.nonzero(default_dm.splits == "test")[0].tolist())
-    bdm = BEVPretrainDataModule(str(default_poses_root), index_dir=default_dm.index_dir,
+    bdm = BEVPretrainDataModule(str(default_scenes_root), index_dir=default_dm.index_dir,
                                 transform=ResizeCrop((96, 48)), batch_size=8, num_workers=0, pin_memory=False,
                                 val_fraction=0.15)
     seen = _SeenRows()

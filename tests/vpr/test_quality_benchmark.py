@@ -39,6 +39,7 @@ def test_spread_between_and_within_stage1_models_by_formula(quality):
     assert quality.pair_deltas(runs, plus, "recall@1") == [1, 2, 3, 1, 2, 3]
 
 
+@pytest.mark.slow
 def test_two_stage1_models_on_the_tiny_town(quality, tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch, capsys):
     from bev2pr.bev import BEVPretrainModule
     from bev2pr.data import RasterConfig

@@ -445,6 +445,7 @@ def test_cli_pair_shares_one_cache_and_predicts_from_it(tiny_root, vpr_data, sta
     np.testing.assert_allclose(out[True], out[False], atol=2e-2)  # float16 storage
 
 
+@pytest.mark.slow
 def test_cli_resume_reproduces_an_uninterrupted_run(tiny_root, vpr_data, stage1_ckpt, tmp_path, monkeypatch):
     args = _cli_args(tiny_root, vpr_data, stage1_ckpt)
     runs = {}
@@ -494,6 +495,7 @@ def test_every_vpr_config_parses(capsys):
 
 # --- DDP ---------------------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_two_process_ddp_validation_equals_one_process(tiny_root, vpr_data, stage1_ckpt, tmp_path):
     """RecallAtK under Lightning's DDP (gloo, two CPU processes) gathers every rank's descriptors."""
     script = tmp_path / "ddp.py"
@@ -524,6 +526,7 @@ def test_two_process_ddp_validation_equals_one_process(tiny_root, vpr_data, stag
         assert results[1][k] == pytest.approx(results[0][k], abs=1e-4), k
 
 
+@pytest.mark.slow
 def test_two_process_ddp_fit_with_the_feature_cache_logs_what_one_process_validates(tiny_root, vpr_data, stage1_ckpt,
                                                                                      tmp_path):
     """The README's multi-GPU command on two CPU processes (gloo): ``vpr fit`` with the feature cache completes,
