@@ -63,8 +63,9 @@ def default_poses_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def default_scenes_root(tmp_path_factory) -> Path:
-    """The default world's 24 scenes (their roads, conditions and splits) with 12 frames each and tiny images: the
-    default town's layout at a third of its samples, for the tests that train or evaluate on it whole."""
+    """The default world's town and 24 scenes (their conditions too) with 12 frames each and tiny images: a third
+    of its samples, for the tests that train or evaluate on a town whole. Its routes are shorter, so the index
+    splits its scenes otherwise than the default town's."""
     return _world_once(tmp_path_factory, "default-12", WorldConfig(frames_per_scene=12, image_size=(96, 54)))
 
 

@@ -130,6 +130,8 @@ def _stand_in(arg: str, default_index, work_index) -> str:
             row = hits[0]
             like = np.nonzero((work_index["split"] == default_index["split"][row])
                               & (work_index["condition"] == default_index["condition"][row]))[0]
+            assert like.size, f"the folder's town has no {default_index['split'][row]} sample under " \
+                              f"{default_index['condition'][row]}, as {arg} is in the default town"
             return f"data/synth/{work_index[key][like[0]]}" if key == "image" else str(work_index[key][like[0]])
     assert not (arg.startswith("data/synth/") or re.fullmatch(r"[0-9a-f]{32}", arg)), \
         f"{arg} is no sample of the default town (bev2pr synth --out data/synth)"
