@@ -301,10 +301,10 @@ def plan_scenes(town: Town, n_scenes: int, seed: int, drive_left: bool = False,
     weights = np.array([1.0 / ((i1 - i0) * (j1 - j0)) for i0, j0, i1, j1 in rects])
     chosen = rng.choice(len(rects), size=n_loops, replace=False, p=weights / weights.sum())
     counts = condition_counts(n_scenes, conditions)
-    conditions = [c for c in CONDITIONS for _ in range(counts[c])]
-    conditions = [conditions[k] for k in rng.permutation(len(conditions))]
+    scene_conditions = [c for c in CONDITIONS for _ in range(counts[c])]
+    scene_conditions = [scene_conditions[k] for k in rng.permutation(len(scene_conditions))]
     plans = []
-    for idx, cond in enumerate(conditions):
+    for idx, cond in enumerate(scene_conditions):
         r = rects[chosen[idx % n_loops]]
         clockwise = bool(rng.random() < 0.35)  # most drives go the same way round: revisits align
         lane = int(rng.integers(0, 2))
